@@ -86,7 +86,7 @@ class SyntheticConfig:
 
     @property
     def num_steps(self) -> int:
-        return int(round(self.duration_s / DT)) + 1
+        return round(self.duration_s / DT) + 1
 
 
 # ---------------------------------------------------------------------- seeds
@@ -339,7 +339,7 @@ class _Actors:
 
 
 def _spawn(rng, lay: _Layout, cfg: SyntheticConfig) -> _Actors:
-    T, w, L = cfg.num_steps, cfg.lane_width, cfg.arm_length
+    T, L = cfg.num_steps, cfg.arm_length
     rows = []  # path, s, v, t_enter, type, out_arm
 
     def permitted(lin):
@@ -637,6 +637,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(json.dumps(behaviour_report(args.num_scenarios, args.seed), indent=2))
 
 
+def _idm_interaction(v, headway, a_max, b_comf, gap, dv):
+    """IDM's braking term (s*/gap)^2, with a 2 m jam distance; gap in m, dv = v - v_leader in m/s."""
+    s_star = 2.0 + np.maximum(0.0, v * headway + v * dv / (2.0 * np.sqrt(a_max * b_comf)))
+    return (s_star / np.maximum(gap, 0.1)) ** 2
+
+
 @dataclasses.dataclass
 class _Sim:
     lane: np.ndarray  # [N, T] global lane (-1 inactive)
@@ -881,16 +887,12 @@ def _simulate(layouts: list[_Layout], actors: list[_Actors], cfg: SyntheticConfi
         obstacle = np.where(wrong_lane, np.minimum(obstacle, starts[:, 1] - 15.0), obstacle)
 
         # ---- IDM
-        sqrt_ab = 2.0 * np.sqrt(a_max * b_comf)
         free = 1.0 - (v / v0) ** 4
-
-        def interaction(g, dv):
-            s_star = 2.0 + np.maximum(0.0, v * hw + v * dv / sqrt_ab)
-            return (s_star / np.maximum(g, 0.1)) ** 2
-
-        acc = a_max * (
-            free - np.maximum(interaction(gap, v - v_lead), interaction(obstacle - front, v))
+        push = np.maximum(
+            _idm_interaction(v, hw, a_max, b_comf, gap, v - v_lead),
+            _idm_interaction(v, hw, a_max, b_comf, obstacle - front, v),
         )
+        acc = a_max * (free - push)
         acc = np.clip(acc, -9.0, a_max)
         v_new = np.maximum(0.0, v + acc * DT)
         s = np.where(active, s + 0.5 * (v + v_new) * DT, s)
@@ -965,7 +967,7 @@ def _simulate(layouts: list[_Layout], actors: list[_Actors], cfg: SyntheticConfi
 def _to_scenario(
     lay: _Layout, act: _Actors, sim: _Sim, b: int, cfg: SyntheticConfig, sid: str
 ) -> Scenario:
-    T, w = cfg.num_steps, cfg.lane_width
+    T = cfg.num_steps
     sl, o = sim.agent_slice[b], sim.lane_offset[b]
     lane_g, s_loc, lat, act_mask = sim.lane[sl], sim.s_local[sl], sim.lateral[sl], sim.active[sl]
     keep = act_mask.any(axis=1)

@@ -1,0 +1,129 @@
+"""Reading the scenario cache: `ScenarioCache` (scenarios by record) and `WindowSource`, a grain
+`RandomAccessDataSource` of sample windows `(scenario, t0)` for one split.
+
+Both hold only paths and tables, open the ArrayRecord shards lazily (through grain's thread-safe
+`ArrayRecordDataSource`) and pickle cheaply, so grain worker processes reopen them on their side.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+from grain.sources import ArrayRecordDataSource
+
+from str2_jax.data.cache import CACHE_FORMAT, CACHE_VERSION, TRAIN, VAL
+from str2_jax.data.scenario import Scenario, ScenarioError
+
+SPLITS = {"train": TRAIN, "val": VAL}
+
+
+class CacheError(ValueError):
+    """A cache folder that is missing, incomplete or not of this format."""
+
+
+class ScenarioCache:
+    """The stored scenarios of a cache folder, by global record index."""
+
+    def __init__(self, directory: str | Path):
+        self.directory = Path(directory)
+        manifest_file = self.directory / "manifest.json"
+        if not manifest_file.exists():
+            raise CacheError(
+                f"{self.directory}: no manifest.json (not a cache, or an unfinished build)"
+            )
+        try:
+            self.manifest = json.loads(manifest_file.read_text())
+        except json.JSONDecodeError as e:
+            raise CacheError(f"{manifest_file}: unreadable manifest: {e}") from e
+        if (
+            self.manifest.get("format") != CACHE_FORMAT
+            or self.manifest.get("format_version") != CACHE_VERSION
+        ):
+            raise CacheError(f"{manifest_file}: not a {CACHE_FORMAT} v{CACHE_VERSION} manifest")
+        for shard in self.manifest["shards"]:
+            path = self.directory / shard["file"]
+            if not path.exists() or path.stat().st_size != shard["bytes"]:
+                raise CacheError(
+                    f"{path}: missing or of the wrong size (manifest says {shard['bytes']} bytes)"
+                )
+        table = pq.read_table(self.directory / "scenarios.parquet")
+        self.scenario_ids = np.asarray(table.column("scenario_id").to_pylist(), dtype=str)
+        self.shard = table.column("shard").to_numpy()
+        self.index = table.column("index").to_numpy()
+        self.split = table.column("split").to_numpy()
+        self._source: ArrayRecordDataSource | None = None
+
+    def __len__(self) -> int:
+        return len(self.scenario_ids)
+
+    def _records(self) -> ArrayRecordDataSource:
+        if self._source is None:
+            self._source = ArrayRecordDataSource(
+                [str(self.directory / s["file"]) for s in self.manifest["shards"]]
+            )
+        return self._source
+
+    def raw(self, record: int) -> bytes:
+        """The stored bytes of a record (records are stored in global order across shards)."""
+        return self._records()[int(record)]
+
+    def scenario(self, record: int) -> Scenario:
+        """The decoded Scenario of a record; a bad record raises ScenarioError naming shard and index."""
+        record = int(record)
+        where = f"{self.directory / self.manifest['shards'][self.shard[record]]['file']}[{self.index[record]}]"
+        try:
+            data = self.raw(record)
+        except Exception as e:  # array_record raises plain RuntimeErrors on corrupt chunks
+            raise ScenarioError(
+                where, self.scenario_ids[record], "<record>", f"unreadable: {e}"
+            ) from e
+        scenario = Scenario.from_bytes(data, where=where)
+        return scenario.validate()
+
+    def verify(self) -> None:
+        """Checks every shard's sha256 against the manifest (reads everything)."""
+        import hashlib
+
+        for shard in self.manifest["shards"]:
+            path = self.directory / shard["file"]
+            if hashlib.sha256(path.read_bytes()).hexdigest() != shard["sha256"]:
+                raise CacheError(f"{path}: contents differ from the manifest's sha256")
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_source"] = None  # reopened lazily in the receiving process
+        return state
+
+
+class WindowSource:
+    """grain RandomAccessDataSource of sample windows: item i -> {"scenario", "t0", "record"}.
+
+    Deterministic (a fixed table, in build order) and thread-safe (no mutable state but the lazily
+    opened, thread-safe ArrayRecord source).
+    """
+
+    def __init__(self, directory: str | Path, split: str = "train"):
+        if split not in SPLITS:
+            raise CacheError(f"unknown split {split!r}; choose from {sorted(SPLITS)}")
+        self.cache = ScenarioCache(directory)
+        win = pq.read_table(self.cache.directory / "windows.parquet")
+        sel = win.column("split").to_numpy() == SPLITS[split]
+        self.records = win.column("record").to_numpy()[sel]
+        self.t0 = win.column("t0").to_numpy()[sel]
+        self.split = split
+        if len(self.records) == 0:
+            raise CacheError(f"{directory}: the {split!r} split has no windows")
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        record = int(self.records[i])
+        return {"scenario": self.cache.scenario(record), "t0": int(self.t0[i]), "record": record}
+
+    def __repr__(self) -> str:
+        return f"WindowSource({str(self.cache.directory)!r}, split={self.split!r}, windows={len(self)})"
