@@ -109,8 +109,7 @@ def _inputs(settings: Settings) -> tuple[list[str], Any]:
         names = [f"synthetic-{settings.seed}-{k}" for k in range(n)]
 
         def produce() -> Iterator[tuple[str, Scenario | ScenarioError]]:
-            for name, scenario in zip(names, synthetic.iterate(n, int(settings.seed)), strict=True):
-                yield name, scenario
+            yield from zip(names, synthetic.iterate(n, int(settings.seed)), strict=True)
 
         return names, produce
     if settings.input is None or not Path(settings.input).is_dir():
