@@ -418,6 +418,11 @@ def _spawn(rng, lay: _Layout, cfg: SyntheticConfig) -> _Actors:
     is_bike = np.array([r[4] == AgentType.BICYCLE for r in rows])
     v0 = np.where(is_bike, rng.uniform(3.5, 6.0, N), v_lim * rng.uniform(0.85, 1.1, N))
     v_init = np.minimum(np.array([r[2] for r in rows]), v0)
+    # Start slow enough to stop at the stop line (7 m before the lane end) braking at 2.5 m/s^2.
+    s_init = np.array([r[1] for r in rows])
+    inbound = np.array([lay.kind[r[0][0]] == INBOUND and lay.K > 2 for r in rows])
+    room = np.maximum(L - 7.0 - s_init - 3.0, 0.0)
+    v_init = np.where(inbound, np.minimum(v_init, np.sqrt(2 * 2.5 * room)), v_init)
     peds, ped_valid, ped_cross, ped_arm = _pedestrians(rng, lay, cfg)
     statics, static_types = _statics(rng, lay, cfg)
     return _Actors(

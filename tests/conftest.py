@@ -1,0 +1,24 @@
+"""Every test sees 8 fake CPU devices; XLA_FLAGS must be set before jax is first imported."""
+
+import os
+
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+).strip()
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+from pathlib import Path
+
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+REAL = FIXTURES / "real"
+AV2_FORECASTING = REAL / "argoverse2/forecasting/0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+AV2_SENSOR = REAL / "argoverse2/sensor/adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
+NUSCENES = REAL / "nuscenes-mini-scenarionet"
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def real_fixtures() -> Path:
+    return REAL
