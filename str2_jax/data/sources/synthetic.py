@@ -102,7 +102,7 @@ def generate(seed: int, config: SyntheticConfig = SyntheticConfig()) -> Scenario
 
 
 def iterate(
-    num: int, base_seed: int, config: SyntheticConfig = SyntheticConfig(), batch: int = 32
+    num: int, base_seed: int, config: SyntheticConfig = SyntheticConfig(), batch: int = 64
 ) -> Iterator[Scenario]:
     """Scenarios 0..num-1 of the dataset `base_seed`, generated `batch` at a time."""
     for start in range(0, num, batch):
@@ -164,6 +164,13 @@ def _even(points: np.ndarray, spacing: float = 1.0) -> np.ndarray:
     return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], -1)
 
 
+def _straight(p0: np.ndarray, p1: np.ndarray, spacing: float) -> np.ndarray:
+    """Points [n, 2] evenly spaced (at most `spacing` m apart) from p0 to p1."""
+    d = p1 - p0
+    n = max(2, int(np.ceil(np.sqrt(d @ d) / spacing)) + 1)
+    return p0 + np.linspace(0.0, 1.0, n)[:, None] * d
+
+
 def _left_normal(u):
     return np.array([-u[1], u[0]])
 
@@ -200,15 +207,13 @@ def _build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> _Layout:
         n = _left_normal(u[a])
         for i in range(n_in[a]):  # toward the junction, on the +n side
             off = (i + 0.5) * w
-            p = np.array([u[a] * (r_j + L) + n * off, u[a] * r_j + n * off])
             lane_of[(INBOUND, a, i)] = len(lanes)
-            lanes.append(_even(p, 2.0))
+            lanes.append(_straight(u[a] * (r_j + L) + n * off, u[a] * r_j + n * off, 2.0))
             kind.append(INBOUND), arm.append(a), index.append(i)
         for i in range(n_out[a]):  # away from it, on the -n side
             off = (i + 0.5) * w
-            p = np.array([u[a] * r_j - n * off, u[a] * (r_j + L) - n * off])
             lane_of[(OUTBOUND, a, i)] = len(lanes)
-            lanes.append(_even(p, 2.0))
+            lanes.append(_straight(u[a] * r_j - n * off, u[a] * (r_j + L) - n * off, 2.0))
             kind.append(OUTBOUND), arm.append(a), index.append(i)
 
     conn_table, conn_from, conn_to, conn_turn = {}, {}, {}, {}

@@ -1,0 +1,235 @@
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import grain
+import numpy as np
+import pytest
+from conftest import AV2_FORECASTING, AV2_SENSOR, NUSCENES
+
+from str2_jax.data import cache
+from str2_jax.data.cache_source import CacheError, ScenarioCache, WindowSource
+from str2_jax.data.scenario import ScenarioError
+from str2_jax.data.sources import synthetic
+
+
+def synthetic_settings(n=12, seed=3, shards=3, **kw):
+    return cache.Settings(
+        source="synthetic", input=None, num_scenarios=n, seed=seed, shards=shards,
+        val_fraction=kw.pop("val_fraction", 0.25), on_error=kw.pop("on_error", "raise"),
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("c") / "synthetic"
+    manifest = cache.build(synthetic_settings(), out, progress=False)
+    return out, manifest
+
+
+def test_round_trip_is_bit_exact(built):
+    out, manifest = built
+    c = ScenarioCache(out)
+    assert len(c) == 12 == manifest["counts"]["scenarios"]
+    for k in range(12):
+        expected = synthetic.generate_batch([synthetic.scenario_seed(3, k)], ids=[f"synthetic-3-{k}"])[0]
+        assert c.raw(k) == expected.to_bytes()
+        assert c.scenario(k).to_bytes() == expected.to_bytes()
+    c.verify()
+
+
+def test_manifest_windows_and_split(built):
+    out, manifest = built
+    c = ScenarioCache(out)
+    assert [s["records"] for s in manifest["shards"]] == [4, 4, 4]
+    train, val = WindowSource(out, "train"), WindowSource(out, "val")
+    assert len(train) == manifest["counts"]["windows_train"] and len(val) == manifest["counts"]["windows_val"]
+    assert len(train) > 0 and len(val) > 0
+    # the window index is what windows_of() says for each stored scenario
+    expected = []
+    for k in range(len(c)):
+        t0s, _ = cache.windows_of(c.scenario(k))
+        expected += [(k, int(t)) for t in t0s]
+    got = sorted([*zip(train.records.tolist(), train.t0.tolist()), *zip(val.records.tolist(), val.t0.tolist())])
+    assert got == sorted(expected)
+    # splits by scenario id, identical when recomputed
+    for k in range(len(c)):
+        assert c.split[k] == cache.split_of(c.scenario_ids[k], 0.25)
+    assert set(train.records.tolist()).isdisjoint(val.records.tolist())
+    for key in ("source", "package_version", "schema", "window_stride", "static_ego_m"):
+        assert key in manifest["settings"]
+
+
+def test_static_windows_are_dropped(tmp_path):
+    out = tmp_path / "nu"
+    settings = cache.Settings("scenarionet", str(NUSCENES), None, None, 1, 0.0, "raise")
+    manifest = cache.build(settings, out, progress=False)
+    c = ScenarioCache(out)
+    assert manifest["counts"]["scenarios"] == 2
+    assert manifest["counts"]["static_windows_dropped"] == sum(cache.windows_of(c.scenario(k))[1] for k in range(2))
+
+
+def test_rerun_is_idempotent_and_builds_are_reproducible(built, tmp_path, capsys):
+    out, manifest = built
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()}
+    again = cache.build(synthetic_settings(), out, progress=False)
+    assert again == manifest
+    assert "nothing to do" in capsys.readouterr().err
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()} == before
+    other = tmp_path / "other"
+    cache.build(synthetic_settings(), other, progress=False)
+    assert {p.name: p.read_bytes() for p in other.iterdir()} == {k: v[1] for k, v in before.items()}
+
+
+def test_other_settings_need_overwrite(built):
+    out, _ = built
+    with pytest.raises(SystemExit, match="--overwrite"):
+        cache.build(synthetic_settings(seed=4), out, progress=False)
+
+
+def test_an_interrupted_build_leaves_nothing_that_reads_as_a_cache(tmp_path, monkeypatch):
+    out = tmp_path / "cut"
+    real_iterate = synthetic.iterate
+
+    def dying(*args, **kw):
+        for k, s in enumerate(real_iterate(*args, **kw)):
+            if k == 7:
+                raise KeyboardInterrupt  # as if killed mid-build
+            yield s
+
+    monkeypatch.setattr(synthetic, "iterate", dying)
+    with pytest.raises(KeyboardInterrupt):
+        cache.build(synthetic_settings(), out, progress=False)
+    assert not out.exists()
+    assert not list(tmp_path.glob(".cut.partial-*"))
+    # a hard kill leaves a partial folder beside the output: it is not a cache, and the next build
+    # removes it
+    partial = tmp_path / ".cut.partial-999999"
+    partial.mkdir()
+    (partial / "scenarios-00000-of-00003.array_record.tmp").write_bytes(b"half")
+    with pytest.raises(CacheError, match="no manifest"):
+        ScenarioCache(partial)
+    monkeypatch.setattr(synthetic, "iterate", real_iterate)
+    cache.build(synthetic_settings(), out, progress=False)
+    assert not partial.exists() and ScenarioCache(out).manifest["counts"]["scenarios"] == 12
+
+
+def test_a_truncated_shard_is_refused(built, tmp_path):
+    out, _ = built
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    shard = next(copy.glob("*.array_record"))
+    shard.write_bytes(shard.read_bytes()[:1000])
+    with pytest.raises(CacheError, match="wrong size"):
+        ScenarioCache(copy)
+
+
+def test_a_corrupt_record_names_its_shard_and_index(built, tmp_path):
+    out, _ = built
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    c = ScenarioCache(copy)
+    c._source = {5: b"not a scenario"}  # what a decoding failure looks like to the reader
+    with pytest.raises(ScenarioError) as info:
+        c.scenario(5)
+    assert "scenarios-00001-of-00003.array_record[1]" in info.value.file
+    assert "undecodable" in str(info.value)
+
+
+def _bad_inputs(tmp_path: Path) -> Path:
+    """One good nuScenes scene and three bad pickles: a hostile class, NaN positions, too short."""
+    from test_real_readers import _Exploit, _scene_dict
+
+    d = tmp_path / "mixed"
+    d.mkdir()
+    shutil.copy(NUSCENES / "nuscenes_2/0.pkl", d / "good.pkl")
+    evil = _scene_dict()
+    evil["metadata"]["x"] = _Exploit(str(tmp_path / "pwned"))
+    (d / "evil.pkl").write_bytes(pickle.dumps(evil))
+    (d / "nan.pkl").write_bytes(pickle.dumps(_scene_dict(nan=True)))
+    (d / "short.pkl").write_bytes(pickle.dumps(_scene_dict(T=60)))
+    return d
+
+
+def test_on_error_skip_keeps_the_good_and_counts_the_bad(tmp_path, capsys):
+    d = _bad_inputs(tmp_path)
+    settings = cache.Settings("scenarionet", str(d), None, None, 2, 0.0, "skip")
+    manifest = cache.build(settings, tmp_path / "out", progress=False)
+    assert manifest["counts"]["scenarios"] == 1 and manifest["counts"]["rejected"] == 3
+    reasons = {Path(r["input"]).name: r["reason"] for r in manifest["rejected"]}
+    assert "refused to load class" in reasons["evil.pkl"]
+    assert "tracks[ego].state.x" in reasons["nan.pkl"]
+    assert "shorter than" in reasons["short.pkl"]
+    err = capsys.readouterr().err
+    assert err.count("skipped ") == 3
+    assert ScenarioCache(tmp_path / "out").scenario(0).metadata.scenario_id == "scene-0757"
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_cli_raise_names_the_file_and_writes_nothing(tmp_path):
+    d = _bad_inputs(tmp_path)
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "str2_jax.data.cache", "--source", "scenarionet", "--input", str(d),
+         "--output", str(out), "--no-progress"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert "evil.pkl" in r.stderr and "refused to load class" in r.stderr and "--on-error skip" in r.stderr
+    assert not out.exists()
+
+
+def test_cli_builds_real_av2_cache(tmp_path):
+    src = tmp_path / "av2"
+    shutil.copytree(AV2_FORECASTING, src / AV2_FORECASTING.name)
+    shutil.copytree(AV2_SENSOR, src / AV2_SENSOR.name)
+    out = tmp_path / "out"
+    r = subprocess.run(
+        [sys.executable, "-m", "str2_jax.data.cache", "--source", "av2", "--input", str(src),
+         "--output", str(out), "--no-progress", "--shards", "2"],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    assert "2 scenarios (0 rejected)" in r.stdout
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert {s["records"] for s in manifest["shards"]} == {1}
+    assert {row for row in ScenarioCache(out).scenario_ids} == {"0a1e6f0a-1817-4a98-b02e-db8c9327d151", AV2_SENSOR.name}
+
+
+def test_window_source_with_grain(built):
+    out, _ = built
+    source = WindowSource(out, "train")
+    ds = grain.MapDataset.source(source).seed(7).shuffle()
+    first = [ds[i]["record"] * 1000 + ds[i]["t0"] for i in range(len(ds))]
+    again = grain.MapDataset.source(WindowSource(out, "train")).seed(7).shuffle()
+    assert first == [again[i]["record"] * 1000 + again[i]["t0"] for i in range(len(again))]
+    assert sorted(first) == sorted((source.records * 1000 + source.t0).tolist())
+    # picklable without the open reader, as grain worker processes need
+    clone = pickle.loads(pickle.dumps(source))
+    assert clone.cache._source is None
+    assert clone[3]["scenario"].to_bytes() == source[3]["scenario"].to_bytes()
+    item = source[0]
+    assert 20 <= item["t0"] <= item["scenario"].num_steps - 81
+
+
+def test_window_source_is_thread_safe(built):
+    from concurrent.futures import ThreadPoolExecutor
+
+    out, _ = built
+    source = WindowSource(out, "train")
+    serial = [source[i]["scenario"].to_bytes() for i in range(len(source))]
+    with ThreadPoolExecutor(4) as pool:
+        threaded = list(pool.map(lambda i: source[i]["scenario"].to_bytes(), range(len(source))))
+    assert threaded == serial
+
+
+def test_missing_split_and_missing_cache(built, tmp_path):
+    out, _ = built
+    with pytest.raises(CacheError, match="unknown split"):
+        WindowSource(out, "test")
+    with pytest.raises(CacheError, match="no manifest"):
+        ScenarioCache(tmp_path)
+    assert os.path.isdir(out) and np.all(ScenarioCache(out).split >= 0)
