@@ -77,16 +77,26 @@ def main() -> None:
         ("reader scenarionet nuScenes (~200 steps)", nus, scenarionet.read),
     ):
         reps = max(1, 20 // len(paths))
-        report(name, reps * len(paths), best(lambda r=reader, ps=paths, k=reps: [r(x) for _ in range(k) for x in ps], a.repeats))
+        report(
+            name,
+            reps * len(paths),
+            best(
+                lambda r=reader, ps=paths, k=reps: [r(x) for _ in range(k) for x in ps], a.repeats
+            ),
+        )
 
     n = a.scenarios
     seeds = [synthetic.scenario_seed(0, k) for k in range(n)]
-    t_batch = best(lambda: [synthetic.generate_batch(seeds[i : i + 64]) for i in range(0, n, 64)], a.repeats)
+    t_batch = best(
+        lambda: [synthetic.generate_batch(seeds[i : i + 64]) for i in range(0, n, 64)], a.repeats
+    )
     report("synthetic world, 20 s scenarios, batches of 64", n, t_batch)
     n_single = min(n, 64)
     t_single = best(lambda: [synthetic.generate(s) for s in seeds[:n_single]], a.repeats)
     report("synthetic world, one scenario at a time (ref)", n_single, t_single)
-    print(f"{'  ratio batched / one at a time':<46} {(n / t_batch) / (n_single / t_single):10.2f} x")
+    print(
+        f"{'  ratio batched / one at a time':<46} {(n / t_batch) / (n_single / t_single):10.2f} x"
+    )
 
     scenarios = [s for i in range(0, n, 64) for s in synthetic.generate_batch(seeds[i : i + 64])]
     raw_bytes = sum(len(s.to_bytes()) for s in scenarios)
@@ -99,18 +109,31 @@ def main() -> None:
             work = tmp / "w"
             shutil.rmtree(work, ignore_errors=True)
             work.mkdir()
-            cache._write(settings, settings.identity(), names, lambda: zip(names, scenarios, strict=True), work, False)
+            cache._write(
+                settings,
+                settings.identity(),
+                names,
+                lambda: zip(names, scenarios, strict=True),
+                work,
+                False,
+            )
 
         t_write = best(write, a.repeats)
-        print(f"{'cache write (serialize + zstd + index)':<46} {raw_bytes / t_write / 1e6:10.1f} MB/s")
+        print(
+            f"{'cache write (serialize + zstd + index)':<46} {raw_bytes / t_write / 1e6:10.1f} MB/s"
+        )
         (tmp / "w").rename(tmp / "c")
         c = ScenarioCache(tmp / "c")
         on_disk = c.manifest["bytes"]
         t_raw = best(lambda: [c.raw(k) for k in range(len(c))], a.repeats)
         t_dec = best(lambda: [c.scenario(k) for k in range(len(c))], a.repeats)
         print(f"{'cache read, raw records':<46} {raw_bytes / t_raw / 1e6:10.1f} MB/s")
-        print(f"{'cache read, decoded + validated Scenarios':<46} {raw_bytes / t_dec / 1e6:10.1f} MB/s ({len(c) / t_dec:.0f} scenarios/s)")
-        print(f"{'bytes per scenario: record / on disk':<46} {raw_bytes / n / 1e3:10.1f} kB / {on_disk / n / 1e3:.1f} kB")
+        print(
+            f"{'cache read, decoded + validated Scenarios':<46} {raw_bytes / t_dec / 1e6:10.1f} MB/s ({len(c) / t_dec:.0f} scenarios/s)"
+        )
+        print(
+            f"{'bytes per scenario: record / on disk':<46} {raw_bytes / n / 1e3:10.1f} kB / {on_disk / n / 1e3:.1f} kB"
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -36,7 +36,9 @@ def test_round_trip_is_bit_exact(built):
     c = ScenarioCache(out)
     assert len(c) == 12 == manifest["counts"]["scenarios"]
     for k in range(12):
-        expected = synthetic.generate_batch([synthetic.scenario_seed(3, k)], ids=[f"synthetic-3-{k}"])[0]
+        expected = synthetic.generate_batch(
+            [synthetic.scenario_seed(3, k)], ids=[f"synthetic-3-{k}"]
+        )[0]
         assert c.raw(k) == expected.to_bytes()
         assert c.scenario(k).to_bytes() == expected.to_bytes()
     c.verify()
@@ -47,14 +49,19 @@ def test_manifest_windows_and_split(built):
     c = ScenarioCache(out)
     assert [s["records"] for s in manifest["shards"]] == [4, 4, 4]
     train, val = WindowSource(out, "train"), WindowSource(out, "val")
-    assert len(train) == manifest["counts"]["windows_train"] and len(val) == manifest["counts"]["windows_val"]
+    assert (
+        len(train) == manifest["counts"]["windows_train"]
+        and len(val) == manifest["counts"]["windows_val"]
+    )
     assert len(train) > 0 and len(val) > 0
     # the window index is what windows_of() says for each stored scenario
     expected = []
     for k in range(len(c)):
         t0s, _ = cache.windows_of(c.scenario(k))
         expected += [(k, int(t)) for t in t0s]
-    got = sorted([*zip(train.records.tolist(), train.t0.tolist()), *zip(val.records.tolist(), val.t0.tolist())])
+    pairs = [*zip(train.records.tolist(), train.t0.tolist(), strict=True)]
+    pairs += zip(val.records.tolist(), val.t0.tolist(), strict=True)
+    got = sorted(pairs)
     assert got == sorted(expected)
     # splits by scenario id, identical when recomputed
     for k in range(len(c)):
@@ -70,7 +77,9 @@ def test_static_windows_are_dropped(tmp_path):
     manifest = cache.build(settings, out, progress=False)
     c = ScenarioCache(out)
     assert manifest["counts"]["scenarios"] == 2
-    assert manifest["counts"]["static_windows_dropped"] == sum(cache.windows_of(c.scenario(k))[1] for k in range(2))
+    assert manifest["counts"]["static_windows_dropped"] == sum(
+        cache.windows_of(c.scenario(k))[1] for k in range(2)
+    )
 
 
 def test_rerun_is_idempotent_and_builds_are_reproducible(built, tmp_path, capsys):
@@ -179,7 +188,11 @@ def test_cli_raise_names_the_file_and_writes_nothing(tmp_path):
         capture_output=True, text=True, check=False,
     )  # fmt: skip
     assert r.returncode == 2
-    assert "evil.pkl" in r.stderr and "refused to load class" in r.stderr and "--on-error skip" in r.stderr
+    assert (
+        "evil.pkl" in r.stderr
+        and "refused to load class" in r.stderr
+        and "--on-error skip" in r.stderr
+    )
     assert not out.exists()
 
 
@@ -196,7 +209,10 @@ def test_cli_builds_real_av2_cache(tmp_path):
     assert "2 scenarios (0 rejected)" in r.stdout
     manifest = json.loads((out / "manifest.json").read_text())
     assert {s["records"] for s in manifest["shards"]} == {1}
-    assert {row for row in ScenarioCache(out).scenario_ids} == {"0a1e6f0a-1817-4a98-b02e-db8c9327d151", AV2_SENSOR.name}
+    assert {row for row in ScenarioCache(out).scenario_ids} == {
+        "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
+        AV2_SENSOR.name,
+    }
 
 
 def test_window_source_with_grain(built):
