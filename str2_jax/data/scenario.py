@@ -307,9 +307,12 @@ class Scenario:
         return self
 
     # ------------------------------------------------------------------ serialization
-    def to_bytes(self) -> bytes:
-        """A compact, pickle-free byte string (numpy .npz, uncompressed) of this record."""
+    def to_bytes(self, extra: dict[str, np.ndarray] | None = None) -> bytes:
+        """A compact, pickle-free byte string (numpy .npz, uncompressed) of this record, with
+        optional derived arrays stored beside it under `extra.<name>` (see `split_bytes`)."""
         arrays = {"timestamps": self.timestamps}
+        for k, v in (extra or {}).items():
+            arrays[f"extra.{k}"] = v
         for group, obj in (
             ("agents", self.agents),
             ("map", self.map),
@@ -334,12 +337,22 @@ class Scenario:
     @classmethod
     def from_bytes(cls, data: bytes, where: str = "<bytes>") -> Scenario:
         """Inverse of `to_bytes` (never unpickles); `where` names the record in errors."""
+        return cls.split_bytes(data, where)[0]
+
+    @classmethod
+    def split_bytes(
+        cls, data: bytes, where: str = "<bytes>"
+    ) -> tuple[Scenario, dict[str, np.ndarray]]:
+        """(Scenario, the extra arrays stored with it) from `to_bytes` output."""
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
             header = json.loads(arrays.pop("header").tobytes())
         except Exception as e:  # zipfile / json / numpy format errors all mean "not a record"
             raise ScenarioError(where, "?", "<record>", f"undecodable record: {e}") from e
+        extra = {
+            k.removeprefix("extra."): arrays.pop(k) for k in list(arrays) if k.startswith("extra.")
+        }
         if header.get("schema") != SCHEMA_VERSION:
             raise ScenarioError(
                 where, "?", "schema", f"schema {header.get('schema')} != {SCHEMA_VERSION}"
@@ -356,7 +369,7 @@ class Scenario:
                 }
                 return klass(**kw, **extra)
 
-            return cls(
+            scenario = cls(
                 timestamps=arrays["timestamps"],
                 agents=group("agents", Agents, ego=header["ego"]),
                 map=group("map", MapData, drivable_rule=header["drivable_rule"]),
@@ -364,6 +377,7 @@ class Scenario:
                 traffic_lights=group("traffic_lights", TrafficLights),
                 metadata=Metadata(**md),
             )
+            return scenario, extra
         except KeyError as e:
             raise ScenarioError(where, md.get("scenario_id", "?"), str(e), "missing field") from e
 

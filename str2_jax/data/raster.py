@@ -1,0 +1,411 @@
+"""Ego-centred boolean rasters, drawn with OpenCV, bit-packed for the host-to-device copy.
+
+Two square canvases of `size` px (224), centred on the ego at the current step t0, **heading up**:
+the ego's +x (forward) points to decreasing rows, its +y (left) to decreasing columns; the ego sits at
+pixel (row, col) = (112, 112). The original STR2 arrays were the same view turned 180 degrees (the ego
+drove down the image). High-res: 4 px/m (56 m square); low-res: 224 / 291 px/m (~0.77 px/m, 291 m).
+
+The 34 channels of one frame image (the original STR2 layout):
+
+| ch    | content |
+| ----- | ------- |
+| 0     | route: the route's roadblocks (polygons), filled |
+| 1     | route lanes: the route's lane centerlines, 2 px lines |
+| 2-21  | road element type t = MapType in channel 2 + t: areas filled, lines 1 px |
+| 22-25 | traffic-light state at t0 on the controlled lanes: green, red, yellow, unknown (TrafficLight order) |
+| 26-32 | road users of that frame by AgentType: vehicle, pedestrian, bicycle, cone, barrier, construction zone, generic static; filled oriented boxes |
+| 33    | the ego's box |
+
+Channels 0-25 are the same in the 4 frame images (t = -2, -1, -0.5, 0 s), so a sample stores each
+canvas as 26 map channels + 4 x 8 agent channels = 58 distinct channels (`DISTINCT`), packed with
+`np.packbits` along the width. `frame_images` rebuilds the 4 x 34 channel frame images on the device;
+training and inference both use it.
+
+Geometry is drawn at sub-pixel precision (OpenCV's `shift`, 1/16 px), never snapped to whole metres.
+OpenCV fills a polygon's boundary pixels too, which widens any box by about half a pixel on every
+side; agent boxes are shrunk by that half pixel so their filled area matches their true area.
+Polylines are simplified at `simplify_m` (Douglas-Peucker, `cv2.approxPolyDP`) and elements outside
+a canvas are culled before drawing; OpenCV clips the rest. Every element of a channel is drawn by
+one OpenCV call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from str2_jax.data.scenario import POLYGON_TYPES, AgentType, MapType, Scenario, TrafficLight
+
+ROUTE, ROUTE_LANES = 0, 1
+ROAD_TYPES = 2  # channel of MapType 0; MapType t is channel 2 + t
+LIGHTS = 22  # channel of TrafficLight 0
+MAP_CHANNELS = 26  # route + road types + lights, shared by the frames
+AGENTS = 26  # channel of AgentType 0 in a frame image
+EGO = 33
+AGENT_CHANNELS = 8  # 7 agent types + the ego
+FRAME_CHANNELS = MAP_CHANNELS + AGENT_CHANNELS  # 34
+PAST_STEPS = (20, 10, 5, 0)  # frames at t0 - 2 s, -1 s, -0.5 s, 0 s
+FRAMES = len(PAST_STEPS)
+DISTINCT = MAP_CHANNELS + FRAMES * AGENT_CHANNELS  # 58
+
+CHANNEL_NAMES = (
+    ["route", "route lanes"]
+    + [f"road: {t.name.lower()}" for t in MapType]
+    + [f"light: {s.name.lower()}" for s in TrafficLight]
+    + [f"agent: {t.name.lower()}" for t in AgentType]
+    + ["ego"]
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterConfig:
+    size: int = 224  # px, both canvases
+    high_res_ppm: float = 4.0  # px per m
+    low_res_ppm: float = 224 / 291  # px per m (~0.77)
+    simplify_m: float = 1.0  # Douglas-Peucker tolerance, m
+    route_lane_px: int = 2
+    line_px: int = 1
+    shift: int = 4  # fractional bits of OpenCV coordinates (1/16 px)
+
+    @property
+    def ppm(self) -> tuple[float, float]:
+        return (self.high_res_ppm, self.low_res_ppm)
+
+
+def frame_channel_index() -> np.ndarray:
+    """[FRAMES, 34] index into the 58 distinct channels: frame f, channel c."""
+    idx = np.zeros((FRAMES, FRAME_CHANNELS), np.int32)
+    for f in range(FRAMES):
+        idx[f, :MAP_CHANNELS] = np.arange(MAP_CHANNELS)
+        idx[f, MAP_CHANNELS:] = MAP_CHANNELS + f * AGENT_CHANNELS + np.arange(AGENT_CHANNELS)
+    return idx
+
+
+def pack(channels: np.ndarray) -> np.ndarray:
+    """uint8 0/1 [..., H, W] -> bit-packed uint8 [..., H, W / 8]."""
+    return np.packbits(channels, axis=-1)
+
+
+def unpack(packed, width: int = 224):
+    """Inverse of `pack` for numpy or jax arrays: [..., H, W / 8] uint8 -> [..., H, W] bool."""
+    if isinstance(packed, np.ndarray):
+        return np.unpackbits(packed, axis=-1, count=width).astype(bool)
+    import jax.numpy as jnp
+
+    return jnp.unpackbits(packed, axis=-1, count=width).astype(bool)
+
+
+def frame_images(packed):
+    """Bit-packed distinct channels [B, 58, H, W/8] (numpy or jax) -> frame images
+    [B, FRAMES, H, W, 34] bool, channels last as the ViT's patch embedding wants them."""
+    planes = unpack(packed, packed.shape[-1] * 8)  # [B, 58, H, W]
+    idx = frame_channel_index()  # [F, 34]
+    frames = planes[:, idx]  # [B, F, 34, H, W]
+    return frames.transpose(0, 1, 3, 4, 2)
+
+
+# ---------------------------------------------------------------------- the draw plan
+PLAN_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class PreparedMap:
+    """A scenario's map turned into OpenCV calls, once per scenario (the cache stores it).
+
+    `points`/`offsets` are the simplified elements (world m). Call c draws elements
+    `elements[call_offsets[c]:call_offsets[c + 1]]` into map channel `calls[c, 0]`, filled when
+    `calls[c, 1]` is 1 (else as lines `calls[c, 2]` px thick). A filled channel's polygons are split
+    into classes that do not overlap, one call per class, because OpenCV fills several polygons of one
+    call by parity (overlaps would become holes); the nuScenes road outline, which is meant
+    even-odd, is one call. Traffic-light channels depend on t0 and are drawn from the scenario.
+    """
+
+    points: np.ndarray  # [P, 2] float32, m
+    offsets: np.ndarray  # [M + 1] int64
+    calls: np.ndarray  # [C, 3] int32: channel, fill, thickness
+    call_offsets: np.ndarray  # [C + 1] int64
+    elements: np.ndarray  # [E] int32
+    simplify_m: float
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "raster_points": self.points,
+            "raster_offsets": self.offsets,
+            "raster_calls": self.calls,
+            "raster_call_offsets": self.call_offsets,
+            "raster_elements": self.elements,
+            "raster_meta": np.array([PLAN_VERSION, self.simplify_m], np.float64),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> PreparedMap | None:
+        """The stored plan, or None when there is none of this version."""
+        meta = arrays.get("raster_meta")
+        if meta is None or int(meta[0]) != PLAN_VERSION:
+            return None
+        return cls(
+            points=arrays["raster_points"],
+            offsets=arrays["raster_offsets"],
+            calls=arrays["raster_calls"],
+            call_offsets=arrays["raster_call_offsets"],
+            elements=arrays["raster_elements"],
+            simplify_m=float(meta[1]),
+        )
+
+
+def union_classes(boxes: np.ndarray) -> list[np.ndarray]:
+    """Greedy colouring of axis-aligned boxes [n, 4] (xmin, ymin, xmax, ymax): index arrays of
+    classes within which no two boxes overlap."""
+    n = len(boxes)
+    if n <= 1:
+        return [np.arange(n)]
+    overlap = (
+        (boxes[:, None, 0] <= boxes[None, :, 2])
+        & (boxes[None, :, 0] <= boxes[:, None, 2])
+        & (boxes[:, None, 1] <= boxes[None, :, 3])
+        & (boxes[None, :, 1] <= boxes[:, None, 3])
+    )
+    colour = np.full(n, -1)
+    for i in range(n):
+        taken = colour[:i][overlap[i, :i]]
+        c = 0
+        while c in taken:
+            c += 1
+        colour[i] = c
+    return [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
+
+
+def prepare_map(scenario: Scenario, config: RasterConfig = RasterConfig()) -> PreparedMap:
+    """Simplifies the map and plans the map-channel draw calls of a scenario (see PreparedMap)."""
+    from str2_jax.data.scenario import DrivableRule
+
+    m = scenario.map
+    tol = config.simplify_m
+    pieces = []
+    for k in range(m.num):
+        p = m.element(k).astype(np.float32)
+        if len(p) > 2 and tol > 0:
+            closed = bool(m.types[k] in POLYGON_TYPES)
+            q = cv2.approxPolyDP(p.reshape(-1, 1, 2), tol, closed).reshape(-1, 2)
+            p = q if len(q) >= (3 if closed else 2) else p
+        pieces.append(p)
+    offsets = np.zeros(m.num + 1, np.int64)
+    np.cumsum([len(p) for p in pieces], out=offsets[1:])
+    points = np.concatenate(pieces) if pieces else np.zeros((0, 2), np.float32)
+    if len(points):
+        boxes = np.concatenate(
+            [np.minimum.reduceat(points, offsets[:-1]), np.maximum.reduceat(points, offsets[:-1])],
+            axis=1,
+        )
+    else:
+        boxes = np.zeros((0, 4), np.float32)
+
+    calls, groups = [], []
+
+    def fill(channel: int, elems: np.ndarray, union: bool = True):
+        for cls in union_classes(boxes[elems]) if union else [np.arange(len(elems))]:
+            if len(elems):
+                calls.append((channel, 1, 0))
+                groups.append(elems[cls])
+
+    def lines(channel: int, elems: np.ndarray, thickness: int):
+        if len(elems):
+            calls.append((channel, 0, thickness))
+            groups.append(elems)
+
+    fill(ROUTE, scenario.route.roadblocks.astype(np.int64))
+    lines(ROUTE_LANES, scenario.route.lanes.astype(np.int64), config.route_lane_px)
+    for t in MapType:
+        elems = m.of_type(t)
+        if t in POLYGON_TYPES:
+            even_odd = t == MapType.DRIVABLE_AREA and m.drivable_rule == DrivableRule.EVEN_ODD
+            fill(ROAD_TYPES + t, elems, union=not even_odd)
+        else:
+            lines(ROAD_TYPES + t, elems, config.line_px)
+    call_offsets = np.zeros(len(groups) + 1, np.int64)
+    np.cumsum([len(g) for g in groups], out=call_offsets[1:])
+    return PreparedMap(
+        points=points.astype(np.float32),
+        offsets=offsets,
+        calls=np.array(calls, np.int32).reshape(-1, 3),
+        call_offsets=call_offsets,
+        elements=np.concatenate(groups).astype(np.int32) if groups else np.zeros(0, np.int32),
+        simplify_m=float(tol),
+    )
+
+
+def world_to_pixel(pose: np.ndarray, ppm: float, size: int) -> np.ndarray:
+    """The affine map [2, 3] from world (x, y) m to OpenCV (col, row) px for an ego pose (x, y, yaw)."""
+    x0, y0, yaw = pose
+    c, s = np.cos(yaw), np.sin(yaw)
+    centre = size / 2
+    # ego frame: e = R(-yaw) (p - p0); heading up: col = centre - ppm * e_y, row = centre - ppm * e_x
+    a = np.array([[s, -c], [-c, -s]]) * ppm  # rows: (col, row) from (x, y)
+    b = np.array([centre, centre]) - a @ np.array([x0, y0])
+    return np.concatenate([a, b[:, None]], axis=1)
+
+
+def box_corners(x, y, yaw, length, width) -> np.ndarray:
+    """Corners [n, 4, 2] (m) of oriented boxes, counter-clockwise from front-left."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = length / 2, width / 2
+    dx = np.stack([hl, hl, -hl, -hl], -1)
+    dy = np.stack([hw, -hw, -hw, hw], -1)
+    return np.stack(
+        [
+            x[:, None] + c[:, None] * dx - s[:, None] * dy,
+            y[:, None] + s[:, None] * dx + c[:, None] * dy,
+        ],
+        -1,
+    )
+
+
+def rasterize(
+    scenario: Scenario,
+    t0: int,
+    config: RasterConfig = RasterConfig(),
+    *,
+    prepared: PreparedMap | None = None,
+    ego_track: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """The distinct channels of both canvases for window t0, unpacked: uint8 0/1 [2, 58, size, size]."""
+    return unpack(
+        Rasterizer(config)(scenario, t0, prepared=prepared, ego_track=ego_track), config.size
+    ).astype(np.uint8)
+
+
+class Rasterizer:
+    """Draws bit-packed samples, reusing one scratch image between calls (one per worker thread)."""
+
+    def __init__(self, config: RasterConfig = RasterConfig()):
+        self.config = config
+        self._scratch = np.zeros((2, DISTINCT, config.size, config.size), np.uint8)
+        self._dirty = np.zeros((2, DISTINCT), bool)
+
+    def __call__(
+        self,
+        scenario: Scenario,
+        t0: int,
+        *,
+        prepared: PreparedMap | None = None,
+        ego_track: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> np.ndarray:
+        """Packed distinct channels [2, 58, size, size / 8] uint8 of window t0.
+
+        `ego_track` (x, y, yaw [T], world) replaces the recorded ego track: the canvases centre on
+        its pose at t0 and the ego boxes follow it (training augmentation).
+        """
+        config = self.config
+        if prepared is None or prepared.simplify_m != config.simplify_m:
+            prepared = prepare_map(scenario, config)
+        img, dirty = self._scratch, self._dirty
+        img[dirty] = 0  # only the channels the last sample drew
+        dirty[:] = False
+        a = scenario.agents
+        e = a.ego
+        ex, ey, eyaw = ego_track if ego_track is not None else (a.x[e], a.y[e], a.yaw[e])
+        pose = np.array([ex[t0], ey[t0], eyaw[t0]], np.float64)
+        tl = scenario.traffic_lights
+        light_calls = [
+            (LIGHTS + state, tl.lanes[tl.states[t0] == state].astype(np.int64))
+            for state in range(len(TrafficLight))
+        ]
+        boxes = _frame_boxes(scenario, t0, ex, ey, eyaw)
+        for canvas, ppm in enumerate(config.ppm):
+            A = world_to_pixel(pose, ppm, config.size)
+            _draw_map(img[canvas], dirty[canvas], prepared, light_calls, A, config)
+            _draw_boxes(img[canvas], dirty[canvas], boxes, A, ppm, config)
+        packed = np.zeros((2, DISTINCT, config.size, config.size // 8), np.uint8)
+        packed[dirty] = np.packbits(img[dirty], axis=-1)
+        return packed
+
+
+_LIMIT = 1 << 20  # px: keeps fixed-point coordinates far from int32 overflow
+
+
+def _frame_boxes(scenario: Scenario, t0: int, ex, ey, eyaw) -> np.ndarray:
+    """Agent boxes of the 4 frames [n, 6]: x, y, yaw, length, width (m), channel; the ego's boxes
+    follow (ex, ey, eyaw)."""
+    a = scenario.agents
+    e = a.ego
+    steps = t0 - np.asarray(PAST_STEPS)  # [F]
+    valid = a.valid[:, steps]  # [A, F]
+    valid[e] = False
+    agent, frame = np.nonzero(valid)
+    t = steps[frame]
+    channel = MAP_CHANNELS + frame * AGENT_CHANNELS + a.types[agent]
+    ego = np.stack(
+        [ex[steps], ey[steps], eyaw[steps], a.length[e, steps], a.width[e, steps],
+         MAP_CHANNELS + np.arange(FRAMES) * AGENT_CHANNELS + AGENT_CHANNELS - 1],
+        -1,
+    )  # fmt: skip
+    others = np.stack(
+        [
+            a.x[agent, t],
+            a.y[agent, t],
+            a.yaw[agent, t],
+            a.length[agent, t],
+            a.width[agent, t],
+            channel,
+        ],
+        -1,
+    )
+    return np.concatenate([others.astype(np.float64), ego.astype(np.float64)])
+
+
+def _draw_map(
+    img, dirty, prepared: PreparedMap, light_calls, A: np.ndarray, config: RasterConfig
+) -> None:
+    """Map channels of one canvas: every point transformed once, elements culled by bounding box,
+    one OpenCV call per plan entry."""
+    pix = prepared.points.astype(np.float64) @ A[:, :2].T + A[:, 2]
+    o = prepared.offsets
+    if len(pix) == 0:
+        return
+    lo = np.minimum.reduceat(pix, o[:-1], axis=0)
+    hi = np.maximum.reduceat(pix, o[:-1], axis=0)
+    visible = (hi >= -2).all(1) & (lo <= config.size + 2).all(1)
+    fixed = np.round(np.clip(pix, -_LIMIT, _LIMIT) * (1 << config.shift)).astype(np.int32)
+
+    def pieces(elems: np.ndarray) -> list[np.ndarray]:
+        return [fixed[o[k] : o[k + 1]] for k in elems[visible[elems]]]
+
+    calls = [
+        (
+            int(ch),
+            bool(f),
+            int(th),
+            prepared.elements[prepared.call_offsets[c] : prepared.call_offsets[c + 1]],
+        )
+        for c, (ch, f, th) in enumerate(prepared.calls)
+    ] + [(ch, False, config.line_px, elems) for ch, elems in light_calls]
+    for channel, filled, thickness, elems in calls:
+        polys = pieces(elems) if elems.size else []
+        if not polys:
+            continue
+        dirty[channel] = True
+        if filled:
+            cv2.fillPoly(img[channel], polys, 1, cv2.LINE_8, config.shift)
+        else:
+            cv2.polylines(img[channel], polys, False, 1, thickness, cv2.LINE_8, config.shift)
+
+
+def _draw_boxes(
+    img, dirty, boxes: np.ndarray, A: np.ndarray, ppm: float, config: RasterConfig
+) -> None:
+    """Agent boxes of one canvas, shrunk by half a pixel per side (see the module docstring)."""
+    shrink = 1.0 / ppm
+    corners = box_corners(
+        boxes[:, 0], boxes[:, 1], boxes[:, 2],
+        np.maximum(boxes[:, 3] - shrink, 0.0), np.maximum(boxes[:, 4] - shrink, 0.0),
+    )  # fmt: skip
+    pb = corners @ A[:, :2].T + A[:, 2]  # [n, 4, 2] px
+    inside = (pb.max(1) >= -2).all(1) & (pb.min(1) <= config.size + 2).all(1)
+    fixed = np.round(np.clip(pb, -_LIMIT, _LIMIT) * (1 << config.shift)).astype(np.int32)
+    channels = boxes[:, 5].astype(np.int64)
+    for channel in np.unique(channels[inside]):
+        sel = np.flatnonzero(inside & (channels == channel))
+        dirty[channel] = True
+        cv2.fillPoly(img[channel], list(fixed[sel]), 1, cv2.LINE_8, config.shift)
