@@ -13,7 +13,8 @@ from conftest import AV2_FORECASTING, AV2_SENSOR, NUSCENES
 
 from str2_jax.data import cache
 from str2_jax.data.cache_source import CacheError, ScenarioCache, WindowSource
-from str2_jax.data.scenario import ScenarioError
+from str2_jax.data.raster import prepare_map
+from str2_jax.data.scenario import Scenario, ScenarioError
 from str2_jax.data.sources import synthetic
 
 
@@ -39,8 +40,11 @@ def test_round_trip_is_bit_exact(built):
         expected = synthetic.generate_batch(
             [synthetic.scenario_seed(3, k)], ids=[f"synthetic-3-{k}"]
         )[0]
-        assert c.raw(k) == expected.to_bytes()
-        assert c.scenario(k).to_bytes() == expected.to_bytes()
+        assert Scenario.from_bytes(c.raw(k)).to_bytes() == expected.to_bytes()
+        scenario, plan = c.scenario_and_plan(k)
+        assert scenario.to_bytes() == expected.to_bytes()
+        want = prepare_map(expected).to_arrays()
+        assert all(np.array_equal(v, want[n]) for n, v in plan.to_arrays().items())
     c.verify()
 
 

@@ -6,7 +6,9 @@
 
 Layout of DIR:
 - `scenarios-SSSSS-of-NNNNN.array_record`: one `Scenario.to_bytes()` per record (npz, no pickle),
-  one record per chunk (`group_size:1`) for random access, zstd-compressed.
+  one record per chunk (`group_size:1`) for random access, zstd-compressed. Each record also
+  carries the scenario's raster draw plan (`raster.PreparedMap`: the map simplified and grouped
+  into OpenCV calls), work done once per scenario here instead of once per sample in training.
 - `scenarios.parquet`: one row per stored scenario: `record` (global index), `shard`, `index` (in
   the shard), `scenario_id`, `source`, `num_steps`, `num_agents`, `split` (0 train, 1 val).
 - `windows.parquet`: one row per sample window: `record`, `t0` (the current step; the window spans
@@ -40,6 +42,7 @@ from array_record.python.array_record_module import ArrayRecordWriter
 from tqdm import tqdm
 
 import str2_jax
+from str2_jax.data.raster import PLAN_VERSION, RasterConfig, prepare_map
 from str2_jax.data.scenario import (
     FUTURE_STEPS,
     HISTORY_STEPS,
@@ -94,6 +97,7 @@ class Settings:
             schema=SCHEMA_VERSION,
             window_stride=WINDOW_STRIDE,
             static_ego_m=STATIC_EGO_M,
+            raster_plan={"version": PLAN_VERSION, "simplify_m": RasterConfig().simplify_m},
         )
         return d
 
@@ -207,7 +211,7 @@ def _write(settings, identity, names, produce, work: Path, progress: bool) -> di
             static_dropped += n_static
             record = len(rows)
             split = split_of(scenario.metadata.scenario_id, settings.val_fraction)
-            writer.write(scenario.to_bytes())
+            writer.write(scenario.to_bytes(extra=prepare_map(scenario).to_arrays()))
             rows.append(
                 {
                     "record": record,

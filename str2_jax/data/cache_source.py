@@ -1,5 +1,5 @@
 """Reading the scenario cache: `ScenarioCache` (scenarios by record) and `WindowSource`, a grain
-`RandomAccessDataSource` of sample windows `(scenario, t0)` for one split.
+`RandomAccessDataSource` of sample windows `(scenario, t0, plan)` for one split.
 
 Both hold only paths and tables, open the ArrayRecord shards lazily (through grain's thread-safe
 `ArrayRecordDataSource`) and pickle cheaply, so grain worker processes reopen them on their side.
@@ -8,6 +8,7 @@ Both hold only paths and tables, open the ArrayRecord shards lazily (through gra
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ import pyarrow.parquet as pq
 from grain.sources import ArrayRecordDataSource
 
 from str2_jax.data.cache import CACHE_FORMAT, CACHE_VERSION, TRAIN, VAL
+from str2_jax.data.raster import PreparedMap
 from str2_jax.data.scenario import Scenario, ScenarioError
 
 SPLITS = {"train": TRAIN, "val": VAL}
@@ -73,16 +75,21 @@ class ScenarioCache:
 
     def scenario(self, record: int) -> Scenario:
         """The decoded Scenario of a record; a bad record raises ScenarioError naming shard and index."""
+        return self.scenario_and_plan(record)[0]
+
+    def scenario_and_plan(self, record: int) -> tuple[Scenario, PreparedMap | None]:
+        """The Scenario of a record and its stored raster plan (None if the record has none)."""
         record = int(record)
-        where = f"{self.directory / self.manifest['shards'][self.shard[record]]['file']}[{self.index[record]}]"
+        shard = self.manifest["shards"][self.shard[record]]["file"]
+        where = f"{self.directory / shard}[{self.index[record]}]"
         try:
             data = self.raw(record)
         except Exception as e:  # array_record raises plain RuntimeErrors on corrupt chunks
             raise ScenarioError(
                 where, self.scenario_ids[record], "<record>", f"unreadable: {e}"
             ) from e
-        scenario = Scenario.from_bytes(data, where=where)
-        return scenario.validate()
+        scenario, extra = Scenario.split_bytes(data, where=where)
+        return scenario.validate(), PreparedMap.from_arrays(extra)
 
     def verify(self) -> None:
         """Checks every shard's sha256 against the manifest (reads everything)."""
@@ -100,15 +107,22 @@ class ScenarioCache:
 
 
 class WindowSource:
-    """grain RandomAccessDataSource of sample windows: item i -> {"scenario", "t0", "record"}.
+    """grain RandomAccessDataSource of sample windows: item i -> {"scenario", "t0", "record", "plan"}.
 
     Deterministic (a fixed table, in build order) and thread-safe (no mutable state but the lazily
-    opened, thread-safe ArrayRecord source).
+    opened, thread-safe ArrayRecord source and a skip counter). `on_error="skip"` replaces a window
+    whose record cannot be decoded or validated by the next good window (so batches keep their
+    shape and the order stays deterministic), logs it with its shard and index, and counts it in
+    `skipped`; "raise" (the default) raises the ScenarioError.
     """
 
-    def __init__(self, directory: str | Path, split: str = "train"):
+    def __init__(self, directory: str | Path, split: str = "train", on_error: str = "raise"):
         if split not in SPLITS:
             raise CacheError(f"unknown split {split!r}; choose from {sorted(SPLITS)}")
+        if on_error not in ("raise", "skip"):
+            raise CacheError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
+        self.on_error = on_error
+        self.skipped = 0
         self.cache = ScenarioCache(directory)
         win = pq.read_table(self.cache.directory / "windows.parquet")
         sel = win.column("split").to_numpy() == SPLITS[split]
@@ -122,8 +136,21 @@ class WindowSource:
         return len(self.records)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        record = int(self.records[i])
-        return {"scenario": self.cache.scenario(record), "t0": int(self.t0[i]), "record": record}
+        for attempt in range(len(self)):
+            k = (int(i) + attempt) % len(self)
+            record = int(self.records[k])
+            try:
+                scenario, plan = self.cache.scenario_and_plan(record)
+            except ScenarioError as e:
+                if self.on_error == "raise":
+                    raise
+                self.skipped += 1
+                print(f"skipping window {k} (bad record): {e}", file=sys.stderr)
+                continue
+            return {"scenario": scenario, "t0": int(self.t0[k]), "record": record, "plan": plan}
+        raise CacheError(
+            f"{self.cache.directory}: no window of the {self.split!r} split could be read"
+        )
 
     def __repr__(self) -> str:
         return f"WindowSource({str(self.cache.directory)!r}, split={self.split!r}, windows={len(self)})"

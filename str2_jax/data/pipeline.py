@@ -1,0 +1,123 @@
+"""The grain input pipeline: cache windows -> batches of bit-packed samples on the mesh.
+
+    MapDataset.source(WindowSource) -> seed -> shuffle -> repeat -> this process's slice
+      -> random_map(window -> sample: augment, rasterize, pack) -> batch(drop_remainder)
+      -> to_iter_dataset -> mp_prefetch(workers)            (then `device_put_batch` per step)
+
+Batching happens on the MapDataset, so batch i is the same elements whatever the worker count: with
+W workers, worker k makes batches k, k + W, ... and grain interleaves them back in order. The
+per-process slice comes after the global shuffle, so the processes' shards of each epoch are
+disjoint and together cover it. Randomness (shuffle order, augmentation) comes from the one seed
+and the element index only, so the iterator state (grain's checkpointable `get_state`) resumes
+exactly. Inside workers OpenCV runs single-threaded (`cv2.setNumThreads(0)`): the workers are the
+parallelism.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from typing import Any
+
+import grain
+import numpy as np
+
+from str2_jax.data.cache_source import WindowSource
+from str2_jax.data.raster import Rasterizer
+from str2_jax.data.sample import SampleConfig, make_sample
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    cache_dir: str
+    split: str = "train"
+    batch_size: int = 8
+    seed: int = 0
+    shuffle: bool = True
+    num_epochs: int | None = None  # None: repeat forever
+    workers: int = 0
+    worker_buffer: int = 2  # batches prefetched per worker
+    on_error: str = "raise"  # or "skip" (see WindowSource)
+    sample: SampleConfig = SampleConfig()
+
+
+class WindowToSample(grain.transforms.RandomMap):
+    """A WindowSource item -> a sample dict (see str2_jax.data.sample).
+
+    grain reads elements from a thread pool, so each thread gets its own Rasterizer (scratch image).
+    """
+
+    def __init__(self, config: SampleConfig):
+        self.config = config
+        self._local = threading.local()
+
+    def random_map(
+        self, element: dict[str, Any], rng: np.random.Generator
+    ) -> dict[str, np.ndarray]:
+        rasterizer = getattr(self._local, "rasterizer", None)
+        if rasterizer is None:
+            rasterizer = self._local.rasterizer = Rasterizer(self.config.raster)
+        return make_sample(
+            element["scenario"],
+            element["t0"],
+            element["record"],
+            self.config,
+            rng=rng,
+            prepared=element["plan"],
+            rasterizer=rasterizer,
+        )
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"config": self.config}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.config = state["config"]
+        self._local = threading.local()
+
+
+def _worker_init(worker_index: int, worker_count: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(0)
+
+
+def make_dataset(
+    config: PipelineConfig, process_index: int | None = None, process_count: int | None = None
+) -> grain.IterDataset:
+    """The pipeline for this process (defaults: `jax.process_index()` / `jax.process_count()`)."""
+    if process_index is None or process_count is None:
+        import jax
+
+        process_index, process_count = jax.process_index(), jax.process_count()
+    source = WindowSource(config.cache_dir, config.split, on_error=config.on_error)
+    ds = grain.MapDataset.source(source).seed(config.seed)
+    if config.shuffle:
+        ds = ds.shuffle()
+    ds = ds.repeat(config.num_epochs)
+    ds = ds[process_index::process_count]
+    ds = ds.random_map(WindowToSample(config.sample))
+    ds = ds.batch(config.batch_size, drop_remainder=True)
+    it = ds.to_iter_dataset()
+    if config.workers > 0:
+        it = it.mp_prefetch(
+            grain.MultiprocessingOptions(
+                num_workers=config.workers, per_worker_buffer_size=config.worker_buffer
+            ),
+            worker_init_fn=_worker_init,
+        )
+    return it
+
+
+def device_put_batch(batch: dict[str, np.ndarray], sharding) -> dict[str, Any]:
+    """This process's part of the global batch -> global jax Arrays split along the batch axis by
+    `sharding` (a `NamedSharding` whose spec names the batch mesh axes first)."""
+    import jax
+
+    return {
+        k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in batch.items()
+    }
+
+
+def host_to_device_bytes(batch: dict[str, np.ndarray]) -> int:
+    """Bytes one host sends to its devices for this batch."""
+    return int(sum(np.asarray(v).nbytes for v in batch.values()))
