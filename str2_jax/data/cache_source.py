@@ -111,9 +111,9 @@ class WindowSource:
 
     Deterministic (a fixed table, in build order) and thread-safe (no mutable state but the lazily
     opened, thread-safe ArrayRecord source and a skip counter). `on_error="skip"` replaces a window
-    whose record cannot be decoded or validated by the next good window (so batches keep their
-    shape and the order stays deterministic), logs it with its shard and index, and counts it in
-    `skipped`; "raise" (the default) raises the ScenarioError.
+    whose record cannot be decoded or validated by the next window of another record (so batches
+    keep their shape and the order stays deterministic), logs the record with its shard and index,
+    and counts it in `skipped` (per worker process); "raise" (the default) raises the ScenarioError.
     """
 
     def __init__(self, directory: str | Path, split: str = "train", on_error: str = "raise"):
@@ -136,8 +136,8 @@ class WindowSource:
         return len(self.records)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        for attempt in range(len(self)):
-            k = (int(i) + attempt) % len(self)
+        k = int(i) % len(self)
+        for _ in range(len(self)):
             record = int(self.records[k])
             try:
                 scenario, plan = self.cache.scenario_and_plan(record)
@@ -145,7 +145,9 @@ class WindowSource:
                 if self.on_error == "raise":
                     raise
                 self.skipped += 1
-                print(f"skipping window {k} (bad record): {e}", file=sys.stderr)
+                print(f"skipping window {k}, record {record} (bad record): {e}", file=sys.stderr)
+                while int(self.records[k]) == record:  # past every window of the bad record
+                    k = (k + 1) % len(self)
                 continue
             return {"scenario": scenario, "t0": int(self.t0[k]), "record": record, "plan": plan}
         raise CacheError(
