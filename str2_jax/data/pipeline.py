@@ -35,8 +35,14 @@ class PipelineConfig:
     seed: int = 0
     shuffle: bool = True
     num_epochs: int | None = None  # None: repeat forever
-    workers: int = 0
-    worker_buffer: int = 2  # batches prefetched per worker
+    workers: int = 0  # grain worker processes (0: read in this process)
+    worker_buffer: int = 2  # batches prefetched per worker process
+    read_threads: int | None = (
+        None  # threads per process reading elements; None: 2, or 1 per worker
+    )
+    read_buffer: int = (
+        2  # batches prefetched by those threads (grain's default, 500, is 2.9 GB here)
+    )
     on_error: str = "raise"  # or "skip" (see WindowSource)
     sample: SampleConfig = SampleConfig()
 
@@ -97,7 +103,10 @@ def make_dataset(
     ds = ds[process_index::process_count]
     ds = ds.random_map(WindowToSample(config.sample))
     ds = ds.batch(config.batch_size, drop_remainder=True)
-    it = ds.to_iter_dataset()
+    threads = config.read_threads or (1 if config.workers > 0 else 2)
+    it = ds.to_iter_dataset(
+        grain.ReadOptions(num_threads=threads, prefetch_buffer_size=config.read_buffer)
+    )
     if config.workers > 0:
         it = it.mp_prefetch(
             grain.MultiprocessingOptions(

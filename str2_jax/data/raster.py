@@ -129,6 +129,19 @@ class PreparedMap:
     elements: np.ndarray  # [E] int32
     simplify_m: float
 
+    def __post_init__(self):
+        # (channel, filled, thickness, elements) per call, sliced once: drawing reuses it per sample
+        plan = [
+            (
+                int(ch),
+                bool(f),
+                int(th),
+                self.elements[self.call_offsets[c] : self.call_offsets[c + 1]],
+            )
+            for c, (ch, f, th) in enumerate(self.calls)
+        ]
+        object.__setattr__(self, "call_list", plan)
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {
             "raster_points": self.points,
@@ -282,7 +295,9 @@ class Rasterizer:
     def __init__(self, config: RasterConfig = RasterConfig()):
         self.config = config
         self._scratch = np.zeros((2, DISTINCT, config.size, config.size), np.uint8)
-        self._dirty = np.zeros((2, DISTINCT), bool)
+        # Rows [lo, hi) each channel drew into (hi <= lo: untouched): only these are cleared and
+        # packed, which matters for agent channels holding a few small boxes.
+        self._rows = np.zeros((2, DISTINCT, 2), np.int64)
 
     def __call__(
         self,
@@ -300,9 +315,13 @@ class Rasterizer:
         config = self.config
         if prepared is None or prepared.simplify_m != config.simplify_m:
             prepared = prepare_map(scenario, config)
-        img, dirty = self._scratch, self._dirty
-        img[dirty] = 0  # only the channels the last sample drew
-        dirty[:] = False
+        img, rows, size = self._scratch, self._rows, config.size
+        for canvas, channel in np.argwhere(
+            rows[..., 1] > rows[..., 0]
+        ):  # what the last sample drew
+            lo, hi = rows[canvas, channel]
+            img[canvas, channel, lo:hi] = 0
+        rows[..., 0], rows[..., 1] = size, 0
         a = scenario.agents
         e = a.ego
         ex, ey, eyaw = ego_track if ego_track is not None else (a.x[e], a.y[e], a.yaw[e])
@@ -315,10 +334,12 @@ class Rasterizer:
         boxes = _frame_boxes(scenario, t0, ex, ey, eyaw)
         for canvas, ppm in enumerate(config.ppm):
             A = world_to_pixel(pose, ppm, config.size)
-            _draw_map(img[canvas], dirty[canvas], prepared, light_calls, A, config)
-            _draw_boxes(img[canvas], dirty[canvas], boxes, A, ppm, config)
-        packed = np.zeros((2, DISTINCT, config.size, config.size // 8), np.uint8)
-        packed[dirty] = np.packbits(img[dirty], axis=-1)
+            _draw_map(img[canvas], rows[canvas], prepared, light_calls, A, config)
+            _draw_boxes(img[canvas], rows[canvas], boxes, A, ppm, config)
+        packed = np.zeros((2, DISTINCT, size, size // 8), np.uint8)
+        for canvas, channel in np.argwhere(rows[..., 1] > rows[..., 0]):
+            lo, hi = rows[canvas, channel]
+            packed[canvas, channel, lo:hi] = np.packbits(img[canvas, channel, lo:hi], axis=-1)
         return packed
 
 
@@ -356,7 +377,7 @@ def _frame_boxes(scenario: Scenario, t0: int, ex, ey, eyaw) -> np.ndarray:
 
 
 def _draw_map(
-    img, dirty, prepared: PreparedMap, light_calls, A: np.ndarray, config: RasterConfig
+    img, rows, prepared: PreparedMap, light_calls, A: np.ndarray, config: RasterConfig
 ) -> None:
     """Map channels of one canvas: every point transformed once, elements culled by bounding box,
     one OpenCV call per plan entry."""
@@ -372,20 +393,12 @@ def _draw_map(
     def pieces(elems: np.ndarray) -> list[np.ndarray]:
         return [fixed[o[k] : o[k + 1]] for k in elems[visible[elems]]]
 
-    calls = [
-        (
-            int(ch),
-            bool(f),
-            int(th),
-            prepared.elements[prepared.call_offsets[c] : prepared.call_offsets[c + 1]],
-        )
-        for c, (ch, f, th) in enumerate(prepared.calls)
-    ] + [(ch, False, config.line_px, elems) for ch, elems in light_calls]
+    calls = prepared.call_list + [(ch, False, config.line_px, elems) for ch, elems in light_calls]
     for channel, filled, thickness, elems in calls:
         polys = pieces(elems) if elems.size else []
         if not polys:
             continue
-        dirty[channel] = True
+        rows[channel] = (0, config.size)  # map drawings span the canvas: whole channels
         if filled:
             cv2.fillPoly(img[channel], polys, 1, cv2.LINE_8, config.shift)
         else:
@@ -393,19 +406,32 @@ def _draw_map(
 
 
 def _draw_boxes(
-    img, dirty, boxes: np.ndarray, A: np.ndarray, ppm: float, config: RasterConfig
+    img, rows, boxes: np.ndarray, A: np.ndarray, ppm: float, config: RasterConfig
 ) -> None:
-    """Agent boxes of one canvas, shrunk by half a pixel per side (see the module docstring)."""
+    """Agent boxes of one canvas, shrunk by half a pixel per side (see the module docstring), one
+    fillPoly call per channel; records the rows each channel touched."""
     shrink = 1.0 / ppm
     corners = box_corners(
         boxes[:, 0], boxes[:, 1], boxes[:, 2],
         np.maximum(boxes[:, 3] - shrink, 0.0), np.maximum(boxes[:, 4] - shrink, 0.0),
     )  # fmt: skip
-    pb = corners @ A[:, :2].T + A[:, 2]  # [n, 4, 2] px
-    inside = (pb.max(1) >= -2).all(1) & (pb.min(1) <= config.size + 2).all(1)
-    fixed = np.round(np.clip(pb, -_LIMIT, _LIMIT) * (1 << config.shift)).astype(np.int32)
-    channels = boxes[:, 5].astype(np.int64)
-    for channel in np.unique(channels[inside]):
-        sel = np.flatnonzero(inside & (channels == channel))
-        dirty[channel] = True
-        cv2.fillPoly(img[channel], list(fixed[sel]), 1, cv2.LINE_8, config.shift)
+    pb = corners @ A[:, :2].T + A[:, 2]  # [n, 4, 2] px (col, row)
+    lo, hi = pb.min(1), pb.max(1)
+    keep = np.flatnonzero((hi >= -2).all(1) & (lo <= config.size + 2).all(1))
+    if keep.size == 0:
+        return
+    channels = boxes[keep, 5].astype(np.int64)
+    order = np.argsort(channels, kind="stable")
+    keep, channels = keep[order], channels[order]
+    fixed = np.round(np.clip(pb[keep], -_LIMIT, _LIMIT) * (1 << config.shift)).astype(np.int32)
+    row_lo = np.clip(np.floor(lo[keep, 1]) - 1, 0, config.size).astype(np.int64)
+    row_hi = np.clip(np.ceil(hi[keep, 1]) + 2, 0, config.size).astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, channels[1:] != channels[:-1]])
+    ends = np.r_[starts[1:], len(channels)]
+    for a, b in zip(starts, ends, strict=True):
+        channel = channels[a]
+        cv2.fillPoly(img[channel], list(fixed[a:b]), 1, cv2.LINE_8, config.shift)
+        rows[channel] = (
+            min(rows[channel, 0], row_lo[a:b].min()),
+            max(rows[channel, 1], row_hi[a:b].max()),
+        )
