@@ -30,7 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import cv2  # noqa: E402
-import numpy as np  # noqa: E402
 
 from str2_jax.data import cache, pipeline, raster  # noqa: E402
 from str2_jax.data.raster_reference import rasterize_frames  # noqa: E402
