@@ -10,17 +10,34 @@ from str2_jax.data.scenario import DT, DrivableRule, MapData, MapType, wrap_angl
 
 def polyline_length(points: np.ndarray) -> float:
     """Arc length (m) of a polyline [n, 2]."""
-    return float(np.linalg.norm(np.diff(points, axis=0), axis=-1).sum())
+    d = np.diff(points, axis=0)
+    return float(np.sqrt((d * d).sum(-1)).sum())
 
 
-def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
-    """`num` points [num, 2] evenly spaced by arc length along a polyline [n >= 2, 2]."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=-1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+def resample_polyline(
+    points: np.ndarray, num: int | None = None, *, spacing: float | None = None
+) -> np.ndarray:
+    """Points evenly spaced by arc length along a polyline [n >= 2, 2]: `num` of them, or as few as
+    keep them at most `spacing` m apart."""
+    d = np.diff(points, axis=0)
+    s = np.concatenate([[0.0], np.cumsum(np.sqrt((d * d).sum(-1)))])
+    if num is None:
+        num = max(2, int(np.ceil(s[-1] / spacing)) + 1)
     if s[-1] <= 0:
         return np.repeat(points[:1], num, axis=0)
     t = np.linspace(0.0, s[-1], num)
     return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=-1)
+
+
+def unique_consecutive(a: np.ndarray) -> np.ndarray:
+    """`a` [n] without consecutive repeats."""
+    return a[np.r_[True, a[1:] != a[:-1]]] if a.size else a
+
+
+def route_roadblocks(map_data: MapData, route_lanes: np.ndarray) -> np.ndarray:
+    """The roadblocks [B] int32 holding a route's lanes, in order (lanes without a parent skipped)."""
+    parents = map_data.parent[route_lanes]
+    return unique_consecutive(parents[parents >= 0]).astype(np.int32)
 
 
 def centerline_from_boundaries(
@@ -201,9 +218,5 @@ def derive_route(
     path = [int(total.argmin())]
     for n in range(len(cost) - 1, 0, -1):
         path.append(int(back[n, path[-1]]))
-    seq = lanes[np.array(path[::-1])]
-    route = seq[np.r_[True, seq[1:] != seq[:-1]]].astype(np.int32)
-    parents = map_data.parent[route]
-    parents = parents[parents >= 0]
-    roadblocks = parents[np.r_[True, parents[1:] != parents[:-1]]] if parents.size else parents
-    return route, roadblocks.astype(np.int32)
+    route = unique_consecutive(lanes[np.array(path[::-1])]).astype(np.int32)
+    return route, route_roadblocks(map_data, route)

@@ -32,7 +32,14 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from str2_jax.data.geometry import buffer_polyline, finite_difference, resample_polyline
+from str2_jax.data.geometry import (
+    buffer_polyline,
+    finite_difference,
+    polyline_length,
+    resample_polyline,
+    route_roadblocks,
+    unique_consecutive,
+)
 from str2_jax.data.scenario import (
     DT,
     Agents,
@@ -150,20 +157,6 @@ def _hermite(p0, d0, p1, d1, num):
     return h00 * p0 + h10 * scale * d0 + h01 * p1 + h11 * scale * d1
 
 
-def _length(points: np.ndarray) -> float:
-    d = np.diff(points, axis=0)
-    return float(np.sqrt((d * d).sum(-1)).sum())
-
-
-def _even(points: np.ndarray, spacing: float = 1.0) -> np.ndarray:
-    d = np.diff(points, axis=0)
-    seg = np.sqrt((d * d).sum(-1))
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(2, int(np.ceil(s[-1] / spacing)) + 1)
-    t = np.linspace(0, s[-1], n)
-    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], -1)
-
-
 def _straight(p0: np.ndarray, p1: np.ndarray, spacing: float) -> np.ndarray:
     """Points [n, 2] evenly spaced (at most `spacing` m apart) from p0 to p1."""
     d = p1 - p0
@@ -236,7 +229,7 @@ def _build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> _Layout:
                 p0, p1 = lanes[lin][-1], lanes[lout][0]
                 num = max(3, int(np.linalg.norm(p1 - p0) * 1.6) + 2)
                 c = len(lanes)
-                lanes.append(_even(_hermite(p0, d0, p1, d1, num), 1.0))
+                lanes.append(resample_polyline(_hermite(p0, d0, p1, d1, num), spacing=1.0))
                 kind.append(CONNECTOR), arm.append(a), index.append(i)
                 conn_table[(lin, b)] = c
                 conn_from[c], conn_to[c], conn_turn[c] = lin, lout, turn
@@ -250,7 +243,7 @@ def _build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> _Layout:
                 lout = lane_of[(OUTBOUND, b, min(i, n_out[b] - 1))]
                 p0, p1 = lanes[lin][-1], lanes[lout][0]
                 c = len(lanes)
-                lanes.append(_even(_hermite(p0, -u[a], p1, u[b], 12), 1.0))
+                lanes.append(resample_polyline(_hermite(p0, -u[a], p1, u[b], 12), spacing=1.0))
                 kind.append(CONNECTOR), arm.append(a), index.append(i)
                 conn_table[(lin, b)] = c
                 conn_from[c], conn_to[c], conn_turn[c] = lin, lout, STRAIGHT
@@ -267,7 +260,7 @@ def _build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> _Layout:
         n_in=n_in,
         n_out=n_out,
         lanes=lanes,
-        lane_len=np.array([_length(p) for p in lanes]),
+        lane_len=np.array([polyline_length(p) for p in lanes]),
         kind=kind,
         arm=arm,
         index=index,
@@ -1033,15 +1026,12 @@ def _to_scenario(
         ego=0,
     )
     map_data, element_of_lane = _map_elements(lay, cfg)
-    driven = lane[0][np.r_[True, lane[0][1:] != lane[0][:-1]]]
+    driven = unique_consecutive(lane[0])
     planned = [int(p) - o for p in sim.path[sl][0] if p >= 0]
     final = int(sim.lane[sl][0, -1] - o)
     rest = planned[planned.index(final) + 1 :] if final in planned else []
     route_lanes = np.array([element_of_lane[int(l)] for l in [*driven.tolist(), *rest]], np.int32)
-    route_lanes = route_lanes[np.r_[True, route_lanes[1:] != route_lanes[:-1]]]
-    parents = map_data.parent[route_lanes]
-    parents = parents[parents >= 0]
-    roadblocks = parents[np.r_[True, parents[1:] != parents[:-1]]] if parents.size else parents
+    route_lanes = unique_consecutive(route_lanes)
     if lay.signalised:
         conns = sorted(lay.conn_from)
         tl = TrafficLights(
@@ -1054,7 +1044,7 @@ def _to_scenario(
         timestamps=(np.arange(T) * DT).astype(np.float32),
         agents=agents,
         map=map_data,
-        route=Route(lanes=route_lanes, roadblocks=roadblocks.astype(np.int32)),
+        route=Route(lanes=route_lanes, roadblocks=route_roadblocks(map_data, route_lanes)),
         traffic_lights=tl,
         metadata=Metadata(
             source="synthetic",
