@@ -2,8 +2,9 @@
 
     python bench/raster_bench.py [--repeats 3] [--batches 12]
 
-1. Per sample, on one pinned core (OpenCV single-threaded): the fast rasterizer (draw + bit-pack,
-   plan from the cache), the whole sample (+ ego features), and the straightforward reference
+1. Per sample, on one pinned core (OpenCV single-threaded): the fast rasterizer drawing only (the
+   unpacked channels, what the original STR2 returns), drawing and bit-packing (what the pipeline
+   ships; plan from the cache), the whole sample (+ ego features), and the straightforward reference
    (raster_reference.py: one OpenCV call per element into each of the 4 x 34 frame images), on
    synthetic scenes and on the real logs of tests/fixtures/real; the ratio is measured in this run.
 2. Host-to-device bytes per sample: packed distinct channels vs the reference's bool frame images.
@@ -87,7 +88,7 @@ def main() -> None:
     os.sched_setaffinity(0, {min(all_cores)})
     cv2.setNumThreads(0)
     print(
-        "\n1. per sample, one core (ms)                 fast raster   whole sample   reference   ref / fast"
+        "\n1. per sample, one core (ms)            draw only   draw + pack   whole sample   reference   ref / (draw + pack)"
     )
     rasterizer = raster.Rasterizer()
     for name, group in scenes():
@@ -95,6 +96,9 @@ def main() -> None:
             (s, t0, raster.prepare_map(s)) for s in group for t0 in range(20, s.num_steps - 80, 10)
         ]
         reference_windows = windows[:: max(1, len(windows) // 8)]  # the reference is slow: a subset
+        t_draw = best_per_item(
+            lambda s, t0, plan: rasterizer.draw(s, t0, prepared=plan), windows, a.repeats
+        )
         t_fast = best_per_item(
             lambda s, t0, plan: rasterizer(s, t0, prepared=plan), windows, a.repeats
         )
@@ -108,7 +112,8 @@ def main() -> None:
         )
         t_ref = best_per_item(lambda s, t0, plan: rasterize_frames(s, t0), reference_windows, 1)
         print(
-            f"   {name:<40} {t_fast * 1e3:10.2f} {t_sample * 1e3:14.2f} {t_ref * 1e3:11.1f} {t_ref / t_fast_sub:10.1f}x"
+            f"   {name:<34} {t_draw * 1e3:9.2f} {t_fast * 1e3:13.2f} {t_sample * 1e3:14.2f}"
+            f" {t_ref * 1e3:11.1f} {t_ref / t_fast_sub:12.1f}x"
         )
     os.sched_setaffinity(0, all_cores)
 

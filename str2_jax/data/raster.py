@@ -312,6 +312,24 @@ class Rasterizer:
         `ego_track` (x, y, yaw [T], world) replaces the recorded ego track: the canvases centre on
         its pose at t0 and the ego boxes follow it (training augmentation).
         """
+        self.draw(scenario, t0, prepared=prepared, ego_track=ego_track)
+        img, rows, size = self._scratch, self._rows, self.config.size
+        packed = np.zeros((2, DISTINCT, size, size // 8), np.uint8)
+        for canvas, channel in np.argwhere(rows[..., 1] > rows[..., 0]):
+            lo, hi = rows[canvas, channel]
+            packed[canvas, channel, lo:hi] = np.packbits(img[canvas, channel, lo:hi], axis=-1)
+        return packed
+
+    def draw(
+        self,
+        scenario: Scenario,
+        t0: int,
+        *,
+        prepared: PreparedMap | None = None,
+        ego_track: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> np.ndarray:
+        """The unpacked distinct channels uint8 0/1 [2, 58, size, size]: a view of the scratch image,
+        valid until the next call."""
         config = self.config
         if prepared is None or prepared.simplify_m != config.simplify_m:
             prepared = prepare_map(scenario, config)
@@ -336,11 +354,7 @@ class Rasterizer:
             A = world_to_pixel(pose, ppm, config.size)
             _draw_map(img[canvas], rows[canvas], prepared, light_calls, A, config)
             _draw_boxes(img[canvas], rows[canvas], boxes, A, ppm, config)
-        packed = np.zeros((2, DISTINCT, size, size // 8), np.uint8)
-        for canvas, channel in np.argwhere(rows[..., 1] > rows[..., 0]):
-            lo, hi = rows[canvas, channel]
-            packed[canvas, channel, lo:hi] = np.packbits(img[canvas, channel, lo:hi], axis=-1)
-        return packed
+        return img
 
 
 _LIMIT = 1 << 20  # px: keeps fixed-point coordinates far from int32 overflow
@@ -424,14 +438,18 @@ def _draw_boxes(
     order = np.argsort(channels, kind="stable")
     keep, channels = keep[order], channels[order]
     fixed = np.round(np.clip(pb[keep], -_LIMIT, _LIMIT) * (1 << config.shift)).astype(np.int32)
-    row_lo = np.clip(np.floor(lo[keep, 1]) - 1, 0, config.size).astype(np.int64)
-    row_hi = np.clip(np.ceil(hi[keep, 1]) + 2, 0, config.size).astype(np.int64)
     starts = np.flatnonzero(np.r_[True, channels[1:] != channels[:-1]])
-    ends = np.r_[starts[1:], len(channels)]
-    for a, b in zip(starts, ends, strict=True):
-        channel = channels[a]
-        cv2.fillPoly(img[channel], list(fixed[a:b]), 1, cv2.LINE_8, config.shift)
-        rows[channel] = (
-            min(rows[channel, 0], row_lo[a:b].min()),
-            max(rows[channel, 1], row_hi[a:b].max()),
-        )
+    drawn = channels[starts]
+    row_lo = np.minimum.reduceat(np.clip(np.floor(lo[keep, 1]) - 1, 0, config.size), starts).astype(
+        np.int64
+    )
+    row_hi = np.maximum.reduceat(np.clip(np.ceil(hi[keep, 1]) + 2, 0, config.size), starts).astype(
+        np.int64
+    )
+    rows[drawn, 0] = np.minimum(rows[drawn, 0], row_lo)
+    rows[drawn, 1] = np.maximum(rows[drawn, 1], row_hi)
+    polys = list(fixed)
+    for channel, a, b in zip(
+        drawn.tolist(), starts.tolist(), [*starts[1:].tolist(), len(polys)], strict=True
+    ):
+        cv2.fillPoly(img[channel], polys[a:b], 1, cv2.LINE_8, config.shift)
