@@ -231,7 +231,6 @@ def _write(settings, identity, names, produce, work: Path, progress: bool) -> di
         if writer is not None:
             writer.close()
     os.replace(work / (shard_names[current] + ".tmp"), work / shard_names[current])
-    # Shards that received no input (impossible with n_shards <= n_inputs) would be missing here.
 
     ids = [r["scenario_id"] for r in rows]
     if len(set(ids)) != len(ids):
