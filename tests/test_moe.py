@@ -53,15 +53,27 @@ def test_dropped_fraction_matches_a_hand_count():
     assert np.allclose(np.asarray(combine.sum(axis=(1, 2))), kept)  # top-1: weight 1 where kept
 
 
-def test_top1_choices_take_slots_before_top2():
-    """2 tokens, 2 experts, top-2, C = 1: each expert's single slot goes to the token that chose it first."""
+def test_earlier_tokens_take_slots_first():
+    """2 tokens, 2 experts, top-2, C = 1: token 0 fills both experts' only slot, token 1 is dropped
+    from both, whatever its preferences: a later token never displaces an earlier one."""
     cfg = moe.MoEConfig(embed=4, mlp=8, experts=2, top_k=2, capacity_factor=0.5)
-    logits = jnp.array([[2.0, 1.0], [1.0, 2.0]])  # token 0 prefers expert 0, token 1 expert 1
+    logits = jnp.array([[2.0, 1.0], [1.0, 2.0]])
     r = moe.route_logits(logits, 2)
     dispatch, _, dropped = moe.dispatch_masks(r, 2, cfg)
     assert moe.capacity_of(2, cfg) == 1
-    assert np.asarray(dispatch[:, :, 0]).tolist() == [[1, 0], [0, 1]]
+    assert np.asarray(dispatch[:, :, 0]).tolist() == [[1, 1], [0, 0]]
     assert float(dropped) == pytest.approx(0.5)
+
+
+def test_capacity_routing_is_causal():
+    """With a capacity that drops, changing later tokens changes nothing for earlier ones."""
+    cfg = moe.MoEConfig(embed=16, mlp=32, experts=4, top_k=2, capacity_factor=0.5)
+    params = moe.init(cfg, jax.random.key(0))
+    x = jax.random.normal(jax.random.key(1), (32, 16))
+    y, m = moe.apply(params, x, cfg)
+    assert float(m["dropped_fraction"]) > 0.2
+    y2, _ = moe.apply(params, x.at[20:].set(jax.random.normal(jax.random.key(2), (12, 16))), cfg)
+    np.testing.assert_array_equal(y2[:20], y[:20])
 
 
 def test_balance_loss_by_hand_and_its_uniform_minimum():

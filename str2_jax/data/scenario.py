@@ -433,9 +433,9 @@ def no_traffic_lights(num_steps: int) -> TrafficLights:
     return TrafficLights(lanes=np.zeros(0, np.int32), states=np.zeros((num_steps, 0), np.int8))
 
 
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi), radians."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+def wrap_angle(a):
+    """Angles wrapped to [-pi, pi), radians (numpy or jax arrays, or floats)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 # ---------------------------------------------------------------------- checks

@@ -8,7 +8,9 @@ Routing, capacity and dispatch are kept apart (MaxText style):
 - three dispatch strategies with one meaning, chosen by `MoEConfig.strategy`:
   `dense` runs every expert on every token and weights the outputs (the numerical reference);
   `capacity` dispatches into a static [E, C, d] buffer, C = ceil(capacity_factor * T * k / E), dropping
-  assignments past an expert's capacity (top-1 choices take precedence over top-2, then token order);
+  assignments past an expert's capacity. Slots go in token order (all of token 0's choices, then
+  token 1's, ...), not GShard's "every top-1 before any top-2": in a causal decoder a token's slot,
+  and whether it is dropped, must never depend on later tokens;
   `ragged` sorts the assignments by expert and uses `jax.lax.ragged_dot` (dropless; for GPU/TPU,
   slow on XLA:CPU).
 Experts are SwiGLU: (silu(x Wg) * (x Wu)) Wd. Shapes: T tokens, d = embed, h = mlp, E = experts.
@@ -131,17 +133,17 @@ def dispatch_masks(
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Static-shape dispatch [T, E, C] (0/1), combine [T, E, C] (routing weights), dropped fraction.
 
-    An expert's slots go to its top-1 assignments first, then top-2, each in token order."""
+    An expert's slots go to assignments in token order (causal: see the module docstring)."""
     E, k, C = config.experts, config.top_k, capacity_of(tokens, config)
-    onehot = jax.nn.one_hot(r.experts.T, E, dtype=jnp.int32)  # [k, T, E]: choice rank first
-    position = jnp.cumsum(onehot.reshape(k * tokens, E), axis=0).reshape(k, tokens, E) - 1
-    position = (position * onehot).sum(-1)  # [k, T]: slot within the chosen expert
+    onehot = jax.nn.one_hot(r.experts, E, dtype=jnp.int32)  # [T, k, E], token-major
+    position = jnp.cumsum(onehot.reshape(tokens * k, E), axis=0).reshape(tokens, k, E) - 1
+    position = (position * onehot).sum(-1)  # [T, k]: slot within the chosen expert
     kept = position < C
     slot = jax.nn.one_hot(
         jnp.where(kept, position, C), C, dtype=jnp.float32
-    )  # [k, T, C], dropped -> 0
-    dispatch = jnp.einsum("kte,ktc->tec", onehot.astype(jnp.float32), slot)
-    combine = jnp.einsum("kte,ktc,kt->tec", onehot.astype(jnp.float32), slot, r.weights.T)
+    )  # [T, k, C]; dropped: 0
+    dispatch = jnp.einsum("tke,tkc->tec", onehot.astype(jnp.float32), slot)
+    combine = jnp.einsum("tke,tkc,tk->tec", onehot.astype(jnp.float32), slot, r.weights)
     dropped = 1.0 - kept.sum() / (tokens * k)
     return dispatch, combine, dropped.astype(jnp.float32)
 

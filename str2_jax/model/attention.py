@@ -1,0 +1,76 @@
+"""Multi-head attention with grouped-query heads, RoPE and an optional KV cache.
+
+x [B, T, d] -> q [B, T, heads, head_dim], k / v [B, T, kv_heads, head_dim] -> jax.nn.dot_product_attention
+(`implementation`: None lets XLA choose; "cudnn" on GPUs) -> [B, T, d]. With a cache (k, v of
+[B, S, kv_heads, head_dim]), the chunk's keys and values are written at `index` and the chunk attends
+to every cached position at or before its own (positions index ... index + T - 1).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from str2_jax.model import layers
+
+_normal = jax.nn.initializers.variance_scaling(
+    1.0, "fan_in", "truncated_normal", in_axis=0, out_axis=(1, 2)
+)
+_normal_out = jax.nn.initializers.variance_scaling(
+    1.0, "fan_in", "truncated_normal", in_axis=(0, 1), out_axis=2
+)
+
+
+def init(rng: jax.Array, d: int, heads: int, kv_heads: int, head_dim: int) -> dict[str, jax.Array]:
+    kq, kk, kv, ko = jax.random.split(rng, 4)
+    return {
+        "q": _normal(kq, (d, heads, head_dim), jnp.float32),
+        "k": _normal(kk, (d, kv_heads, head_dim), jnp.float32),
+        "v": _normal(kv, (d, kv_heads, head_dim), jnp.float32),
+        "o": _normal_out(ko, (heads, head_dim, d), jnp.float32),
+    }
+
+
+def axes() -> dict[str, tuple[str, ...]]:
+    return {
+        "q": ("embed", "heads", "head_dim"),
+        "k": ("embed", "kv_heads", "head_dim"),
+        "v": ("embed", "kv_heads", "head_dim"),
+        "o": ("heads", "head_dim", "embed"),
+    }
+
+
+def apply(
+    p: dict[str, jax.Array],
+    x: jax.Array,
+    positions: jax.Array | None = None,
+    *,
+    causal: bool = True,
+    cache: tuple[jax.Array, jax.Array] | None = None,
+    index: jax.Array | int = 0,
+    implementation: str | None = None,
+    rope_theta: float | None = 10_000.0,
+) -> tuple[jax.Array, tuple[jax.Array, jax.Array] | None]:
+    """Attention of x [B, T, d] at `positions` [T]; returns (y [B, T, d], updated cache or None)."""
+    dt = x.dtype
+    q = jnp.einsum("btd,dnh->btnh", x, p["q"].astype(dt))
+    k = jnp.einsum("btd,dnh->btnh", x, p["k"].astype(dt))
+    v = jnp.einsum("btd,dnh->btnh", x, p["v"].astype(dt))
+    T = x.shape[1]
+    if positions is None:
+        positions = jnp.arange(T) + index
+    if rope_theta is not None:
+        q, k = layers.rope(q, positions, rope_theta), layers.rope(k, positions, rope_theta)
+    mask = None
+    if cache is not None:
+        k = jax.lax.dynamic_update_slice(cache[0], k.astype(cache[0].dtype), (0, index, 0, 0))
+        v = jax.lax.dynamic_update_slice(cache[1], v.astype(cache[1].dtype), (0, index, 0, 0))
+        cache = (k, v)
+        key_pos = jnp.arange(k.shape[1])
+        mask = (key_pos[None, :] <= positions[:, None])[None, None]  # [1, 1, T, S]
+    elif causal:
+        mask = (positions[None, :] <= positions[:, None])[None, None]
+    out = jax.nn.dot_product_attention(
+        q, k.astype(dt), v.astype(dt), mask=mask, implementation=implementation
+    )
+    return jnp.einsum("btnh,nhd->btd", out, p["o"].astype(dt)), cache

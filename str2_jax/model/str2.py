@@ -1,0 +1,430 @@
+"""StateTransformer-2 as pure functions: `init`, `apply`, `loss`, `generate` over a dict pytree.
+
+Sequence (fully causal, positions only through RoPE), per sample:
+
+    context   F frames x [P patch tokens, 1 ego-state token]          F (P + 1) tokens
+    (CPKS)    K candidate-proposal tokens, 80 chosen-proposal tokens   K + 80
+    key points 5 tokens: the points at future steps 79, 39, 19, 9, 4   5
+    states    80 query tokens                                          80
+
+- patch tokens: one ViT shared by both canvases; a patch's token is [high-res | low-res] features
+  (each ViT-width wide; projected to d when 2 x width != d).
+- ego state (7 -> d), key points (2 -> d), candidate proposals (240 -> d), chosen-proposal points
+  (3 -> d): Linear + Tanh. State tokens are one learned vector (their positions tell them apart).
+- proposal logits [K]: residual-MLP head on the last candidate token. Key point i is read from the
+  hidden state one position before its token (autoregressive). Trajectory [80, 3]: residual-MLP head
+  on the 80 state positions, all in parallel.
+- training feeds the ground-truth key points and the ground-truth-nearest proposal (teacher forcing);
+  `generate` feeds its own predictions, with a KV cache.
+
+With P = 196 (224 px canvases, 16 px patches) and K = 512: CKS 873 tokens, CPKS 1465, as in the paper.
+Units: metres and radians in the t0 ego frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from str2_jax.data import raster
+from str2_jax.data.scenario import wrap_angle
+from str2_jax.model import layers, moe, transformer, vit
+
+KEY_POINT_STEPS = (79, 39, 19, 9, 4)  # 8, 4, 2, 1, 0.5 s, generated in this order
+FUTURE = 80
+EGO_FEATURES = 7
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    d_model: int = 64
+    layers: int = 2
+    heads: int = 4
+    kv_heads: int = 2
+    mlp: int = 256  # expert hidden width
+    experts: int = 8
+    top_k: int = 2
+    moe_strategy: str = "capacity"  # dense | capacity | ragged
+    capacity_factor: float = 1.25
+    vit_width: int = 32
+    vit_depth: int = 2
+    vit_heads: int = 4
+    vit_mlp: int | None = None  # default 4 x vit_width
+    image: int = 224
+    patch: int = 16
+    frames: int = raster.FRAMES
+    sequence: str = "cks"  # cks | cpks
+    proposals: int = 512
+    proposal_mask_m: float = 30.0  # proposals farther than this (ADE, m) get no target mass
+    balance_coef: float = 0.001
+    z_coef: float = 0.0
+    dtype: str = "float32"  # compute dtype; parameters stay f32
+    attention_impl: str | None = None
+    rope_theta: float = 10_000.0
+
+    def __post_init__(self):
+        if self.sequence not in ("cks", "cpks"):
+            raise ValueError(f"sequence must be 'cks' or 'cpks', not {self.sequence!r}")
+        if self.d_model % self.heads or self.heads % self.kv_heads:
+            raise ValueError(
+                f"d_model {self.d_model}, heads {self.heads}, kv_heads {self.kv_heads}: heads must divide d_model and kv_heads divide heads"
+            )
+        if self.image % self.patch or self.vit_width % self.vit_heads:
+            raise ValueError("the patch size must divide the image, and vit_heads the ViT width")
+
+    @property
+    def vit(self) -> vit.ViTConfig:
+        return vit.ViTConfig(
+            self.vit_width,
+            self.vit_depth,
+            self.vit_heads,
+            self.vit_mlp or 4 * self.vit_width,
+            self.patch,
+            self.image,
+            raster.FRAME_CHANNELS,
+        )
+
+    @property
+    def backbone(self) -> transformer.BackboneConfig:
+        m = moe.MoEConfig(
+            self.d_model,
+            self.mlp,
+            self.experts,
+            self.top_k,
+            self.moe_strategy,
+            self.capacity_factor,
+            self.dtype,
+        )
+        return transformer.BackboneConfig(
+            self.d_model,
+            self.layers,
+            self.heads,
+            self.kv_heads,
+            m,
+            self.rope_theta,
+            self.attention_impl,
+        )
+
+    @property
+    def context_len(self) -> int:
+        return self.frames * (self.vit.patches + 1)
+
+    @property
+    def key_point_start(self) -> int:
+        return self.context_len + (self.proposals + FUTURE if self.sequence == "cpks" else 0)
+
+    @property
+    def state_start(self) -> int:
+        return self.key_point_start + len(KEY_POINT_STEPS)
+
+    @property
+    def seq_len(self) -> int:
+        return self.state_start + FUTURE
+
+
+# ---------------------------------------------------------------------- parameters
+def init(config: ModelConfig, rng: jax.Array) -> dict:
+    """All parameters (f32), a nested dict; see `logical_axes` for their axis names."""
+    ks = jax.random.split(rng, 10)
+    d = config.d_model
+    p = {
+        "vit": vit.init(config.vit, ks[0]),
+        "ego_embed": layers.init_dense(ks[1], EGO_FEATURES, d),
+        "key_point_embed": layers.init_dense(ks[2], 2, d),
+        "state_query": 0.02 * jax.random.normal(ks[3], (d,), jnp.float32),
+        "backbone": transformer.init(config.backbone, ks[4]),
+        "key_point_head": layers.init_head(ks[5], d, d, 2),
+        "trajectory_head": layers.init_head(ks[6], d, d, 3),
+    }
+    if 2 * config.vit_width != d:
+        p["patch_proj"] = layers.init_dense(ks[7], 2 * config.vit_width, d)
+    if config.sequence == "cpks":
+        p["candidate_embed"] = layers.init_dense(ks[8], FUTURE * 3, d)
+        p["proposal_point_embed"] = layers.init_dense(ks[9], 3, d)
+        p["proposal_head"] = layers.init_head(jax.random.fold_in(ks[9], 1), d, d, config.proposals)
+    return p
+
+
+def logical_axes(config: ModelConfig) -> dict:
+    """Same structure as `init`'s output, with a tuple of logical axis names per parameter."""
+    a = {
+        "vit": vit.axes(config.vit),
+        "ego_embed": layers.dense_axes("ego_state", "embed"),
+        "key_point_embed": layers.dense_axes("point", "embed"),
+        "state_query": ("embed",),
+        "backbone": transformer.axes(config.backbone),
+        "key_point_head": layers.head_axes(),
+        "trajectory_head": layers.head_axes(),
+    }
+    if 2 * config.vit_width != config.d_model:
+        a["patch_proj"] = layers.dense_axes("vit_embed", "embed")
+    if config.sequence == "cpks":
+        a["candidate_embed"] = layers.dense_axes("trajectory", "embed")
+        a["proposal_point_embed"] = layers.dense_axes("point", "embed")
+        a["proposal_head"] = layers.head_axes()
+    return a
+
+
+# ---------------------------------------------------------------------- sequence pieces
+def _context(params: dict, batch: dict, config: ModelConfig, dtype) -> jax.Array:
+    """[B, F (P + 1), d]: per frame, the patch tokens then the ego-state token."""
+    high = raster.frame_images(batch["raster_high"])  # [B, F, H, W, 34] bool
+    low = raster.frame_images(batch["raster_low"])
+    B, F = high.shape[:2]
+    images = jnp.stack([high, low], axis=2).reshape(B * F * 2, *high.shape[2:])
+    feats = vit.apply(params["vit"], images, config.vit, dtype)  # [B F 2, P, w]
+    P = feats.shape[1]
+    feats = (
+        feats.reshape(B, F, 2, P, -1).transpose(0, 1, 3, 2, 4).reshape(B, F, P, -1)
+    )  # [high | low]
+    if "patch_proj" in params:
+        feats = layers.dense(params["patch_proj"], feats)
+    ego = jnp.tanh(layers.dense(params["ego_embed"], batch["ego_past"].astype(dtype)))[:, :, None]
+    return jnp.concatenate([feats, ego], axis=2).reshape(B, F * (P + 1), -1)
+
+
+def _embed_points(p: dict, points: jax.Array, dtype) -> jax.Array:
+    return jnp.tanh(layers.dense(p, points.astype(dtype)))
+
+
+def nearest_proposal(
+    target: jax.Array, proposals: jax.Array, valid: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """ADE (m) of each proposal to each target [B, K] over valid steps, and the nearest index [B]."""
+    d = jnp.linalg.norm(target[:, None, :, :2] - proposals[None, :, :, :2], axis=-1)  # [B, K, 80]
+    w = jnp.ones(target.shape[:2]) if valid is None else valid.astype(jnp.float32)
+    ade = (d * w[:, None]).sum(-1) / jnp.maximum(w.sum(-1, keepdims=True), 1.0)
+    return ade, jnp.argmin(ade, axis=-1)
+
+
+def _states(params: dict, B: int, dtype) -> jax.Array:
+    return jnp.broadcast_to(
+        params["state_query"].astype(dtype), (B, FUTURE, params["state_query"].shape[0])
+    )
+
+
+# ---------------------------------------------------------------------- apply (teacher forced)
+def apply(
+    config: ModelConfig,
+    params: dict,
+    batch: dict,
+    *,
+    proposals: jax.Array | None = None,
+    key_points: jax.Array | None = None,
+    proposal_choice: jax.Array | None = None,
+) -> dict[str, jax.Array]:
+    """One pass over the whole sequence.
+
+    Feeds `key_points` [B, 5, 2] (default: the target's, teacher forcing) and, for CPKS, the
+    proposal `proposal_choice` [B] (default: the target-nearest) from `proposals` [K, 80, 3].
+    Returns trajectory [B, 80, 3], key_points [B, 5, 2], proposal_logits [B, K] (CPKS) and the MoE
+    metrics.
+    """
+    dtype = jnp.dtype(config.dtype)
+    ctx = _context(params, batch, config, dtype)
+    B = ctx.shape[0]
+    pieces = [ctx]
+    out: dict[str, Any] = {}
+    if config.sequence == "cpks":
+        if proposals is None:
+            raise ValueError("a CPKS model needs `proposals` [K, 80, 3]")
+        if proposal_choice is None:
+            proposal_choice = nearest_proposal(
+                batch["target"], proposals, batch.get("target_valid")
+            )[1]
+        cands = _embed_points(
+            params["candidate_embed"], proposals.reshape(proposals.shape[0], -1), dtype
+        )
+        pieces += [
+            jnp.broadcast_to(cands, (B, *cands.shape)),
+            _embed_points(params["proposal_point_embed"], proposals[proposal_choice], dtype),
+        ]
+        out["proposal_choice"] = proposal_choice
+    if key_points is None:
+        key_points = batch["target"][:, jnp.array(KEY_POINT_STEPS), :2]
+    pieces += [
+        _embed_points(params["key_point_embed"], key_points, dtype),
+        _states(params, B, dtype),
+    ]
+    hidden, metrics, _ = transformer.apply(
+        params["backbone"], jnp.concatenate(pieces, axis=1), config.backbone
+    )
+    kp0 = config.key_point_start
+    if config.sequence == "cpks":
+        out["proposal_logits"] = layers.head(
+            params["proposal_head"], hidden[:, config.context_len + config.proposals - 1]
+        ).astype(jnp.float32)
+    out["key_points"] = layers.head(
+        params["key_point_head"], hidden[:, kp0 - 1 : kp0 - 1 + len(KEY_POINT_STEPS)]
+    ).astype(jnp.float32)
+    out["trajectory"] = layers.head(
+        params["trajectory_head"], hidden[:, config.state_start :]
+    ).astype(jnp.float32)
+    out["moe"] = metrics
+    return out
+
+
+# ---------------------------------------------------------------------- loss
+def loss(
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
+) -> tuple[jax.Array, dict]:
+    """Total loss and its parts (each weight 1, as the original):
+    trajectory = MSE of x, y (per coordinate) + mean squared wrapped yaw error, over valid steps;
+    key_points = MSE of the 5 key points' x, y; proposal (CPKS) = soft cross-entropy against
+    softmax(-ADE) with proposals farther than `proposal_mask_m` masked; + balance_coef x
+    load-balancing loss + z_coef x router z-loss."""
+    out = apply(config, params, batch, proposals=proposals)
+    target = batch["target"].astype(jnp.float32)
+    valid = batch.get("target_valid", jnp.ones(target.shape[:2], bool)).astype(jnp.float32)
+    n = jnp.maximum(valid.sum(), 1.0)
+    err = out["trajectory"] - target
+    traj_xy = ((err[..., :2] ** 2).mean(-1) * valid).sum() / n
+    traj_yaw = ((wrap_angle(err[..., 2]) ** 2) * valid).sum() / n
+    kp_target = target[:, jnp.array(KEY_POINT_STEPS), :2]
+    kp = ((out["key_points"] - kp_target) ** 2).mean()
+    m = out["moe"]
+    parts = {"trajectory_xy": traj_xy, "trajectory_yaw": traj_yaw, "key_points": kp}
+    total = (
+        traj_xy
+        + traj_yaw
+        + kp
+        + config.balance_coef * m["balance_loss"]
+        + config.z_coef * m["z_loss"]
+    )
+    if config.sequence == "cpks":
+        ade, _ = nearest_proposal(target, proposals, batch.get("target_valid"))
+        far = ade > config.proposal_mask_m
+        far = far & ~(ade == ade.min(-1, keepdims=True))  # always keep the nearest
+        soft = jax.nn.softmax(jnp.where(far, -jnp.inf, -ade), axis=-1)
+        prop = -(soft * jax.nn.log_softmax(out["proposal_logits"], axis=-1)).sum(-1).mean()
+        parts["proposal"] = prop
+        total = total + prop
+    metrics = {
+        **parts,
+        "balance_loss": m["balance_loss"],
+        "z_loss": m["z_loss"],
+        "dropped_fraction": m["dropped_fraction"],
+        "expert_load": m["expert_counts"].sum(0) / jnp.maximum(m["expert_counts"].sum(), 1.0),
+        "ade8": (jnp.linalg.norm(err[..., :2], axis=-1) * valid).sum() / n,
+        "total": total,
+    }
+    return total, metrics
+
+
+# ---------------------------------------------------------------------- generate (KV cache)
+def generate(
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
+) -> dict[str, jax.Array]:
+    """Inference: one prefill over the context (and candidates), then the chosen proposal and the 5
+    key points decoded with a KV cache, then the trajectory head over the 80 state positions.
+    Returns trajectory [B, 80, 3], key_points [B, 5, 2], and for CPKS proposal_choice [B] and
+    proposal_logits [B, K]."""
+    dtype = jnp.dtype(config.dtype)
+    bb = config.backbone
+    ctx = _context(params, batch, config, dtype)
+    B = ctx.shape[0]
+    cache = transformer.init_cache(bb, B, config.seq_len, dtype)
+    out: dict[str, Any] = {}
+    if config.sequence == "cpks":
+        cands = _embed_points(
+            params["candidate_embed"], proposals.reshape(proposals.shape[0], -1), dtype
+        )
+        ctx = jnp.concatenate([ctx, jnp.broadcast_to(cands, (B, *cands.shape))], axis=1)
+    h, _, cache = transformer.apply(params["backbone"], ctx, bb, cache=cache, index=0)
+    index = ctx.shape[1]
+    last = h[:, -1]
+    if config.sequence == "cpks":
+        logits = layers.head(params["proposal_head"], last).astype(jnp.float32)
+        choice = jnp.argmax(logits, axis=-1)
+        chunk = _embed_points(params["proposal_point_embed"], proposals[choice], dtype)
+        h, _, cache = transformer.apply(params["backbone"], chunk, bb, cache=cache, index=index)
+        index += FUTURE
+        last = h[:, -1]
+        out.update(proposal_logits=logits, proposal_choice=choice)
+    points = []
+    for _ in KEY_POINT_STEPS:
+        kp = layers.head(params["key_point_head"], last).astype(jnp.float32)  # [B, 2]
+        points.append(kp)
+        tok = _embed_points(params["key_point_embed"], kp[:, None], dtype)
+        h, _, cache = transformer.apply(params["backbone"], tok, bb, cache=cache, index=index)
+        index += 1
+        last = h[:, -1]
+    h, _, _ = transformer.apply(
+        params["backbone"], _states(params, B, dtype), bb, cache=cache, index=index
+    )
+    out["key_points"] = jnp.stack(points, axis=1)
+    out["trajectory"] = layers.head(params["trajectory_head"], h).astype(jnp.float32)
+    return out
+
+
+def generate_uncached(
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
+) -> dict[str, jax.Array]:
+    """The reference for `generate`: the same decisions, each made by re-running the whole prefix
+    without a cache (what the original does: 6-7 full passes)."""
+    B = batch["ego_past"].shape[0]
+    choice = None
+    if config.sequence == "cpks":
+        # the candidates' hidden state does not depend on anything fed after it (causality)
+        out = apply(
+            config,
+            params,
+            batch,
+            proposals=proposals,
+            key_points=jnp.zeros((B, 5, 2)),
+            proposal_choice=jnp.zeros(B, jnp.int32),
+        )
+        choice = jnp.argmax(out["proposal_logits"], axis=-1)
+    points = jnp.zeros((B, len(KEY_POINT_STEPS), 2))
+    for i in range(len(KEY_POINT_STEPS)):
+        out = apply(
+            config, params, batch, proposals=proposals, key_points=points, proposal_choice=choice
+        )
+        points = points.at[:, i].set(out["key_points"][:, i])
+    return apply(
+        config, params, batch, proposals=proposals, key_points=points, proposal_choice=choice
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class STR2:
+    """The model as an object of pure methods bound to a config (what Flax's Module.init/apply are)."""
+
+    config: ModelConfig
+
+    def init(self, rng: jax.Array) -> dict:
+        return init(self.config, rng)
+
+    def apply(
+        self,
+        params: dict,
+        batch: dict,
+        *,
+        train: bool = True,
+        rng: jax.Array | None = None,
+        proposals: jax.Array | None = None,
+    ) -> dict:
+        """Teacher-forced outputs when `train`, else `generate`'s. No dropout: `rng` is unused."""
+        del rng
+        return (
+            apply(self.config, params, batch, proposals=proposals)
+            if train
+            else generate(self.config, params, batch, proposals=proposals)
+        )
+
+    def loss(
+        self,
+        params: dict,
+        batch: dict,
+        rng: jax.Array | None = None,
+        *,
+        proposals: jax.Array | None = None,
+    ):
+        del rng
+        return loss(self.config, params, batch, proposals=proposals)
+
+    def generate(self, params: dict, batch: dict, *, proposals: jax.Array | None = None) -> dict:
+        return generate(self.config, params, batch, proposals=proposals)

@@ -1,0 +1,106 @@
+"""The Mixtral-style decoder backbone: `layers` x [RMSNorm -> causal GQA attention with RoPE ->
+residual -> RMSNorm -> MoE SwiGLU FFN -> residual], then a final RMSNorm.
+
+x [B, T, d] -> hidden [B, T, d]. With a KV cache (one (k, v) pair of [B, S, kv_heads, head_dim]
+per layer), a chunk of T tokens at positions index ... index + T - 1 is appended and attends to the
+whole cached prefix: prefill and step-by-step decoding are the same call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from str2_jax.model import attention, layers, moe
+
+
+@dataclasses.dataclass(frozen=True)
+class BackboneConfig:
+    d: int
+    layers: int
+    heads: int
+    kv_heads: int
+    moe: moe.MoEConfig
+    rope_theta: float = 10_000.0
+    attention_impl: str | None = None  # jax.nn.dot_product_attention implementation
+
+    @property
+    def head_dim(self) -> int:
+        return self.d // self.heads
+
+
+def init(config: BackboneConfig, rng: jax.Array) -> dict:
+    blocks = []
+    for k in jax.random.split(rng, config.layers):
+        ka, km = jax.random.split(k)
+        blocks.append(
+            {
+                "attn_norm": layers.init_norm(config.d, bias=False),
+                "attn": attention.init(
+                    ka, config.d, config.heads, config.kv_heads, config.head_dim
+                ),
+                "ffn_norm": layers.init_norm(config.d, bias=False),
+                "moe": moe.init(config.moe, km),
+            }
+        )
+    return {"blocks": blocks, "final_norm": layers.init_norm(config.d, bias=False)}
+
+
+def axes(config: BackboneConfig) -> dict:
+    block = {
+        "attn_norm": layers.norm_axes("embed", False),
+        "attn": attention.axes(),
+        "ffn_norm": layers.norm_axes("embed", False),
+        "moe": moe.logical_axes(config.moe),
+    }
+    return {"blocks": [block] * config.layers, "final_norm": layers.norm_axes("embed", False)}
+
+
+def init_cache(config: BackboneConfig, batch: int, length: int, dtype=jnp.float32) -> list:
+    shape = (batch, length, config.kv_heads, config.head_dim)
+    return [(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype)) for _ in range(config.layers)]
+
+
+def apply(
+    params: dict,
+    x: jax.Array,
+    config: BackboneConfig,
+    *,
+    cache: list | None = None,
+    index: jax.Array | int = 0,
+) -> tuple[jax.Array, dict[str, jax.Array], list | None]:
+    """x [B, T, d] -> (hidden [B, T, d], MoE metrics averaged over layers, updated cache)."""
+    B, T, d = x.shape
+    positions = jnp.arange(T) + index
+    new_cache, metrics = [], []
+    for i, blk in enumerate(params["blocks"]):
+        h, c = attention.apply(
+            blk["attn"],
+            layers.rms_norm(blk["attn_norm"], x),
+            positions,
+            cache=None if cache is None else cache[i],
+            index=index,
+            implementation=config.attention_impl,
+            rope_theta=config.rope_theta,
+        )
+        new_cache.append(c)
+        x = x + h
+        # Tokens go to the MoE position-major ([T, B] flattened): with a capacity, slots are handed
+        # out in that order, so a token's slot never depends on a later position of any sample.
+        h = layers.rms_norm(blk["ffn_norm"], x).transpose(1, 0, 2).reshape(T * B, d)
+        y, m = moe.apply(blk["moe"], h, config.moe)
+        x = x + y.reshape(T, B, d).transpose(1, 0, 2)
+        metrics.append(m)
+    merged = {
+        "balance_loss": jnp.mean(jnp.stack([m["balance_loss"] for m in metrics])),
+        "z_loss": jnp.mean(jnp.stack([m["z_loss"] for m in metrics])),
+        "dropped_fraction": jnp.mean(jnp.stack([m["dropped_fraction"] for m in metrics])),
+        "expert_counts": jnp.stack([m["expert_counts"] for m in metrics]),  # [layers, E]
+    }
+    return (
+        layers.rms_norm(params["final_norm"], x),
+        merged,
+        (new_cache if cache is not None else None),
+    )

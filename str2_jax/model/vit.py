@@ -1,0 +1,92 @@
+"""The ViT encoder (big_vision style, pure functions): one frame image -> patch tokens.
+
+[N, H, W, C] -> patches of `patch` px -> [N, P, patch * patch * C] -> Linear -> + learned position
+table -> `depth` pre-LayerNorm blocks (full attention, GeLU MLP of `mlp` width, no dropout) ->
+LayerNorm -> [N, P, width]. No CLS token: STR2 uses the patch tokens only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from str2_jax.model import attention, layers
+
+
+@dataclasses.dataclass(frozen=True)
+class ViTConfig:
+    width: int
+    depth: int
+    heads: int
+    mlp: int
+    patch: int = 16
+    image: int = 224
+    channels: int = 34
+
+    @property
+    def patches(self) -> int:
+        return (self.image // self.patch) ** 2
+
+
+def init(config: ViTConfig, rng: jax.Array) -> dict:
+    w = config.width
+    keys = jax.random.split(rng, 2 + config.depth)
+    blocks = []
+    for k in keys[2:]:
+        ka, k1, k2 = jax.random.split(k, 3)
+        blocks.append(
+            {
+                "norm1": layers.init_norm(w, bias=True),
+                "attn": attention.init(ka, w, config.heads, config.heads, w // config.heads),
+                "norm2": layers.init_norm(w, bias=True),
+                "mlp_in": layers.init_dense(k1, w, config.mlp),
+                "mlp_out": layers.init_dense(k2, config.mlp, w),
+            }
+        )
+    return {
+        "patch_embed": layers.init_dense(keys[0], config.patch * config.patch * config.channels, w),
+        "pos_embed": 0.02 * jax.random.normal(keys[1], (config.patches, w), jnp.float32),
+        "blocks": blocks,
+        "norm": layers.init_norm(w, bias=True),
+    }
+
+
+def axes(config: ViTConfig) -> dict:
+    block = {
+        "norm1": layers.norm_axes("vit_embed", True),
+        "attn": {k: tuple("vit_" + a for a in v) for k, v in attention.axes().items()},
+        "norm2": layers.norm_axes("vit_embed", True),
+        "mlp_in": layers.dense_axes("vit_embed", "vit_mlp"),
+        "mlp_out": layers.dense_axes("vit_mlp", "vit_embed"),
+    }
+    return {
+        "patch_embed": layers.dense_axes("patch", "vit_embed"),
+        "pos_embed": ("vit_patches", "vit_embed"),
+        "blocks": [block] * config.depth,
+        "norm": layers.norm_axes("vit_embed", True),
+    }
+
+
+def patchify(images: jax.Array, patch: int) -> jax.Array:
+    """[N, H, W, C] -> [N, (H/p)(W/p), p p C], rows of patches first."""
+    N, H, W, C = images.shape
+    x = images.reshape(N, H // patch, patch, W // patch, patch, C).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(N, (H // patch) * (W // patch), patch * patch * C)
+
+
+def apply(params: dict, images: jax.Array, config: ViTConfig, dtype=jnp.float32) -> jax.Array:
+    """Frame images [N, H, W, C] (bool or float) -> patch features [N, P, width]."""
+    x = layers.dense(params["patch_embed"], patchify(images.astype(dtype), config.patch))
+    x = x + params["pos_embed"].astype(dtype)
+    for b in params["blocks"]:
+        h, _ = attention.apply(
+            b["attn"], layers.layer_norm(b["norm1"], x), causal=False, rope_theta=None
+        )
+        x = x + h
+        h = layers.dense(
+            b["mlp_out"], jax.nn.gelu(layers.dense(b["mlp_in"], layers.layer_norm(b["norm2"], x)))
+        )
+        x = x + h
+    return layers.layer_norm(params["norm"], x)

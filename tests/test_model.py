@@ -1,0 +1,201 @@
+"""The STR2 model: shapes, gradients, strategies, causality, KV-cached generation, counts."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from str2_jax.model import params as counting
+from str2_jax.model import sizes, str2, transformer
+
+TINY = str2.ModelConfig(image=32, proposals=16, capacity_factor=8.0)  # 4 patches per frame image
+B = 2
+
+
+def make_batch(config, seed=0):
+    r = np.random.default_rng(seed)
+    img = config.image
+    return {
+        "raster_high": jnp.asarray(r.integers(0, 256, (B, 58, img, img // 8), dtype=np.uint8)),
+        "raster_low": jnp.asarray(r.integers(0, 256, (B, 58, img, img // 8), dtype=np.uint8)),
+        "ego_past": jnp.asarray(r.normal(size=(B, 4, 7)), jnp.float32),
+        "target": jnp.asarray(np.cumsum(r.normal(size=(B, 80, 3)) * 0.3, axis=1), jnp.float32),
+        "target_valid": jnp.ones((B, 80), bool),
+    }
+
+
+apply = jax.jit(str2.apply, static_argnums=0)
+loss = jax.jit(str2.loss, static_argnums=0)
+generate = jax.jit(str2.generate, static_argnums=0)
+
+PROPOSALS = jnp.asarray(
+    np.cumsum(np.random.default_rng(1).normal(size=(16, 80, 3)) * 0.3, axis=1), jnp.float32
+)
+
+
+@pytest.fixture(scope="module", params=["cks", "cpks"])
+def model(request):
+    config = dataclasses.replace(TINY, sequence=request.param)
+    return config, str2.init(config, jax.random.key(0))
+
+
+def test_sequence_lengths_of_the_paper():
+    assert str2.ModelConfig(sequence="cks").seq_len == 873
+    assert str2.ModelConfig(sequence="cpks").seq_len == 1465
+    assert str2.ModelConfig().context_len == 788
+
+
+def test_output_shapes(model):
+    config, params = model
+    out = apply(config, params, make_batch(config), proposals=PROPOSALS)
+    assert out["trajectory"].shape == (B, 80, 3) and out["key_points"].shape == (B, 5, 2)
+    if config.sequence == "cpks":
+        assert out["proposal_logits"].shape == (B, 16) and out["proposal_choice"].shape == (B,)
+    assert out["moe"]["expert_counts"].shape == (config.layers, config.experts)
+    gen = generate(config, params, make_batch(config), proposals=PROPOSALS)
+    assert gen["trajectory"].shape == (B, 80, 3)
+
+
+def test_gradient_reaches_every_parameter(model):
+    config, params = model
+    batch = make_batch(config)
+    grads = jax.jit(jax.grad(lambda p: str2.loss(config, p, batch, proposals=PROPOSALS)[0]))(params)
+    flat = jax.tree_util.tree_leaves_with_path(grads)
+    dead = [jax.tree_util.keystr(k) for k, g in flat if not float(jnp.abs(g).max()) > 0]
+    assert not dead, dead
+    _, metrics = loss(config, params, batch, proposals=PROPOSALS)
+    parts = {"trajectory_xy", "trajectory_yaw", "key_points", "balance_loss", "z_loss"}
+    assert parts <= metrics.keys() and ("proposal" in metrics) == (config.sequence == "cpks")
+
+
+def test_logical_axes_match_the_parameters(model):
+    config, params = model
+    axes = str2.logical_axes(config)
+    assert jax.tree.structure(params) == jax.tree.structure(
+        axes, is_leaf=lambda x: isinstance(x, tuple)
+    )
+    pairs = zip(
+        jax.tree.leaves(params),
+        jax.tree.leaves(axes, is_leaf=lambda x: isinstance(x, tuple)),
+        strict=True,
+    )
+    for p, a in pairs:
+        assert len(a) == p.ndim and all(isinstance(n, str) for n in a)
+    expert = params["backbone"]["blocks"][0]["moe"]["w_gate"]
+    assert (
+        axes["backbone"]["blocks"][0]["moe"]["w_gate"][0] == "expert"
+        and expert.shape[0] == config.experts
+    )
+
+
+@pytest.mark.parametrize("strategy", ["capacity", "ragged"])
+def test_strategies_agree_on_the_whole_model(strategy):
+    config = dataclasses.replace(TINY, moe_strategy="dense")
+    params = str2.init(config, jax.random.key(3))
+    batch = make_batch(config, seed=4)
+
+    def run(cfg):
+        return jax.jit(jax.value_and_grad(lambda p: str2.loss(cfg, p, batch)[0]))(params)
+
+    l_ref, g_ref = run(config)
+    l, g = run(dataclasses.replace(config, moe_strategy=strategy))
+    np.testing.assert_allclose(l, l_ref, rtol=1e-5)
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(g), jax.tree.leaves(g_ref), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-6, err_msg=jax.tree_util.keystr(path))
+
+
+def test_backbone_is_causal():
+    config = TINY.backbone
+    params = transformer.init(config, jax.random.key(5))
+    x = jax.random.normal(jax.random.key(6), (1, 40, config.d))
+    h, _, _ = transformer.apply(params, x, config)
+    for j in (0, 17, 39):
+        x2 = x.at[:, j].add(3.0)
+        h2, _, _ = transformer.apply(params, x2, config)
+        np.testing.assert_array_equal(h2[:, :j], h[:, :j])
+        assert not np.allclose(h2[:, j], h[:, j])
+
+
+def test_teacher_forced_inputs_never_change_earlier_outputs():
+    config = dataclasses.replace(
+        TINY, sequence="cpks", capacity_factor=0.5
+    )  # a capacity that drops
+    params = str2.init(config, jax.random.key(0))
+    batch = make_batch(config)
+    a = apply(config, params, batch, proposals=PROPOSALS)
+    kp = batch["target"][:, jnp.array(str2.KEY_POINT_STEPS), :2]
+    b = apply(
+        config,
+        params,
+        batch,
+        proposals=PROPOSALS,
+        key_points=kp.at[:, 2].add(5.0),
+        proposal_choice=(a["proposal_choice"] + 3) % 16,
+    )
+    # the proposal logits are read before the chosen proposal and the key points are fed
+    np.testing.assert_array_equal(a["proposal_logits"], b["proposal_logits"])
+    # with the same proposal, changing key point 2's input leaves key points 0-2 (read at or
+    # before the position preceding its token) unchanged, and changes 3 and 4
+    c = apply(config, params, batch, proposals=PROPOSALS, key_points=kp.at[:, 2].add(5.0))
+    np.testing.assert_array_equal(a["key_points"][:, :3], c["key_points"][:, :3])
+    assert not np.allclose(a["key_points"][:, 3:], c["key_points"][:, 3:])
+
+
+def test_kv_cached_generate_equals_the_uncached_reference(model):
+    config, params = model
+    batch = make_batch(config, seed=7)
+    cached = generate(config, params, batch, proposals=PROPOSALS)
+    reference = jax.jit(str2.generate_uncached, static_argnums=0)(
+        config, params, batch, proposals=PROPOSALS
+    )
+    np.testing.assert_allclose(cached["key_points"], reference["key_points"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(cached["trajectory"], reference["trajectory"], rtol=1e-5, atol=1e-5)
+    if config.sequence == "cpks":
+        np.testing.assert_array_equal(cached["proposal_choice"], reference["proposal_choice"])
+
+
+def test_bfloat16_compute_keeps_f32_parameters():
+    config = dataclasses.replace(TINY, dtype="bfloat16")
+    params = str2.init(config, jax.random.key(0))
+    assert {p.dtype for p in jax.tree.leaves(params)} == {jnp.dtype("float32")}
+    total, metrics = loss(config, params, make_batch(config))
+    assert np.isfinite(float(total)) and metrics["trajectory_xy"].dtype == jnp.float32
+
+
+@pytest.mark.parametrize(
+    "name", ["moe-100m", "moe-800m", "moe-1b", "torch-ref-100m", "ladder-0", "ladder-6"]
+)
+@pytest.mark.parametrize("sequence", ["cks", "cpks"])
+def test_parameter_counts_match_the_formula(name, sequence):
+    config = sizes.get(name, sequence=sequence)
+    counted, closed = counting.counts(config), counting.formula(config)
+    for key in ("total", "active", "nonembed"):
+        assert counted[key] == closed[key], key
+    assert counted["total"] == counted["vit"] + counted["backbone"] + counted["heads"]
+    assert counted["active"] < counted["total"] and counted["nonembed"] < counted["total"]
+
+
+def test_paper_sizes_and_flops():
+    c = counting.counts(sizes.get("moe-800m"))
+    # 8 experts, top-2: the experts hold most parameters, a quarter of them active per token
+    assert 0.8e9 < c["total"] < 0.9e9 and 0.2e9 < c["active"] < 0.25e9
+    f = counting.flops_per_sample(sizes.get("moe-800m"))
+    # about 6 x active backbone parameters x tokens, plus attention and the ViT
+    approx = 6 * counting.counts(sizes.get("moe-800m"))["active_backbone"] * 873
+    assert approx < f["forward_backward"] < 2 * approx
+    with pytest.raises(KeyError, match="did you mean 'moe-800m'"):
+        sizes.get("moe-800")
+
+
+def test_bad_configs_are_named():
+    with pytest.raises(ValueError, match="sequence must be"):
+        str2.ModelConfig(sequence="ks")
+    with pytest.raises(ValueError, match="kv_heads"):
+        str2.ModelConfig(heads=4, kv_heads=3)
+    with pytest.raises(ValueError, match="needs `proposals`"):
+        config = dataclasses.replace(TINY, sequence="cpks")
+        str2.apply(config, str2.init(config, jax.random.key(0)), make_batch(config))
