@@ -109,3 +109,21 @@ def test_logical_axes_cover_every_parameter():
     assert axes.keys() == params.keys()
     for k, v in params.items():
         assert len(axes[k]) == v.ndim, k
+
+
+def test_index_dispatch_equals_the_mask_formulation_when_dropping():
+    """`capacity`'s scatter/gather path equals GShard's one-hot dispatch/combine einsums."""
+    cfg = moe.MoEConfig(embed=16, mlp=32, experts=4, top_k=2, capacity_factor=0.6)
+    params = moe.init(cfg, jax.random.key(4))
+    x = jax.random.normal(jax.random.key(5), (40, 16))
+    y, m = moe.apply(params, x, cfg)
+    r = moe.route_logits(x @ params["router"], 2)
+    dispatch, combine, dropped = moe.dispatch_masks(r, 40, cfg)
+    expert_in = jnp.einsum("tec,td->ecd", dispatch, x)
+    expert_out = jax.vmap(moe._swiglu)(
+        expert_in, params["w_gate"], params["w_up"], params["w_down"]
+    )
+    np.testing.assert_allclose(
+        y, jnp.einsum("tec,ecd->td", combine, expert_out), rtol=1e-5, atol=1e-6
+    )
+    assert float(m["dropped_fraction"]) == pytest.approx(float(dropped)) and float(dropped) > 0.1

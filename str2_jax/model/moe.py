@@ -128,32 +128,49 @@ def capacity_of(tokens: int, config: MoEConfig) -> int:
     return max(1, math.ceil(config.capacity_factor * tokens * config.top_k / config.experts))
 
 
+def slots(r: Routing, tokens: int, config: MoEConfig) -> tuple[jax.Array, jax.Array]:
+    """Each assignment's slot in its expert [T, k] and whether it fits the capacity [T, k].
+
+    Slots go to assignments in token order (causal: see the module docstring)."""
+    onehot = jax.nn.one_hot(r.experts, config.experts, dtype=jnp.int32)  # [T, k, E], token-major
+    position = (
+        jnp.cumsum(onehot.reshape(tokens * config.top_k, -1), axis=0).reshape(onehot.shape) - 1
+    )
+    position = (position * onehot).sum(-1)
+    return position, position < capacity_of(tokens, config)
+
+
 def dispatch_masks(
     r: Routing, tokens: int, config: MoEConfig
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Static-shape dispatch [T, E, C] (0/1), combine [T, E, C] (routing weights), dropped fraction.
-
-    An expert's slots go to assignments in token order (causal: see the module docstring)."""
-    E, k, C = config.experts, config.top_k, capacity_of(tokens, config)
-    onehot = jax.nn.one_hot(r.experts, E, dtype=jnp.int32)  # [T, k, E], token-major
-    position = jnp.cumsum(onehot.reshape(tokens * k, E), axis=0).reshape(tokens, k, E) - 1
-    position = (position * onehot).sum(-1)  # [T, k]: slot within the chosen expert
-    kept = position < C
+    """The dispatch as dense masks (the GShard formulation; `_capacity` computes the same with
+    indices): dispatch [T, E, C] (0/1), combine [T, E, C] (routing weights), dropped fraction."""
+    C = capacity_of(tokens, config)
+    position, kept = slots(r, tokens, config)
+    onehot = jax.nn.one_hot(r.experts, config.experts, dtype=jnp.float32)  # [T, k, E]
     slot = jax.nn.one_hot(
         jnp.where(kept, position, C), C, dtype=jnp.float32
     )  # [T, k, C]; dropped: 0
-    dispatch = jnp.einsum("tke,tkc->tec", onehot.astype(jnp.float32), slot)
-    combine = jnp.einsum("tke,tkc,tk->tec", onehot.astype(jnp.float32), slot, r.weights)
-    dropped = 1.0 - kept.sum() / (tokens * k)
-    return dispatch, combine, dropped.astype(jnp.float32)
+    dispatch = jnp.einsum("tke,tkc->tec", onehot, slot)
+    combine = jnp.einsum("tke,tkc,tk->tec", onehot, slot, r.weights)
+    return dispatch, combine, (1.0 - kept.sum() / kept.size).astype(jnp.float32)
 
 
 def _capacity(x, w, r: Routing, config: MoEConfig):
-    T = x.shape[0]
-    dispatch, combine, dropped = dispatch_masks(r, T, config)
-    expert_in = jnp.einsum("tec,td->ecd", dispatch.astype(x.dtype), x)  # [E, C, d]
-    expert_out = jax.vmap(_swiglu)(expert_in, w["w_gate"], w["w_up"], w["w_down"])  # [E, C, d]
-    return jnp.einsum("tec,ecd->td", combine.astype(x.dtype), expert_out), dropped
+    """Scatter the kept assignments into a static [E, C, d] buffer, run the experts, gather back:
+    O(T k d) data movement (the one-hot einsums of `dispatch_masks` would cost O(T^2 d))."""
+    T, d = x.shape
+    E, k, C = config.experts, config.top_k, capacity_of(T, config)
+    position, kept = slots(r, T, config)
+    flat = jnp.where(kept, r.experts * C + position, E * C)  # [T, k]; dropped -> a spare row
+    token = jnp.broadcast_to(jnp.arange(T)[:, None], (T, k))
+    buffer = jnp.zeros((E * C + 1, d), x.dtype).at[flat.reshape(-1)].add(x[token.reshape(-1)])
+    expert_in = buffer[: E * C].reshape(E, C, d)
+    expert_out = jax.vmap(_swiglu)(expert_in, w["w_gate"], w["w_up"], w["w_down"]).reshape(E * C, d)
+    expert_out = jnp.concatenate([expert_out, jnp.zeros((1, d), expert_out.dtype)])
+    gate = (r.weights * kept).astype(x.dtype)  # [T, k]
+    y = (expert_out[flat] * gate[..., None]).sum(axis=1)
+    return y, (1.0 - kept.sum() / kept.size).astype(jnp.float32)
 
 
 def _ragged(x, w, r: Routing, config: MoEConfig):
