@@ -199,3 +199,24 @@ def test_bad_configs_are_named():
     with pytest.raises(ValueError, match="needs `proposals`"):
         config = dataclasses.replace(TINY, sequence="cpks")
         str2.apply(config, str2.init(config, jax.random.key(0)), make_batch(config))
+
+
+def test_shared_channel_patch_embedding_equals_full_frame_images():
+    """The context embeds the 26 shared map channels once per canvas; the result must equal
+    running the ViT on the 4 full 34-channel frame images."""
+    from str2_jax.data import raster
+    from str2_jax.model import vit
+
+    config = TINY
+    params = str2.init(config, jax.random.key(0))
+    batch = make_batch(config)
+    frames = raster.frame_images(batch["raster_high"])  # [B, F, H, W, 34]
+    full = vit.apply(params["vit"], frames.reshape(-1, *frames.shape[2:]), config.vit)
+    planes = raster.unpack(batch["raster_high"], config.image)
+    shared = planes[:, : raster.MAP_CHANNELS]
+    per_frame = planes[:, raster.MAP_CHANNELS :].reshape(
+        B, config.frames, raster.AGENT_CHANNELS, config.image, config.image
+    )
+    tokens = vit.embed_shared(params["vit"], shared, per_frame, config.vit)
+    factored = vit.encode(params["vit"], tokens.reshape(-1, *tokens.shape[2:]))
+    np.testing.assert_allclose(factored, full, rtol=1e-5, atol=1e-5)

@@ -170,15 +170,24 @@ def logical_axes(config: ModelConfig) -> dict:
 
 # ---------------------------------------------------------------------- sequence pieces
 def _context(params: dict, batch: dict, config: ModelConfig, dtype) -> jax.Array:
-    """[B, F (P + 1), d]: per frame, the patch tokens then the ego-state token."""
-    high = raster.frame_images(batch["raster_high"])  # [B, F, H, W, 34] bool
-    low = raster.frame_images(batch["raster_low"])
-    B, F = high.shape[:2]
-    images = jnp.stack([high, low], axis=2).reshape(B * F * 2, *high.shape[2:])
-    feats = vit.apply(params["vit"], images, config.vit, dtype)  # [B F 2, P, w]
-    P = feats.shape[1]
+    """[B, F (P + 1), d]: per frame, the patch tokens then the ego-state token.
+
+    The rasters arrive as the 58 distinct channels; the 26 map channels shared by the frames are
+    patch-embedded once per canvas (`vit.embed_shared`), the frame images are never built."""
+    planes = [
+        raster.unpack(batch[k], batch[k].shape[-1] * 8) for k in ("raster_high", "raster_low")
+    ]
+    planes = jnp.stack(planes, axis=1)  # [B, 2, 58, H, W] bool
+    B, _, _, H, W = planes.shape
+    F = config.frames
+    planes = planes.reshape(B * 2, raster.DISTINCT, H, W)
+    shared = planes[:, : raster.MAP_CHANNELS]
+    per_frame = planes[:, raster.MAP_CHANNELS :].reshape(B * 2, F, raster.AGENT_CHANNELS, H, W)
+    tokens = vit.embed_shared(params["vit"], shared, per_frame, config.vit, dtype)  # [B 2, F, P, w]
+    P = tokens.shape[2]
+    feats = vit.encode(params["vit"], tokens.reshape(B * 2 * F, P, -1))
     feats = (
-        feats.reshape(B, F, 2, P, -1).transpose(0, 1, 3, 2, 4).reshape(B, F, P, -1)
+        feats.reshape(B, 2, F, P, -1).transpose(0, 2, 3, 1, 4).reshape(B, F, P, -1)
     )  # [high | low]
     if "patch_proj" in params:
         feats = layers.dense(params["patch_proj"], feats)

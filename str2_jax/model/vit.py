@@ -78,8 +78,44 @@ def patchify(images: jax.Array, patch: int) -> jax.Array:
 
 def apply(params: dict, images: jax.Array, config: ViTConfig, dtype=jnp.float32) -> jax.Array:
     """Frame images [N, H, W, C] (bool or float) -> patch features [N, P, width]."""
-    x = layers.dense(params["patch_embed"], patchify(images.astype(dtype), config.patch))
-    x = x + params["pos_embed"].astype(dtype)
+    return encode(
+        params, layers.dense(params["patch_embed"], patchify(images.astype(dtype), config.patch))
+    )
+
+
+def embed_shared(
+    params: dict, shared: jax.Array, per_frame: jax.Array, config: ViTConfig, dtype=jnp.float32
+) -> jax.Array:
+    """Patch embeddings [N, F, P, width] of F frame images whose first Cs channels are the same in
+    every frame: `shared` [N, Cs, H, W] and `per_frame` [N, F, Cf, H, W], Cs + Cf = C (channels first).
+
+    The patch embedding is linear, so the shared channels are embedded once and added to each
+    frame's own: identical to embedding the F full frame images (`apply`), with (Cs + F Cf) / (F C)
+    of the work and without building the frame images.
+    """
+    N, F, Cf, H, W = per_frame.shape
+    Cs, p = shared.shape[1], config.patch
+    kernel = params["patch_embed"]["kernel"].reshape(p, p, Cs + Cf, -1).astype(dtype)
+    k_shared = kernel[:, :, :Cs].reshape(p * p * Cs, -1)
+    k_frame = kernel[:, :, Cs:].reshape(p * p * Cf, -1)
+    shared_emb = _patchify_channels_first(shared.astype(dtype), p) @ k_shared  # [N, P, w]
+    frame_emb = (
+        _patchify_channels_first(per_frame.reshape(N * F, Cf, H, W).astype(dtype), p) @ k_frame
+    )
+    frame_emb = frame_emb.reshape(N, F, *frame_emb.shape[1:])
+    return shared_emb[:, None] + frame_emb + params["patch_embed"]["bias"].astype(dtype)
+
+
+def _patchify_channels_first(x: jax.Array, patch: int) -> jax.Array:
+    """[N, C, H, W] -> [N, P, p p C] in `patchify`'s (row, col, channel) order."""
+    N, C, H, W = x.shape
+    x = x.reshape(N, C, H // patch, patch, W // patch, patch).transpose(0, 2, 4, 3, 5, 1)
+    return x.reshape(N, (H // patch) * (W // patch), patch * patch * C)
+
+
+def encode(params: dict, tokens: jax.Array) -> jax.Array:
+    """Patch embeddings [N, P, width] -> + position table -> blocks -> LayerNorm -> [N, P, width]."""
+    x = tokens + params["pos_embed"].astype(tokens.dtype)
     for b in params["blocks"]:
         h, _ = attention.apply(
             b["attn"], layers.layer_norm(b["norm1"], x), causal=False, rope_theta=None
