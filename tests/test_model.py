@@ -220,3 +220,24 @@ def test_shared_channel_patch_embedding_equals_full_frame_images():
     tokens = vit.embed_shared(params["vit"], shared, per_frame, config.vit)
     factored = vit.encode(params["vit"], tokens.reshape(-1, *tokens.shape[2:]))
     np.testing.assert_allclose(factored, full, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("T", [100, 300])
+def test_blockwise_causal_attention_equals_dense(T):
+    from str2_jax.model import attention
+
+    p = attention.init(jax.random.key(0), 32, 4, 2, 8)
+    x = jax.random.normal(jax.random.key(1), (2, T, 32))
+
+    def run(block):
+        return jax.value_and_grad(
+            lambda p, x: jnp.sum(attention.apply(p, x, block=block)[0] ** 2), argnums=(0, 1)
+        )(p, x)
+
+    (v_ref, g_ref), (v, g) = run(None), run(64)
+    np.testing.assert_allclose(v, v_ref, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    y_ref, _ = attention.apply(p, x, block=None)
+    y, _ = attention.apply(p, x, block=64)
+    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-6)

@@ -63,6 +63,7 @@ class ModelConfig:
     z_coef: float = 0.0
     dtype: str = "float32"  # compute dtype; parameters stay f32
     attention_impl: str | None = None
+    attention_block: int | None = 128  # blockwise causal attention (None: one dense pass)
     rope_theta: float = 10_000.0
 
     def __post_init__(self):
@@ -106,6 +107,7 @@ class ModelConfig:
             m,
             self.rope_theta,
             self.attention_impl,
+            self.attention_block,
         )
 
     @property

@@ -25,6 +25,7 @@ class BackboneConfig:
     moe: moe.MoEConfig
     rope_theta: float = 10_000.0
     attention_impl: str | None = None  # jax.nn.dot_product_attention implementation
+    attention_block: int | None = 128  # query block of the blockwise causal path (None: dense)
 
     @property
     def head_dim(self) -> int:
@@ -84,6 +85,7 @@ def apply(
             index=index,
             implementation=config.attention_impl,
             rope_theta=config.rope_theta,
+            block=config.attention_block,
         )
         new_cache.append(c)
         x = x + h
