@@ -241,3 +241,17 @@ def test_blockwise_causal_attention_equals_dense(T):
     y_ref, _ = attention.apply(p, x, block=None)
     y, _ = attention.apply(p, x, block=64)
     np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-6)
+
+
+def test_model_config_file_round_trips():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "model_config", Path(__file__).parents[1] / "configs/model.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    cfg = module.get_config("moe-800m,cpks")
+    model = str2.ModelConfig(**cfg.to_dict())
+    assert model == sizes.get("moe-800m", sequence="cpks") and model.seq_len == 1465
