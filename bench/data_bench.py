@@ -16,7 +16,6 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[var] = "1"
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import shutil  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -25,6 +24,8 @@ from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from machine import describe  # noqa: E402
 
 from str2_jax.data import cache  # noqa: E402
 from str2_jax.data.cache_source import ScenarioCache  # noqa: E402
@@ -42,18 +43,6 @@ def best(fn, repeats: int) -> float:
     return min(times)
 
 
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}; {os.cpu_count()} cores visible, pinned to 1; Python {platform.python_version()}"
-
-
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--scenarios", type=int, default=256)
@@ -61,7 +50,7 @@ def main() -> None:
     a = p.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-    print(f"machine: {machine()}")
+    print(describe("pinned to 1 core"))
     rows = []
 
     def report(name, n, seconds, unit="scenarios/s"):

@@ -13,8 +13,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -24,10 +22,11 @@ sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+from machine import describe  # noqa: E402
 
 from str2_jax.model import moe, sizes, str2  # noqa: E402
 from str2_jax.model import params as counting  # noqa: E402
+from str2_jax.model.str2 import example_batch  # noqa: E402
 
 TORCH_SAMPLES_PER_S = {
     "torch-ref-d64": 10.7,
@@ -49,35 +48,13 @@ def timed(fn, *args, steps: int) -> float:
     return best
 
 
-def batch_for(config: str2.ModelConfig, B: int, seed: int = 0) -> dict:
-    r = np.random.default_rng(seed)
-    img = config.image
-    return {
-        "raster_high": jnp.asarray(r.integers(0, 256, (B, 58, img, img // 8), dtype=np.uint8)),
-        "raster_low": jnp.asarray(r.integers(0, 256, (B, 58, img, img // 8), dtype=np.uint8)),
-        "ego_past": jnp.asarray(r.normal(size=(B, 4, 7)), jnp.float32),
-        "target": jnp.asarray(np.cumsum(r.normal(size=(B, 80, 3)) * 0.3, axis=1), jnp.float32),
-        "target_valid": jnp.ones((B, 80), bool),
-    }
-
-
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--sizes", default=",".join(TORCH_SAMPLES_PER_S))
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--tokens", type=int, default=4096)
     a = p.parse_args()
-    cpu = next(
-        (
-            ln.split(":", 1)[1].strip()
-            for ln in Path("/proc/cpuinfo").read_text().splitlines()
-            if ln.startswith("model name")
-        ),
-        platform.machine(),
-    )
-    print(
-        f"machine: {cpu}; {os.cpu_count()} cores; jax {jax.__version__} on {jax.devices()[0].platform}"
-    )
+    print(describe(f"jax {jax.__version__} on {jax.devices()[0].platform}"))
 
     # 1. MoE FFN vs dense SwiGLU with the same active FLOPs
     d, h, T = 256, 1024, a.tokens
@@ -106,7 +83,7 @@ def main() -> None:
     # 2. generate: cached vs uncached
     cfg = sizes.get("ladder-2")
     params = str2.init(cfg, jax.random.key(0))
-    b1 = batch_for(cfg, 1)
+    b1 = example_batch(cfg, 1)
     cached = jax.jit(str2.generate, static_argnums=0)
     uncached = jax.jit(str2.generate_uncached, static_argnums=0)
     t_c = timed(cached, cfg, params, b1, steps=a.steps)
@@ -124,7 +101,7 @@ def main() -> None:
         cfg = sizes.get(name)
         B = BATCH.get(name, 8)
         params = str2.init(cfg, jax.random.key(0))
-        batch = batch_for(cfg, B)
+        batch = example_batch(cfg, B)
         step = jax.jit(jax.value_and_grad(lambda prm, bt, cfg=cfg: str2.loss(cfg, prm, bt)[0]))
         t = timed(step, params, batch, steps=a.steps)
         rate = B / t

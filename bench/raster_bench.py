@@ -20,7 +20,6 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[var] = "1"
 
 import argparse  # noqa: E402
-import platform  # noqa: E402
 import shutil  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -31,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import cv2  # noqa: E402
+from machine import describe  # noqa: E402
 
 from str2_jax.data import cache, pipeline, raster  # noqa: E402
 from str2_jax.data.raster_reference import rasterize_frames  # noqa: E402
@@ -72,17 +72,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--batches", type=int, default=12)
     a = p.parse_args()
-    cpu = next(
-        (
-            ln.split(":", 1)[1].strip()
-            for ln in Path("/proc/cpuinfo").read_text().splitlines()
-            if ln.startswith("model name")
-        ),
-        platform.machine(),
-    )
-    print(
-        f"machine: {cpu}; {os.cpu_count()} cores; Python {platform.python_version()}; OpenCV {cv2.__version__}"
-    )
+    print(describe(f"OpenCV {cv2.__version__}"))
 
     all_cores = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {min(all_cores)})

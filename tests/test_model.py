@@ -15,15 +15,7 @@ B = 2
 
 
 def make_batch(config, seed=0):
-    r = np.random.default_rng(seed)
-    img = config.image
-    return {
-        "raster_high": jnp.asarray(r.integers(0, 256, (B, 58, img, img // 8), dtype=np.uint8)),
-        "raster_low": jnp.asarray(r.integers(0, 256, (B, 58, img, img // 8), dtype=np.uint8)),
-        "ego_past": jnp.asarray(r.normal(size=(B, 4, 7)), jnp.float32),
-        "target": jnp.asarray(np.cumsum(r.normal(size=(B, 80, 3)) * 0.3, axis=1), jnp.float32),
-        "target_valid": jnp.ones((B, 80), bool),
-    }
+    return str2.example_batch(config, B, seed)
 
 
 apply = jax.jit(str2.apply, static_argnums=0)

@@ -400,6 +400,26 @@ def generate_uncached(
     )
 
 
+def example_batch(config: ModelConfig, batch_size: int, seed: int = 0) -> dict[str, jax.Array]:
+    """A random batch in the pipeline's format (random raster bits, a random-walk target), for
+    tests and benchmarks: rasters [B, 58, image, image / 8] uint8, ego_past [B, 4, 7], target [B, 80, 3]."""
+    import numpy as np
+
+    r = np.random.default_rng(seed)
+    shape = (batch_size, raster.DISTINCT, config.image, config.image // 8)
+    return {
+        "raster_high": jnp.asarray(r.integers(0, 256, shape, dtype=np.uint8)),
+        "raster_low": jnp.asarray(r.integers(0, 256, shape, dtype=np.uint8)),
+        "ego_past": jnp.asarray(
+            r.normal(size=(batch_size, config.frames, EGO_FEATURES)), jnp.float32
+        ),
+        "target": jnp.asarray(
+            np.cumsum(r.normal(size=(batch_size, FUTURE, 3)) * 0.3, axis=1), jnp.float32
+        ),
+        "target_valid": jnp.ones((batch_size, FUTURE), bool),
+    }
+
+
 @dataclasses.dataclass(frozen=True)
 class STR2:
     """The model as an object of pure methods bound to a config (what Flax's Module.init/apply are)."""
