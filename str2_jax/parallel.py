@@ -1,0 +1,119 @@
+"""The device mesh and the one table that maps logical axis names to mesh axes (MaxText style).
+
+Mesh axes: `data` (batch), `fsdp` (batch, and the weights' embed dimension: ZeRO-3-style sharding that
+XLA all-gathers under jit), `expert` (MoE experts), `tensor` (MLP width and attention heads).
+Parameters get their shardings from `str2.logical_axes(config)` through `RULES`; a dimension that
+the mesh axis does not divide stays replicated (tiny models on big meshes), so every config runs on
+every mesh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+MESH_AXES = ("data", "fsdp", "expert", "tensor")
+BATCH_AXES = ("data", "fsdp")
+
+#: logical axis -> mesh axes (tried in order; each mesh axis is used once per array)
+RULES: dict[str, tuple[str, ...]] = {
+    "batch": BATCH_AXES,
+    "expert": ("expert",),
+    "embed": ("fsdp",),
+    "mlp": ("tensor",),
+    "heads": ("tensor",),
+    "kv_heads": ("tensor",),
+    "head_dim": (),
+    "vit_embed": ("fsdp",),
+    "vit_mlp": ("tensor",),
+    "vit_heads": ("tensor",),
+    "vit_kv_heads": ("tensor",),
+    "vit_head_dim": (),
+    "vit_patches": (),
+    "patch": (),
+    "ego_state": (),
+    "point": (),
+    "trajectory": (),
+    "out": (),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+    """Mesh axis sizes; `data=-1` takes whatever devices the other axes leave."""
+
+    data: int = -1
+    fsdp: int = 1
+    expert: int = 1
+    tensor: int = 1
+
+    def shape(self, devices: int) -> dict[str, int]:
+        sizes = dataclasses.asdict(self)
+        fixed = math.prod(v for k, v in sizes.items() if k != "data")
+        if sizes["data"] == -1:
+            if devices % fixed:
+                raise ValueError(
+                    f"mesh {self._describe(sizes)} cannot be filled: {devices} devices are not a multiple of {fixed}"
+                )
+            sizes["data"] = devices // fixed
+        if any(v < 1 for v in sizes.values()):
+            raise ValueError(f"mesh axis sizes must be positive: {sizes}")
+        need = math.prod(sizes.values())
+        if need != devices:
+            raise ValueError(f"mesh {self._describe(sizes)} needs {need} devices, found {devices}")
+        return sizes
+
+    @staticmethod
+    def _describe(sizes: dict[str, int]) -> str:
+        return " x ".join(f"{k}={v}" for k, v in sizes.items() if v != 1) or "1"
+
+
+def make_mesh(config: MeshConfig = MeshConfig(), devices: list | None = None) -> Mesh:
+    """A mesh over `devices` (default: all) with axes MESH_AXES, sized by `config`."""
+    devices = list(jax.devices() if devices is None else devices)
+    sizes = config.shape(len(devices))
+    types = (jax.sharding.AxisType.Auto,) * len(MESH_AXES)
+    return jax.make_mesh(
+        tuple(sizes[a] for a in MESH_AXES), MESH_AXES, axis_types=types, devices=devices
+    )
+
+
+def spec_for(
+    logical: tuple[str, ...], shape: tuple[int, ...], mesh: Mesh, rules: dict = RULES
+) -> P:
+    """The PartitionSpec of an array with these logical axes: each dimension takes the first of its
+    rule's mesh axes that is unused, larger than 1 and divides it; otherwise it is replicated."""
+    used: set[str] = set()
+    out = []
+    for name, size in zip(logical, shape, strict=True):
+        if name not in rules:
+            raise KeyError(f"no sharding rule for logical axis {name!r}; add it to parallel.RULES")
+        chosen = None
+        for axis in rules[name]:
+            n = mesh.shape[axis]
+            if axis not in used and n > 1 and size % n == 0:
+                chosen = axis
+                used.add(axis)
+                break
+        out.append(chosen)
+    return P(*out)
+
+
+def param_shardings(axes_tree, shapes_tree, mesh: Mesh, rules: dict = RULES):
+    """NamedShardings for a params tree, from its logical axes tree (same structure)."""
+    is_axes = lambda x: isinstance(x, tuple) and all(isinstance(a, str) for a in x)  # noqa: E731
+    return jax.tree.map(
+        lambda a, s: NamedSharding(mesh, spec_for(a, s.shape, mesh, rules)),
+        axes_tree,
+        shapes_tree,
+        is_leaf=is_axes,
+    )
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    """Batch arrays: the leading dimension split over the data and fsdp axes."""
+    return NamedSharding(mesh, P(BATCH_AXES))

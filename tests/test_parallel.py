@@ -1,0 +1,75 @@
+"""The mesh, the logical-axis rules, and sharded == unsharded on 8 fake CPU devices (GSPMD)."""
+
+import jax
+import numpy as np
+import pytest
+
+from str2_jax import parallel
+from str2_jax.model import str2
+
+TINY = str2.ModelConfig(image=32, capacity_factor=8.0, vit_width=32, vit_heads=4)
+
+
+def test_impossible_meshes_are_named():
+    with pytest.raises(ValueError, match="mesh data=2 x expert=4 needs 8 devices, found 4"):
+        parallel.make_mesh(parallel.MeshConfig(data=2, expert=4), jax.devices()[:4])
+    with pytest.raises(ValueError, match="cannot be filled: 8 devices are not a multiple of 3"):
+        parallel.make_mesh(parallel.MeshConfig(expert=3))
+    mesh = parallel.make_mesh(parallel.MeshConfig(fsdp=2, expert=4))
+    assert dict(mesh.shape) == {"data": 1, "fsdp": 2, "expert": 4, "tensor": 1}
+
+
+def test_unknown_logical_axis_is_named():
+    mesh = parallel.make_mesh()
+    with pytest.raises(KeyError, match="no sharding rule for logical axis 'layers'"):
+        parallel.spec_for(("layers", "embed"), (2, 8), mesh)
+
+
+def test_expert_weights_are_sharded_over_the_expert_axis():
+    mesh = parallel.make_mesh(parallel.MeshConfig(data=2, expert=4))
+    params = str2.init(TINY, jax.random.key(0))
+    shardings = parallel.param_shardings(str2.logical_axes(TINY), params, mesh)
+    placed = jax.device_put(params, shardings)
+    w = placed["backbone"]["blocks"][0]["moe"]["w_gate"]  # [E, d, h]
+    assert w.sharding.spec[0] == "expert"
+    assert {s.data.shape[0] for s in w.addressable_shards} == {
+        TINY.experts // 4
+    }  # 1/4 of the experts each
+    router = placed["backbone"]["blocks"][0]["moe"]["router"]  # [d, E]
+    assert router.sharding.spec == jax.sharding.PartitionSpec(None, "expert")
+
+
+@pytest.mark.parametrize(
+    "shape", [dict(data=8), dict(data=2, expert=4), dict(data=1, expert=8), dict(fsdp=2, expert=4)]
+)
+def test_sharded_loss_and_gradients_equal_one_device(shape):
+    config = TINY
+    params = str2.init(config, jax.random.key(0))
+    batch = str2.example_batch(config, 8, seed=1)
+
+    def grad_fn(p, b):
+        return jax.value_and_grad(lambda p: str2.loss(config, p, b)[0])(p)
+
+    loss_ref, grads_ref = jax.jit(grad_fn)(params, batch)
+    mesh = parallel.make_mesh(parallel.MeshConfig(**shape))
+    p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
+    b_sh = jax.tree.map(lambda _: parallel.batch_sharding(mesh), batch)
+    sharded = jax.jit(grad_fn, in_shardings=(p_sh, b_sh), out_shardings=(None, p_sh))
+    loss, grads = sharded(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
+    np.testing.assert_allclose(loss, loss_ref, rtol=1e-5)
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(grads), jax.tree.leaves(grads_ref), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+    expert = grads["backbone"]["blocks"][0]["moe"]["w_up"]
+    if shape.get("expert", 1) > 1:
+        assert expert.sharding.spec[0] == "expert"
+
+
+def test_tiny_dimensions_stay_replicated():
+    mesh = parallel.make_mesh(parallel.MeshConfig(fsdp=8))
+    spec = parallel.spec_for(("embed", "mlp"), (12, 16), mesh)  # 12 is not divisible by 8
+    assert spec == jax.sharding.PartitionSpec(None, None)
+    assert parallel.spec_for(("embed", "mlp"), (16, 16), mesh) == jax.sharding.PartitionSpec(
+        "fsdp", None
+    )
