@@ -1,7 +1,8 @@
 """The device mesh and the one table that maps logical axis names to mesh axes (MaxText style).
 
 Mesh axes: `data` (batch), `fsdp` (batch, and the weights' embed dimension: ZeRO-3-style sharding that
-XLA all-gathers under jit), `expert` (MoE experts), `tensor` (MLP width and attention heads).
+XLA all-gathers under jit), `expert` (MoE experts, and the batch: each expert-axis device brings its
+own tokens to the all_to_all), `tensor` (MLP width and attention heads).
 Parameters get their shardings from `str2.logical_axes(config)` through `RULES`; a dimension that
 the mesh axis does not divide stays replicated (tiny models on big meshes), so every config runs on
 every mesh.
@@ -17,7 +18,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 MESH_AXES = ("data", "fsdp", "expert", "tensor")
-BATCH_AXES = ("data", "fsdp")
+BATCH_AXES = ("data", "fsdp", "expert")  # expert parallelism shards tokens over the expert axis too
 
 #: logical axis -> mesh axes (tried in order; each mesh axis is used once per array)
 RULES: dict[str, tuple[str, ...]] = {
@@ -115,5 +116,5 @@ def param_shardings(axes_tree, shapes_tree, mesh: Mesh, rules: dict = RULES):
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:
-    """Batch arrays: the leading dimension split over the data and fsdp axes."""
+    """Batch arrays: the leading dimension split over the data, fsdp and expert axes."""
     return NamedSharding(mesh, P(BATCH_AXES))

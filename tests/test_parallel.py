@@ -73,3 +73,34 @@ def test_tiny_dimensions_stay_replicated():
     assert parallel.spec_for(("embed", "mlp"), (16, 16), mesh) == jax.sharding.PartitionSpec(
         "fsdp", None
     )
+
+
+@pytest.mark.parametrize("capacity_factor", [8.0, 0.75])  # nothing dropped / tokens dropped
+def test_expert_parallel_model_equals_one_device(capacity_factor):
+    """The whole model with its experts expert-parallel (shard_map + all_to_all over `expert`) equals
+    the single-device model with the same capacity groups (one group per token shard)."""
+    import dataclasses
+
+    config = dataclasses.replace(TINY, capacity_factor=capacity_factor, moe_groups=8)
+    params = str2.init(config, jax.random.key(0))
+    batch = str2.example_batch(config, 8, seed=2)
+    mesh = parallel.make_mesh(parallel.MeshConfig(data=2, expert=4))
+
+    def grad_fn(p, b, mesh=None):
+        return jax.value_and_grad(lambda p: str2.loss(config, p, b, mesh=mesh), has_aux=True)(p)
+
+    (loss_ref, m_ref), grads_ref = jax.jit(grad_fn)(params, batch)
+    p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
+    b_sh = jax.tree.map(lambda _: parallel.batch_sharding(mesh), batch)
+    ep = jax.jit(lambda p, b: grad_fn(p, b, mesh), in_shardings=(p_sh, b_sh))
+    (loss, m), grads = ep(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
+    np.testing.assert_allclose(loss, loss_ref, rtol=1e-5)
+    np.testing.assert_allclose(m["dropped_fraction"], m_ref["dropped_fraction"], atol=1e-7)
+    if capacity_factor < 1:
+        assert float(m["dropped_fraction"]) > 0.01
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(grads), jax.tree.leaves(grads_ref), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+    hlo = ep.lower(jax.device_put(params, p_sh), jax.device_put(batch, b_sh)).compile().as_text()
+    assert "all-to-all" in hlo

@@ -34,6 +34,9 @@ class MoEConfig:
     top_k: int = 2
     strategy: str = "capacity"  # dense | capacity | ragged
     capacity_factor: float = 1.25
+    groups: int = (
+        1  # capacity: tokens split into this many contiguous groups, C per expert per group
+    )
     dtype: str = "float32"  # compute dtype of the experts; routing is always f32
 
 
@@ -132,12 +135,15 @@ def slots(r: Routing, tokens: int, config: MoEConfig) -> tuple[jax.Array, jax.Ar
     """Each assignment's slot in its expert [T, k] and whether it fits the capacity [T, k].
 
     Slots go to assignments in token order (causal: see the module docstring)."""
-    onehot = jax.nn.one_hot(r.experts, config.experts, dtype=jnp.int32)  # [T, k, E], token-major
-    position = (
-        jnp.cumsum(onehot.reshape(tokens * config.top_k, -1), axis=0).reshape(onehot.shape) - 1
-    )
+    return slots_of(r.experts, capacity_of(tokens, config), config.experts)
+
+
+def slots_of(experts: jax.Array, capacity: int, num_experts: int) -> tuple[jax.Array, jax.Array]:
+    """`slots` for expert choices [T, k] and a capacity C."""
+    onehot = jax.nn.one_hot(experts, num_experts, dtype=jnp.int32)  # [T, k, E], token-major
+    position = jnp.cumsum(onehot.reshape(-1, num_experts), axis=0).reshape(onehot.shape) - 1
     position = (position * onehot).sum(-1)
-    return position, position < capacity_of(tokens, config)
+    return position, position < capacity
 
 
 def dispatch_masks(
@@ -157,20 +163,49 @@ def dispatch_masks(
 
 
 def _capacity(x, w, r: Routing, config: MoEConfig):
-    """Scatter the kept assignments into a static [E, C, d] buffer, run the experts, gather back:
-    O(T k d) data movement (the one-hot einsums of `dispatch_masks` would cost O(T^2 d))."""
+    """Scatter the kept assignments into a static [E, C, d] buffer per group, run the experts on all
+    groups' slots, gather back: O(T k d) data movement (the one-hot einsums of `dispatch_masks`
+    would cost O(T^2 d)). Groups are what expert parallelism shards over (moe_ep.py)."""
     T, d = x.shape
-    E, k, C = config.experts, config.top_k, capacity_of(T, config)
-    position, kept = slots(r, T, config)
-    flat = jnp.where(kept, r.experts * C + position, E * C)  # [T, k]; dropped -> a spare row
+    G = config.groups
+    if T % G:
+        raise ValueError(f"{T} tokens do not split into {G} MoE groups")
+    Tg, E, k = T // G, config.experts, config.top_k
+    C = capacity_of(Tg, config)
+    experts, gates = r.experts.reshape(G, Tg, k), r.weights.reshape(G, Tg, k)
+    buffers, flat, kept = jax.vmap(lambda xg, eg: scatter_to_slots(xg, eg, C, E))(
+        x.reshape(G, Tg, d), experts
+    )
+    expert_in = buffers.transpose(1, 0, 2, 3).reshape(E, G * C, d)  # [E, G C, d]
+    expert_out = jax.vmap(_swiglu)(expert_in, w["w_gate"], w["w_up"], w["w_down"])
+    expert_out = expert_out.reshape(E, G, C, d).transpose(1, 0, 2, 3)  # [G, E, C, d]
+    y = jax.vmap(gather_from_slots)(expert_out, flat, (gates * kept).astype(x.dtype))
+    return y.reshape(T, d), (1.0 - kept.sum() / kept.size).astype(jnp.float32)
+
+
+def scatter_to_slots(x: jax.Array, experts: jax.Array, capacity: int, num_experts: int):
+    """One group's tokens x [T, d] with choices [T, k] -> (buffer [E, C, d], flat slot [T, k]
+    (E C for dropped), kept [T, k])."""
+    T, d = x.shape
+    k = experts.shape[1]
+    position, kept = slots_of(experts, capacity, num_experts)
+    flat = jnp.where(
+        kept, experts * capacity + position, num_experts * capacity
+    )  # dropped -> spare row
     token = jnp.broadcast_to(jnp.arange(T)[:, None], (T, k))
-    buffer = jnp.zeros((E * C + 1, d), x.dtype).at[flat.reshape(-1)].add(x[token.reshape(-1)])
-    expert_in = buffer[: E * C].reshape(E, C, d)
-    expert_out = jax.vmap(_swiglu)(expert_in, w["w_gate"], w["w_up"], w["w_down"]).reshape(E * C, d)
-    expert_out = jnp.concatenate([expert_out, jnp.zeros((1, d), expert_out.dtype)])
-    gate = (r.weights * kept).astype(x.dtype)  # [T, k]
-    y = (expert_out[flat] * gate[..., None]).sum(axis=1)
-    return y, (1.0 - kept.sum() / kept.size).astype(jnp.float32)
+    buffer = (
+        jnp.zeros((num_experts * capacity + 1, d), x.dtype)
+        .at[flat.reshape(-1)]
+        .add(x[token.reshape(-1)])
+    )
+    return buffer[:-1].reshape(num_experts, capacity, d), flat, kept
+
+
+def gather_from_slots(expert_out: jax.Array, flat: jax.Array, gate: jax.Array) -> jax.Array:
+    """One group's expert outputs [E, C, d] back to its tokens: sum over k of gate [T, k] x slot."""
+    d = expert_out.shape[-1]
+    rows = jnp.concatenate([expert_out.reshape(-1, d), jnp.zeros((1, d), expert_out.dtype)])
+    return (rows[flat] * gate[..., None]).sum(axis=1)
 
 
 def _ragged(x, w, r: Routing, config: MoEConfig):

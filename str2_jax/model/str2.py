@@ -49,6 +49,9 @@ class ModelConfig:
     top_k: int = 2
     moe_strategy: str = "capacity"  # dense | capacity | ragged
     capacity_factor: float = 1.25
+    moe_groups: int = (
+        1  # capacity groups of whole samples; = the token shards under expert parallelism
+    )
     vit_width: int = 32
     vit_depth: int = 2
     vit_heads: int = 4
@@ -91,13 +94,14 @@ class ModelConfig:
     @property
     def backbone(self) -> transformer.BackboneConfig:
         m = moe.MoEConfig(
-            self.d_model,
-            self.mlp,
-            self.experts,
-            self.top_k,
-            self.moe_strategy,
-            self.capacity_factor,
-            self.dtype,
+            embed=self.d_model,
+            mlp=self.mlp,
+            experts=self.experts,
+            top_k=self.top_k,
+            strategy=self.moe_strategy,
+            capacity_factor=self.capacity_factor,
+            groups=self.moe_groups,
+            dtype=self.dtype,
         )
         return transformer.BackboneConfig(
             self.d_model,
@@ -226,6 +230,7 @@ def apply(
     proposals: jax.Array | None = None,
     key_points: jax.Array | None = None,
     proposal_choice: jax.Array | None = None,
+    mesh=None,
 ) -> dict[str, jax.Array]:
     """One pass over the whole sequence.
 
@@ -261,7 +266,7 @@ def apply(
         _states(params, B, dtype),
     ]
     hidden, metrics, _ = transformer.apply(
-        params["backbone"], jnp.concatenate(pieces, axis=1), config.backbone
+        params["backbone"], jnp.concatenate(pieces, axis=1), config.backbone, mesh=mesh
     )
     kp0 = config.key_point_start
     if config.sequence == "cpks":
@@ -280,14 +285,14 @@ def apply(
 
 # ---------------------------------------------------------------------- loss
 def loss(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None, mesh=None
 ) -> tuple[jax.Array, dict]:
     """Total loss and its parts (each weight 1, as the original):
     trajectory = MSE of x, y (per coordinate) + mean squared wrapped yaw error, over valid steps;
     key_points = MSE of the 5 key points' x, y; proposal (CPKS) = soft cross-entropy against
     softmax(-ADE) with proposals farther than `proposal_mask_m` masked; + balance_coef x
     load-balancing loss + z_coef x router z-loss."""
-    out = apply(config, params, batch, proposals=proposals)
+    out = apply(config, params, batch, proposals=proposals, mesh=mesh)
     target = batch["target"].astype(jnp.float32)
     valid = batch.get("target_valid", jnp.ones(target.shape[:2], bool)).astype(jnp.float32)
     n = jnp.maximum(valid.sum(), 1.0)
@@ -327,7 +332,7 @@ def loss(
 
 # ---------------------------------------------------------------------- generate (KV cache)
 def generate(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None, mesh=None
 ) -> dict[str, jax.Array]:
     """Inference: one prefill over the context (and candidates), then the chosen proposal and the 5
     key points decoded with a KV cache, then the trajectory head over the 80 state positions.
@@ -344,14 +349,16 @@ def generate(
             params["candidate_embed"], proposals.reshape(proposals.shape[0], -1), dtype
         )
         ctx = jnp.concatenate([ctx, jnp.broadcast_to(cands, (B, *cands.shape))], axis=1)
-    h, _, cache = transformer.apply(params["backbone"], ctx, bb, cache=cache, index=0)
+    h, _, cache = transformer.apply(params["backbone"], ctx, bb, cache=cache, index=0, mesh=mesh)
     index = ctx.shape[1]
     last = h[:, -1]
     if config.sequence == "cpks":
         logits = layers.head(params["proposal_head"], last).astype(jnp.float32)
         choice = jnp.argmax(logits, axis=-1)
         chunk = _embed_points(params["proposal_point_embed"], proposals[choice], dtype)
-        h, _, cache = transformer.apply(params["backbone"], chunk, bb, cache=cache, index=index)
+        h, _, cache = transformer.apply(
+            params["backbone"], chunk, bb, cache=cache, index=index, mesh=mesh
+        )
         index += FUTURE
         last = h[:, -1]
         out.update(proposal_logits=logits, proposal_choice=choice)
@@ -360,11 +367,13 @@ def generate(
         kp = layers.head(params["key_point_head"], last).astype(jnp.float32)  # [B, 2]
         points.append(kp)
         tok = _embed_points(params["key_point_embed"], kp[:, None], dtype)
-        h, _, cache = transformer.apply(params["backbone"], tok, bb, cache=cache, index=index)
+        h, _, cache = transformer.apply(
+            params["backbone"], tok, bb, cache=cache, index=index, mesh=mesh
+        )
         index += 1
         last = h[:, -1]
     h, _, _ = transformer.apply(
-        params["backbone"], _states(params, B, dtype), bb, cache=cache, index=index
+        params["backbone"], _states(params, B, dtype), bb, cache=cache, index=index, mesh=mesh
     )
     out["key_points"] = jnp.stack(points, axis=1)
     out["trajectory"] = layers.head(params["trajectory_head"], h).astype(jnp.float32)
@@ -372,7 +381,7 @@ def generate(
 
 
 def generate_uncached(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None, mesh=None
 ) -> dict[str, jax.Array]:
     """The reference for `generate`: the same decisions, each made by re-running the whole prefix
     without a cache (what the original does: 6-7 full passes)."""

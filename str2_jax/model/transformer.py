@@ -13,7 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from str2_jax.model import attention, layers, moe
+from str2_jax.model import attention, layers, moe, moe_ep
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,10 +71,11 @@ def apply(
     *,
     cache: list | None = None,
     index: jax.Array | int = 0,
+    mesh=None,
 ) -> tuple[jax.Array, dict[str, jax.Array], list | None]:
-    """x [B, T, d] -> (hidden [B, T, d], MoE metrics averaged over layers, updated cache)."""
-    B, T, d = x.shape
-    positions = jnp.arange(T) + index
+    """x [B, T, d] -> (hidden [B, T, d], MoE metrics averaged over layers, updated cache).
+    `mesh`: run the experts expert-parallel over its `expert` axis (see `_moe`)."""
+    positions = jnp.arange(x.shape[1]) + index
     new_cache, metrics = [], []
     for i, blk in enumerate(params["blocks"]):
         h, c = attention.apply(
@@ -89,11 +90,8 @@ def apply(
         )
         new_cache.append(c)
         x = x + h
-        # Tokens go to the MoE position-major ([T, B] flattened): with a capacity, slots are handed
-        # out in that order, so a token's slot never depends on a later position of any sample.
-        h = layers.rms_norm(blk["ffn_norm"], x).transpose(1, 0, 2).reshape(T * B, d)
-        y, m = moe.apply(blk["moe"], h, config.moe)
-        x = x + y.reshape(T, B, d).transpose(1, 0, 2)
+        y, m = _moe(blk["moe"], layers.rms_norm(blk["ffn_norm"], x), config, mesh)
+        x = x + y
         metrics.append(m)
     merged = {
         "balance_loss": jnp.mean(jnp.stack([m["balance_loss"] for m in metrics])),
@@ -106,3 +104,20 @@ def apply(
         merged,
         (new_cache if cache is not None else None),
     )
+
+
+def _moe(params: dict, h: jax.Array, config: BackboneConfig, mesh) -> tuple[jax.Array, dict]:
+    """The MoE FFN over h [B, T, d]. Tokens are split into `moe.groups` groups of whole samples
+    (the expert-parallel token shards), each flattened position-major ([T, B / G]): with a capacity,
+    slots are handed out in that order, so a token's slot never depends on a later position.
+    With a mesh whose expert axis has more than one device, the experts run expert-parallel."""
+    B, T, d = h.shape
+    G = config.moe.groups
+    if B % G:
+        raise ValueError(f"batch {B} does not split into {G} MoE groups")
+    flat = h.reshape(G, B // G, T, d).transpose(0, 2, 1, 3).reshape(G * T * (B // G), d)
+    if mesh is not None and mesh.shape.get("expert", 1) > 1:
+        y, m = moe_ep.apply(params, flat, config.moe, mesh)
+    else:
+        y, m = moe.apply(params, flat, config.moe)
+    return y.reshape(G, T, B // G, d).transpose(0, 2, 1, 3).reshape(B, T, d), m
