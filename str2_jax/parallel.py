@@ -118,3 +118,77 @@ def param_shardings(axes_tree, shapes_tree, mesh: Mesh, rules: dict = RULES):
 def batch_sharding(mesh: Mesh) -> NamedSharding:
     """Batch arrays: the leading dimension split over the data, fsdp and expert axes."""
     return NamedSharding(mesh, P(BATCH_AXES))
+
+
+# ---------------------------------------------------------------------- multi-host start-up
+def initialize(
+    coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None
+) -> tuple[int, int]:
+    """Joins the processes of a multi-host run (`jax.distributed.initialize`), once, at start-up.
+
+    Explicit arguments win, then the environment (STR2_COORDINATOR "host:port", STR2_NUM_PROCESSES,
+    STR2_PROCESS_ID); with none of them, a cluster JAX detects by itself (Slurm with more than one
+    task, Cloud TPU pods, Kubernetes / GKE) starts it, and a single process does nothing. On CPU the
+    collectives go through gloo. Never called at import time (grain workers import this package).
+    Returns (process_index, process_count).
+    """
+    import os
+
+    coordinator = coordinator or os.environ.get("STR2_COORDINATOR")
+    if num_processes is None and "STR2_NUM_PROCESSES" in os.environ:
+        num_processes = int(os.environ["STR2_NUM_PROCESSES"])
+    if process_id is None and "STR2_PROCESS_ID" in os.environ:
+        process_id = int(os.environ["STR2_PROCESS_ID"])
+    explicit = coordinator is not None or num_processes is not None or process_id is not None
+    cluster = (
+        int(os.environ.get("SLURM_NTASKS", "1")) > 1
+        or "TPU_WORKER_HOSTNAMES" in os.environ
+        or "JOBSET_NAME" in os.environ
+    )
+    if not explicit and not cluster:
+        return 0, 1
+    if explicit:
+        missing = [
+            n
+            for n, v in (
+                ("coordinator", coordinator),
+                ("num_processes", num_processes),
+                ("process_id", process_id),
+            )
+            if v is None
+        ]
+        if missing and (num_processes or 1) > 1:
+            raise ValueError(
+                f"a multi-process run needs {', '.join(missing)}: pass them or set STR2_COORDINATOR (host:port), "
+                "STR2_NUM_PROCESSES and STR2_PROCESS_ID"
+            )
+        if (num_processes or 1) == 1:
+            return 0, 1
+    if (
+        jax.config.jax_platforms in (None, "", "cpu")
+        or os.environ.get("JAX_PLATFORMS", "") == "cpu"
+    ):
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if explicit:
+        jax.distributed.initialize(
+            coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+        )
+    else:
+        jax.distributed.initialize()
+    return jax.process_index(), jax.process_count()
+
+
+def global_batch(local: dict, sharding: NamedSharding, global_batch_size: int) -> dict:
+    """This process's rows of a batch -> global arrays split by `sharding` (batch first)."""
+    return {
+        k: jax.make_array_from_process_local_data(sharding, v, (global_batch_size, *v.shape[1:]))
+        for k, v in local.items()
+    }
+
+
+def local_rows(sharding: NamedSharding, global_batch_size: int) -> slice:
+    """The contiguous rows of the global batch that this process's devices hold."""
+    idx = sharding.addressable_devices_indices_map((global_batch_size,))
+    starts = [i[0].start or 0 for i in idx.values()]
+    stops = [global_batch_size if i[0].stop is None else i[0].stop for i in idx.values()]
+    return slice(min(starts), max(stops))

@@ -1,0 +1,74 @@
+"""Real processes on localhost: 2 processes x 4 CPU devices train like 1 process x 8 devices."""
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from str2_jax import parallel
+
+SCRIPT = Path(__file__).parent / "helpers" / "multihost_train.py"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_train_like_one(tmp_path):
+    """3 AdamW steps of an expert-parallel model on a (data=2, expert=4) mesh: the parameters agree
+    within f32 tolerance (not bit for bit: gloo's cross-process sums add in another order)."""
+    ref = tmp_path / "ref.npz"
+    subprocess.run(
+        [sys.executable, str(SCRIPT), "--devices", "8", "--out", str(ref)],
+        check=True,
+        timeout=300,
+        capture_output=True,
+    )
+    port = _free_port()
+    out = tmp_path / "mp.npz"
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                str(SCRIPT),
+                "--devices",
+                "4",
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+                "--out",
+                str(out),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    logs = [p.communicate(timeout=300)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), "\n".join(logs)[-3000:]
+    assert "process 0/2" in logs[0] and "process 1/2" in logs[1]
+    a, b = np.load(ref), np.load(out)
+    assert a.files == b.files and len(a.files) > 50
+    for k in a.files:
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
+
+
+def test_missing_coordinator_is_named(monkeypatch):
+    monkeypatch.delenv("STR2_COORDINATOR", raising=False)
+    with pytest.raises(ValueError, match="needs coordinator"):
+        parallel.initialize(num_processes=2, process_id=0)
+
+
+def test_single_process_needs_no_initialization(monkeypatch):
+    for var in ("STR2_COORDINATOR", "STR2_NUM_PROCESSES", "STR2_PROCESS_ID", "SLURM_NTASKS"):
+        monkeypatch.delenv(var, raising=False)
+    assert parallel.initialize() == (0, 1)
