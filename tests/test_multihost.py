@@ -1,5 +1,6 @@
 """Real processes on localhost: 2 processes x 4 CPU devices train like 1 process x 8 devices."""
 
+import os
 import socket
 import subprocess
 import sys
@@ -72,3 +73,17 @@ def test_single_process_needs_no_initialization(monkeypatch):
     for var in ("STR2_COORDINATOR", "STR2_NUM_PROCESSES", "STR2_PROCESS_ID", "SLURM_NTASKS"):
         monkeypatch.delenv(var, raising=False)
     assert parallel.initialize() == (0, 1)
+
+
+def test_local_launcher_runs_a_two_process_job(tmp_path):
+    """launch/local.sh starts the processes with the STR2_* variables parallel.initialize reads."""
+    launcher = Path(__file__).parents[1] / "launch" / "local.sh"
+    out = tmp_path / "mp.npz"
+    env = {**os.environ, "STR2_LOG_DIR": str(tmp_path)}
+    r = subprocess.run(
+        ["bash", str(launcher), "2", sys.executable, str(SCRIPT), "--devices", "4", "--out", str(out)],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    logs = "".join((tmp_path / f"process-{i}.log").read_text() for i in range(2))
+    assert r.returncode == 0, logs[-3000:]
+    assert "process 0/2" in logs and "process 1/2" in logs and out.exists()
