@@ -39,31 +39,53 @@ def test_expert_weights_are_sharded_over_the_expert_axis():
     assert router.sharding.spec == jax.sharding.PartitionSpec(None, "expert")
 
 
+PROPOSALS = str2.example_batch(str2.ModelConfig(image=32), 16, seed=9)["target"]  # [16, 80, 3]
+
+
+@pytest.mark.parametrize("sequence", ["cks", "cpks"])
 @pytest.mark.parametrize(
     "shape", [dict(data=8), dict(data=2, expert=4), dict(data=1, expert=8), dict(fsdp=2, expert=4)]
 )
-def test_sharded_loss_and_gradients_equal_one_device(shape):
-    config = TINY
+def test_sharded_model_equals_one_device(shape, sequence):
+    """Outputs, loss, gradients and one AdamW step on the mesh (experts expert-parallel where the
+    mesh has an expert axis) equal the single-device ones within f32 tolerance."""
+    import dataclasses
+
+    import optax
+
+    config = dataclasses.replace(TINY, sequence=sequence, proposals=16)
     params = str2.init(config, jax.random.key(0))
     batch = str2.example_batch(config, 8, seed=1)
+    tx = optax.adamw(1e-3, weight_decay=0.01)
 
-    def grad_fn(p, b):
-        return jax.value_and_grad(lambda p: str2.loss(config, p, b)[0])(p)
+    def step(p, b, mesh=None):
+        (loss, _), grads = jax.value_and_grad(
+            lambda p: str2.loss(config, p, b, proposals=PROPOSALS, mesh=mesh), has_aux=True
+        )(p)
+        updates, _ = tx.update(grads, tx.init(p), p)
+        out = str2.apply(config, p, b, proposals=PROPOSALS, mesh=mesh)
+        return loss, grads, optax.apply_updates(p, updates), out["trajectory"]
 
-    loss_ref, grads_ref = jax.jit(grad_fn)(params, batch)
+    ref = jax.jit(step)(params, batch)
     mesh = parallel.make_mesh(parallel.MeshConfig(**shape))
     p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
-    b_sh = jax.tree.map(lambda _: parallel.batch_sharding(mesh), batch)
-    sharded = jax.jit(grad_fn, in_shardings=(p_sh, b_sh), out_shardings=(None, p_sh))
-    loss, grads = sharded(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
-    np.testing.assert_allclose(loss, loss_ref, rtol=1e-5)
-    for (path, a), b in zip(
-        jax.tree_util.tree_leaves_with_path(grads), jax.tree.leaves(grads_ref), strict=True
-    ):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path))
-    expert = grads["backbone"]["blocks"][0]["moe"]["w_up"]
+    b_sh = {k: parallel.batch_sharding(mesh) for k in batch}
+    sharded = jax.jit(lambda p, b: step(p, b, mesh), in_shardings=(p_sh, b_sh))
+    got = sharded(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
+    np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
+    np.testing.assert_allclose(got[3], ref[3], rtol=1e-4, atol=1e-5)
+    # gradients within f32 tolerance; parameters after the step within a quarter of the learning
+    # rate: AdamW's first step is ~ lr * g / (|g| + eps), so a gradient near eps turns rounding
+    # noise into a fraction of lr
+    for part, atol in ((1, 1e-5), (2, 0.25e-3)):
+        for (path, a), b in zip(
+            jax.tree_util.tree_leaves_with_path(got[part]), jax.tree.leaves(ref[part]), strict=True
+        ):
+            np.testing.assert_allclose(
+                a, b, rtol=2e-4, atol=atol, err_msg=jax.tree_util.keystr(path)
+            )
     if shape.get("expert", 1) > 1:
-        assert expert.sharding.spec[0] == "expert"
+        assert got[1]["backbone"]["blocks"][0]["moe"]["w_up"].sharding.spec[0] == "expert"
 
 
 def test_tiny_dimensions_stay_replicated():

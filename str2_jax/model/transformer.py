@@ -76,6 +76,16 @@ def apply(
     """x [B, T, d] -> (hidden [B, T, d], MoE metrics averaged over layers, updated cache).
     `mesh`: run the experts expert-parallel over its `expert` axis (see `_moe`)."""
     positions = jnp.arange(x.shape[1]) + index
+    if (
+        mesh is not None
+    ):  # keep activations batch-sharded between blocks (FSDP shards weights, not them)
+        from jax.sharding import NamedSharding
+        from jax.sharding import PartitionSpec as P
+
+        from str2_jax.parallel import BATCH_AXES
+
+        batch_spec = NamedSharding(mesh, P(BATCH_AXES))
+        x = jax.lax.with_sharding_constraint(x, batch_spec)
     new_cache, metrics = [], []
     for i, blk in enumerate(params["blocks"]):
         h, c = attention.apply(
@@ -92,6 +102,8 @@ def apply(
         x = x + h
         y, m = _moe(blk["moe"], layers.rms_norm(blk["ffn_norm"], x), config, mesh)
         x = x + y
+        if mesh is not None:
+            x = jax.lax.with_sharding_constraint(x, batch_spec)
         metrics.append(m)
     merged = {
         "balance_loss": jnp.mean(jnp.stack([m["balance_loss"] for m in metrics])),
