@@ -247,3 +247,20 @@ def test_model_config_file_round_trips():
     cfg = module.get_config("moe-800m,cpks")
     model = str2.ModelConfig(**cfg.to_dict())
     assert model == sizes.get("moe-800m", sequence="cpks") and model.seq_len == 1465
+
+
+def test_the_model_object_binds_the_pure_functions():
+    model = str2.STR2(TINY)
+    params = model.init(jax.random.key(0))
+    batch = make_batch(TINY)
+    taught = model.apply(params, batch, train=True, rng=jax.random.key(1))
+    np.testing.assert_allclose(
+        taught["trajectory"], apply(TINY, params, batch)["trajectory"], rtol=1e-5, atol=1e-6
+    )
+    total, metrics = model.loss(params, batch, jax.random.key(2))
+    assert "trajectory_xy" in metrics
+    assert float(total) == pytest.approx(float(loss(TINY, params, batch)[0]), rel=1e-6)
+    generated = model.apply(params, batch, train=False)
+    np.testing.assert_allclose(
+        generated["trajectory"], model.generate(params, batch)["trajectory"], rtol=1e-6
+    )

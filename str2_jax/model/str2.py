@@ -431,7 +431,8 @@ def example_batch(config: ModelConfig, batch_size: int, seed: int = 0) -> dict[s
 
 @dataclasses.dataclass(frozen=True)
 class STR2:
-    """The model as an object of pure methods bound to a config (what Flax's Module.init/apply are)."""
+    """The model as an object of pure methods bound to a config (what Flax's Module.init/apply are).
+    `mesh` (optional) runs the experts expert-parallel over its `expert` axis."""
 
     config: ModelConfig
 
@@ -445,26 +446,20 @@ class STR2:
         *,
         train: bool = True,
         rng: jax.Array | None = None,
-        proposals: jax.Array | None = None,
+        proposals=None,
+        mesh=None,
     ) -> dict:
         """Teacher-forced outputs when `train`, else `generate`'s. No dropout: `rng` is unused."""
         del rng
-        return (
-            apply(self.config, params, batch, proposals=proposals)
-            if train
-            else generate(self.config, params, batch, proposals=proposals)
-        )
+        if train:
+            return apply(self.config, params, batch, proposals=proposals, mesh=mesh)
+        return generate(self.config, params, batch, proposals=proposals, mesh=mesh)
 
     def loss(
-        self,
-        params: dict,
-        batch: dict,
-        rng: jax.Array | None = None,
-        *,
-        proposals: jax.Array | None = None,
+        self, params: dict, batch: dict, rng: jax.Array | None = None, *, proposals=None, mesh=None
     ):
         del rng
-        return loss(self.config, params, batch, proposals=proposals)
+        return loss(self.config, params, batch, proposals=proposals, mesh=mesh)
 
-    def generate(self, params: dict, batch: dict, *, proposals: jax.Array | None = None) -> dict:
-        return generate(self.config, params, batch, proposals=proposals)
+    def generate(self, params: dict, batch: dict, *, proposals=None, mesh=None) -> dict:
+        return generate(self.config, params, batch, proposals=proposals, mesh=mesh)
