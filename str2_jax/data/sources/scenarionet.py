@@ -44,6 +44,7 @@ from str2_jax.data.scenario import (
     TrafficLight,
     TrafficLights,
     build_map,
+    no_traffic_lights,
     wrap_angle,
 )
 
@@ -356,5 +357,5 @@ def _read_lights(states: dict, lane_index: dict, T: int, fail) -> TrafficLights:
         lanes.append(lane_index[lane])
         columns.append(col)
     if not lanes:
-        return TrafficLights(lanes=np.zeros(0, np.int32), states=np.zeros((T, 0), np.int8))
+        return no_traffic_lights(T)
     return TrafficLights(lanes=np.array(lanes, np.int32), states=np.stack(columns, axis=1))

@@ -52,6 +52,7 @@ from str2_jax.data.scenario import (
     TrafficLight,
     TrafficLights,
     build_map,
+    no_traffic_lights,
     wrap_angle,
 )
 
@@ -135,7 +136,6 @@ class _Layout:
     lane_len: np.ndarray  # [lanes] m
     kind: list  # INBOUND / CONNECTOR / OUTBOUND
     arm: list  # arm of the lane (connectors: their inbound arm)
-    index: list  # position across the arm side, 0 = leftmost for the driver
     conn_table: dict  # (inbound lane, out arm) -> connector lane
     conn_from: dict  # connector -> inbound lane
     conn_to: dict  # connector -> outbound lane
@@ -195,19 +195,19 @@ def _build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> _Layout:
     else:
         r_j = float(max(n_in.max(), n_out.max()) * w + 6.0)
 
-    lanes, kind, arm, index, lane_of = [], [], [], [], {}
+    lanes, kind, arm, lane_of = [], [], [], {}
     for a in range(K):
         n = _left_normal(u[a])
         for i in range(n_in[a]):  # toward the junction, on the +n side
             off = (i + 0.5) * w
             lane_of[(INBOUND, a, i)] = len(lanes)
             lanes.append(_straight(u[a] * (r_j + L) + n * off, u[a] * r_j + n * off, 2.0))
-            kind.append(INBOUND), arm.append(a), index.append(i)
+            kind.append(INBOUND), arm.append(a)
         for i in range(n_out[a]):  # away from it, on the -n side
             off = (i + 0.5) * w
             lane_of[(OUTBOUND, a, i)] = len(lanes)
             lanes.append(_straight(u[a] * r_j - n * off, u[a] * (r_j + L) - n * off, 2.0))
-            kind.append(OUTBOUND), arm.append(a), index.append(i)
+            kind.append(OUTBOUND), arm.append(a)
 
     conn_table, conn_from, conn_to, conn_turn = {}, {}, {}, {}
     for a in range(K):
@@ -230,7 +230,7 @@ def _build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> _Layout:
                 num = max(3, int(np.linalg.norm(p1 - p0) * 1.6) + 2)
                 c = len(lanes)
                 lanes.append(resample_polyline(_hermite(p0, d0, p1, d1, num), spacing=1.0))
-                kind.append(CONNECTOR), arm.append(a), index.append(i)
+                kind.append(CONNECTOR), arm.append(a)
                 conn_table[(lin, b)] = c
                 conn_from[c], conn_to[c], conn_turn[c] = lin, lout, turn
     # A lane with no allowed exit (possible when a multi-lane arm has only a left or a right exit)
@@ -244,7 +244,7 @@ def _build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> _Layout:
                 p0, p1 = lanes[lin][-1], lanes[lout][0]
                 c = len(lanes)
                 lanes.append(resample_polyline(_hermite(p0, -u[a], p1, u[b], 12), spacing=1.0))
-                kind.append(CONNECTOR), arm.append(a), index.append(i)
+                kind.append(CONNECTOR), arm.append(a)
                 conn_table[(lin, b)] = c
                 conn_from[c], conn_to[c], conn_turn[c] = lin, lout, STRAIGHT
 
@@ -263,7 +263,6 @@ def _build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> _Layout:
         lane_len=np.array([polyline_length(p) for p in lanes]),
         kind=kind,
         arm=arm,
-        index=index,
         conn_table=conn_table,
         conn_from=conn_from,
         conn_to=conn_to,
@@ -1039,7 +1038,7 @@ def _to_scenario(
             states=lay.light[:, [lay.arm[c] for c in conns]].astype(np.int8),
         )
     else:
-        tl = TrafficLights(lanes=np.zeros(0, np.int32), states=np.zeros((T, 0), np.int8))
+        tl = no_traffic_lights(T)
     return Scenario(
         timestamps=(np.arange(T) * DT).astype(np.float32),
         agents=agents,
