@@ -28,6 +28,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from str2_jax.data import raster
 from str2_jax.data.scenario import wrap_angle
@@ -412,8 +413,6 @@ def generate_uncached(
 def example_batch(config: ModelConfig, batch_size: int, seed: int = 0) -> dict[str, jax.Array]:
     """A random batch in the pipeline's format (random raster bits, a random-walk target), for
     tests and benchmarks: rasters [B, 58, image, image / 8] uint8, ego_past [B, 4, 7], target [B, 80, 3]."""
-    import numpy as np
-
     r = np.random.default_rng(seed)
     shape = (batch_size, raster.DISTINCT, config.image, config.image // 8)
     return {

@@ -12,8 +12,11 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from str2_jax.model import attention, layers, moe, moe_ep
+from str2_jax.parallel import BATCH_AXES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,14 +79,8 @@ def apply(
     """x [B, T, d] -> (hidden [B, T, d], MoE metrics averaged over layers, updated cache).
     `mesh`: run the experts expert-parallel over its `expert` axis (see `_moe`)."""
     positions = jnp.arange(x.shape[1]) + index
-    if (
-        mesh is not None
-    ):  # keep activations batch-sharded between blocks (FSDP shards weights, not them)
-        from jax.sharding import NamedSharding
-        from jax.sharding import PartitionSpec as P
-
-        from str2_jax.parallel import BATCH_AXES
-
+    # keep activations batch-sharded between blocks (FSDP shards the weights, not them)
+    if mesh is not None:
         batch_spec = NamedSharding(mesh, P(BATCH_AXES))
         x = jax.lax.with_sharding_constraint(x, batch_spec)
     new_cache, metrics = [], []
