@@ -20,7 +20,7 @@ from str2_jax.data.cache import CACHE_FORMAT, CACHE_VERSION, TRAIN, VAL
 from str2_jax.data.raster import PreparedMap
 from str2_jax.data.scenario import Scenario, ScenarioError
 
-SPLITS = {"train": TRAIN, "val": VAL}
+SPLITS = {"train": TRAIN, "val": VAL, "all": None}  # "all": both (e.g. a held-out real dataset)
 
 
 class CacheError(ValueError):
@@ -125,7 +125,12 @@ class WindowSource:
         self.skipped = 0
         self.cache = ScenarioCache(directory)
         win = pq.read_table(self.cache.directory / "windows.parquet")
-        sel = win.column("split").to_numpy() == SPLITS[split]
+        split_col = win.column("split").to_numpy()
+        sel = (
+            split_col == SPLITS[split]
+            if SPLITS[split] is not None
+            else np.ones_like(split_col, bool)
+        )
         self.records = win.column("record").to_numpy()[sel]
         self.t0 = win.column("t0").to_numpy()[sel]
         self.split = split

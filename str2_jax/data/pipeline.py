@@ -1,6 +1,6 @@
 """The grain input pipeline: cache windows -> batches of bit-packed samples on the mesh.
 
-    MapDataset.source(WindowSource) -> seed -> shuffle -> repeat -> this process's slice
+    MapDataset.source(WindowSource) [-> fixed subset] -> seed -> shuffle -> repeat -> this process's slice
       -> random_map(window -> sample: augment, rasterize, pack) -> batch(drop_remainder)
       -> to_iter_dataset -> mp_prefetch(workers)            (then `device_put_batch` per step)
 
@@ -26,6 +26,8 @@ from str2_jax.data.cache_source import WindowSource
 from str2_jax.data.raster import Rasterizer
 from str2_jax.data.sample import SampleConfig, make_sample
 
+LIMIT_SEED = 20_240_101
+
 
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
@@ -44,6 +46,7 @@ class PipelineConfig:
         2  # batches prefetched by those threads (grain's default, 500, is 2.9 GB here)
     )
     on_error: str = "raise"  # or "skip" (see WindowSource)
+    limit: int = 0  # keep only the first `limit` windows of one fixed permutation (0: all)
     sample: SampleConfig = SampleConfig()
 
 
@@ -96,7 +99,15 @@ def make_dataset(
 
         process_index, process_count = jax.process_index(), jax.process_count()
     source = WindowSource(config.cache_dir, config.split, on_error=config.on_error)
-    ds = grain.MapDataset.source(source).seed(config.seed)
+    ds = grain.MapDataset.source(source)
+    if config.limit:
+        if config.limit > len(source):
+            raise ValueError(
+                f"limit {config.limit} > the {len(source)} windows of the {config.split!r} split"
+            )
+        # a permutation that does not depend on the run's seed: smaller subsets nest in larger ones
+        ds = ds.shuffle(seed=LIMIT_SEED)[: config.limit]
+    ds = ds.seed(config.seed)
     if config.shuffle:
         ds = ds.shuffle()
     ds = ds.repeat(config.num_epochs)

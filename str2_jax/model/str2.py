@@ -17,6 +17,11 @@ Sequence (fully causal, positions only through RoPE), per sample:
 - training feeds the ground-truth key points and the ground-truth-nearest proposal (teacher forcing);
   `generate` feeds its own predictions, with a KV cache.
 
+Units: positions (and the ego speed) enter the embeddings divided by `position_scale_m` and the
+heads' x, y are multiplied by it, so that the network works with O(1) numbers while a 100 m target
+stays within reach of Adam's ~lr-sized steps (an equivalent parametrization of the original's raw
+metres: scaling the first and last layers' weights).
+
 With P = 196 (224 px canvases, 16 px patches) and K = 512: CKS 873 tokens, CPKS 1465, as in the paper.
 Units: metres and radians in the t0 ego frame.
 """
@@ -69,6 +74,7 @@ class ModelConfig:
     attention_impl: str | None = None
     attention_block: int | None = 128  # blockwise causal attention (None: one dense pass)
     rope_theta: float = 10_000.0
+    position_scale_m: float = 10.0  # metre quantities enter divided by this and leave multiplied
 
     def __post_init__(self):
         if self.sequence not in ("cks", "cpks"):
@@ -198,12 +204,35 @@ def _context(params: dict, batch: dict, config: ModelConfig, dtype) -> jax.Array
     )  # [high | low]
     if "patch_proj" in params:
         feats = layers.dense(params["patch_proj"], feats)
-    ego = jnp.tanh(layers.dense(params["ego_embed"], batch["ego_past"].astype(dtype)))[:, :, None]
+    s = config.position_scale_m
+    ego_scale = jnp.array(
+        [s, s, 1.0, 1.0, s, 1.0, 1.0], dtype
+    )  # x, y, z, yaw, speed, accel, yaw rate
+    ego = jnp.tanh(layers.dense(params["ego_embed"], batch["ego_past"].astype(dtype) / ego_scale))
+    ego = ego[:, :, None]
     return jnp.concatenate([feats, ego], axis=2).reshape(B, F * (P + 1), -1)
 
 
-def _embed_points(p: dict, points: jax.Array, dtype) -> jax.Array:
-    return jnp.tanh(layers.dense(p, points.astype(dtype)))
+def _embed_points(p: dict, points: jax.Array, dtype, scale: jax.Array) -> jax.Array:
+    return jnp.tanh(layers.dense(p, points.astype(dtype) / scale.astype(dtype)))
+
+
+def _point_scale(config: ModelConfig, dims: int) -> jax.Array:
+    """[dims]: the divisor of (x, y[, yaw]) inputs and the multiplier of (x, y[, yaw]) outputs."""
+    s = config.position_scale_m
+    return jnp.array([s, s, 1.0][:dims], jnp.float32)
+
+
+def _trajectory_out(config: ModelConfig, raw: jax.Array) -> jax.Array:
+    return raw.astype(jnp.float32) * _point_scale(config, raw.shape[-1])
+
+
+def _embed_candidates(params: dict, proposals: jax.Array, config: ModelConfig, dtype) -> jax.Array:
+    """[K, 80, 3] proposals -> [K, d] candidate tokens (each trajectory flattened to 240)."""
+    scale = jnp.tile(_point_scale(config, 3), FUTURE)
+    return _embed_points(
+        params["candidate_embed"], proposals.reshape(proposals.shape[0], -1), dtype, scale
+    )
 
 
 def nearest_proposal(
@@ -252,18 +281,21 @@ def apply(
             proposal_choice = nearest_proposal(
                 batch["target"], proposals, batch.get("target_valid")
             )[1]
-        cands = _embed_points(
-            params["candidate_embed"], proposals.reshape(proposals.shape[0], -1), dtype
-        )
+        cands = _embed_candidates(params, proposals, config, dtype)
         pieces += [
             jnp.broadcast_to(cands, (B, *cands.shape)),
-            _embed_points(params["proposal_point_embed"], proposals[proposal_choice], dtype),
+            _embed_points(
+                params["proposal_point_embed"],
+                proposals[proposal_choice],
+                dtype,
+                _point_scale(config, 3),
+            ),
         ]
         out["proposal_choice"] = proposal_choice
     if key_points is None:
         key_points = batch["target"][:, jnp.array(KEY_POINT_STEPS), :2]
     pieces += [
-        _embed_points(params["key_point_embed"], key_points, dtype),
+        _embed_points(params["key_point_embed"], key_points, dtype, _point_scale(config, 2)),
         _states(params, B, dtype),
     ]
     hidden, metrics, _ = transformer.apply(
@@ -274,12 +306,13 @@ def apply(
         out["proposal_logits"] = layers.head(
             params["proposal_head"], hidden[:, config.context_len + config.proposals - 1]
         ).astype(jnp.float32)
-    out["key_points"] = layers.head(
-        params["key_point_head"], hidden[:, kp0 - 1 : kp0 - 1 + len(KEY_POINT_STEPS)]
-    ).astype(jnp.float32)
-    out["trajectory"] = layers.head(
-        params["trajectory_head"], hidden[:, config.state_start :]
-    ).astype(jnp.float32)
+    out["key_points"] = _trajectory_out(
+        config,
+        layers.head(params["key_point_head"], hidden[:, kp0 - 1 : kp0 - 1 + len(KEY_POINT_STEPS)]),
+    )
+    out["trajectory"] = _trajectory_out(
+        config, layers.head(params["trajectory_head"], hidden[:, config.state_start :])
+    )
     out["moe"] = metrics
     return out
 
@@ -346,9 +379,7 @@ def generate(
     cache = transformer.init_cache(bb, B, config.seq_len, dtype)
     out: dict[str, Any] = {}
     if config.sequence == "cpks":
-        cands = _embed_points(
-            params["candidate_embed"], proposals.reshape(proposals.shape[0], -1), dtype
-        )
+        cands = _embed_candidates(params, proposals, config, dtype)
         ctx = jnp.concatenate([ctx, jnp.broadcast_to(cands, (B, *cands.shape))], axis=1)
     h, _, cache = transformer.apply(params["backbone"], ctx, bb, cache=cache, index=0, mesh=mesh)
     index = ctx.shape[1]
@@ -356,7 +387,9 @@ def generate(
     if config.sequence == "cpks":
         logits = layers.head(params["proposal_head"], last).astype(jnp.float32)
         choice = jnp.argmax(logits, axis=-1)
-        chunk = _embed_points(params["proposal_point_embed"], proposals[choice], dtype)
+        chunk = _embed_points(
+            params["proposal_point_embed"], proposals[choice], dtype, _point_scale(config, 3)
+        )
         h, _, cache = transformer.apply(
             params["backbone"], chunk, bb, cache=cache, index=index, mesh=mesh
         )
@@ -365,9 +398,9 @@ def generate(
         out.update(proposal_logits=logits, proposal_choice=choice)
     points = []
     for _ in KEY_POINT_STEPS:
-        kp = layers.head(params["key_point_head"], last).astype(jnp.float32)  # [B, 2]
+        kp = _trajectory_out(config, layers.head(params["key_point_head"], last))  # [B, 2]
         points.append(kp)
-        tok = _embed_points(params["key_point_embed"], kp[:, None], dtype)
+        tok = _embed_points(params["key_point_embed"], kp[:, None], dtype, _point_scale(config, 2))
         h, _, cache = transformer.apply(
             params["backbone"], tok, bb, cache=cache, index=index, mesh=mesh
         )
@@ -377,7 +410,7 @@ def generate(
         params["backbone"], _states(params, B, dtype), bb, cache=cache, index=index, mesh=mesh
     )
     out["key_points"] = jnp.stack(points, axis=1)
-    out["trajectory"] = layers.head(params["trajectory_head"], h).astype(jnp.float32)
+    out["trajectory"] = _trajectory_out(config, layers.head(params["trajectory_head"], h))
     return out
 
 

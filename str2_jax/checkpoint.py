@@ -1,0 +1,172 @@
+"""Checkpoints: an orbax CheckpointManager over the train state and the grain iterator state.
+
+One checkpoint (`<workdir>/checkpoints/<step>/`) holds five items:
+- `params`, `opt_state`: the sharded arrays (orbax StandardSave: each process writes its shards).
+- `train`: {"step", "rng"}.
+- `data`: the grain iterator's state, one JSON file per process (grain's CheckpointHandler).
+- `meta`: JSON: the step and the resolved model config, checked on resume and by `evaluate`.
+
+orbax writes each checkpoint into a temporary folder and renames it when complete, so a crash or
+SIGKILL mid-save leaves the previous checkpoint as the latest. Saves are asynchronous: the arrays
+are copied to host memory and written by a background thread while training goes on; the grain
+state is captured when `save` is called (it must match the batches consumed so far).
+Restoring takes target shardings from the caller, so a checkpoint written on one mesh restores
+onto another (other device count, other axis sizes).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import grain
+import jax
+import orbax.checkpoint as ocp
+
+ITEMS = ("params", "opt_state", "train", "data", "meta")
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint whose parameters do not fit the config: names the parameter."""
+
+
+class IteratorState:
+    """A frozen copy of a grain iterator's state, in the shape grain's CheckpointHandler expects
+    (`get_state`/`set_state` of bytes), so an async save writes the state of the moment of `save`."""
+
+    def __init__(self, state: dict | None = None):
+        self.state = state
+
+    def get_state(self) -> bytes:
+        return json.dumps(self.state).encode()
+
+    def set_state(self, state: bytes) -> None:
+        self.state = json.loads(state)
+
+    def start_prefetch(self) -> None:  # called by grain's handler after restore
+        pass
+
+
+def _handlers() -> dict[str, ocp.CheckpointHandler]:
+    return {
+        "params": ocp.StandardCheckpointHandler(),
+        "opt_state": ocp.StandardCheckpointHandler(),
+        "train": ocp.StandardCheckpointHandler(),
+        "data": grain.checkpoint.CheckpointHandler(),
+        "meta": ocp.JsonCheckpointHandler(),
+    }
+
+
+def manager(
+    directory: str | Path, *, keep: int = 3, async_save: bool = True, read_only: bool = False
+) -> ocp.CheckpointManager:
+    """A CheckpointManager for `directory` (created if needed) keeping the last `keep` checkpoints."""
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=None if read_only else keep,
+        save_interval_steps=0 if read_only else 1,
+        enable_async_checkpointing=async_save,
+        read_only=read_only,
+        create=not read_only,
+        cleanup_tmp_directories=not read_only,
+    )
+    return ocp.CheckpointManager(
+        Path(directory).absolute(), options=options, item_handlers=_handlers()
+    )
+
+
+def save(
+    mngr: ocp.CheckpointManager,
+    step: int,
+    state: dict[str, Any],
+    data_state: dict,
+    meta: dict,
+) -> None:
+    """Starts saving `state` {"params", "opt_state", "step", "rng"} and the iterator state at `step`."""
+    mngr.save(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.StandardSave(state["params"]),
+            opt_state=ocp.args.StandardSave(state["opt_state"]),
+            train=ocp.args.StandardSave({"step": state["step"], "rng": state["rng"]}),
+            data=grain.checkpoint.CheckpointSave(IteratorState(data_state)),
+            meta=ocp.args.JsonSave({**meta, "step": int(step)}),
+        ),
+        force=True,
+    )
+
+
+def _abstract(tree):
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
+        tree,
+    )
+
+
+def check_params(mngr: ocp.CheckpointManager, step: int, like_params) -> None:
+    """Raises CheckpointMismatch naming the first parameter whose path or shape differs from
+    `like_params` (arrays or ShapeDtypeStructs of the config's model)."""
+    stored = mngr.item_metadata(step)["params"]
+    if stored is None:
+        raise CheckpointMismatch(f"{mngr.directory}/{step}: no parameters in this checkpoint")
+    want = {
+        jax.tree_util.keystr(k): v.shape
+        for k, v in jax.tree_util.tree_leaves_with_path(like_params)
+    }
+    have = {
+        jax.tree_util.keystr(k): tuple(v.shape)
+        for k, v in jax.tree_util.tree_leaves_with_path(stored)
+    }
+    for name in sorted(set(want) | set(have)):
+        if name not in have:
+            raise CheckpointMismatch(
+                f"{mngr.directory}/{step}: parameter {name} {want[name]} of the config is not in the checkpoint"
+            )
+        if name not in want:
+            raise CheckpointMismatch(
+                f"{mngr.directory}/{step}: checkpoint parameter {name} {have[name]} is not in the config's model"
+            )
+        if tuple(want[name]) != have[name]:
+            raise CheckpointMismatch(
+                f"{mngr.directory}/{step}: parameter {name} has shape {have[name]} in the checkpoint, {tuple(want[name])} in the config"
+            )
+
+
+def restore(
+    mngr: ocp.CheckpointManager, step: int, like_state: dict[str, Any]
+) -> tuple[dict[str, Any], dict, dict]:
+    """(state, iterator state, meta) of checkpoint `step`, with the arrays laid out like
+    `like_state` (shapes, dtypes and shardings: the current mesh's)."""
+    check_params(mngr, step, like_state["params"])
+    r = mngr.restore(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.StandardRestore(_abstract(like_state["params"])),
+            opt_state=ocp.args.StandardRestore(_abstract(like_state["opt_state"])),
+            train=ocp.args.StandardRestore(
+                _abstract({"step": like_state["step"], "rng": like_state["rng"]})
+            ),
+            data=grain.checkpoint.CheckpointRestore(IteratorState()),
+            meta=ocp.args.JsonRestore(),
+        ),
+    )
+    state = {
+        "params": r["params"],
+        "opt_state": r["opt_state"],
+        "step": r["train"]["step"],
+        "rng": r["train"]["rng"],
+    }
+    return state, r["data"].state, r["meta"]
+
+
+def restore_params(mngr: ocp.CheckpointManager, step: int, like_params) -> tuple[Any, dict]:
+    """Only the parameters (and meta) of checkpoint `step`, laid out like `like_params`."""
+    check_params(mngr, step, like_params)
+    r = mngr.restore(
+        step,
+        args=ocp.args.Composite(
+            params=ocp.args.StandardRestore(_abstract(like_params)), meta=ocp.args.JsonRestore()
+        ),
+    )
+    return r["params"], r["meta"]
+

@@ -1,0 +1,237 @@
+"""The training configuration: one ml_collections ConfigDict, its schema, and its validation.
+
+A config file (configs/*.py) defines `get_config()` that starts from `base()` and changes values;
+`python -m str2_jax.train --config configs/X.py --config.optimizer.lr=1e-3` overrides any of them.
+`validate` runs before anything else: a key that is not in the schema, a value of the wrong type, or
+an impossible combination is an error that names the key (and the closest known key).
+
+Sections (see `base` for every key and its default):
+- `model`: the ModelConfig fields (str2_jax/model/str2.py), from a named size (`model_name`).
+- `data`: where samples come from. `source="synthetic"` builds (once, then reuses) a cache of
+  `synthetic_scenarios` procedural scenarios at `cache_dir`; `source="cache"` reads an existing cache
+  folder at `cache_dir` (built by `python -m str2_jax.data.cache` from Argoverse 2, ScenarioNet, ...).
+- `optimizer`: AdamW, warm-up then cosine with hard restarts, clipping, accumulation (optim.py).
+- `mesh`, `checkpoint`, `eval`, `log`, `profile`: as named.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import Any
+
+import ml_collections
+
+from str2_jax.data.pipeline import PipelineConfig
+from str2_jax.data.sample import SampleConfig
+from str2_jax.model import sizes
+from str2_jax.model.str2 import ModelConfig
+from str2_jax.parallel import MeshConfig
+
+
+class ConfigError(ValueError):
+    """A config that cannot run: names the key."""
+
+
+def model_section(size: str, **overrides) -> ml_collections.ConfigDict:
+    """The `model` section of a named size (str2_jax/model/sizes.py), with field overrides."""
+    return ml_collections.ConfigDict(dataclasses.asdict(sizes.get(size, **overrides)))
+
+
+def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict:
+    """Every key with its default. Units: steps are optimizer steps, batch sizes are samples."""
+    c = ml_collections.ConfigDict()
+    c.model_name = size
+    c.model = model_section(size, **model_overrides)
+    c.proposals_path = (
+        ""  # CPKS: the K-means proposals .npy [K, 80, 3] (python -m str2_jax.proposals)
+    )
+    c.seed = 0  # parameter init and the data order
+    c.steps = 200
+    c.batch_size = 8  # global, over all processes and devices
+
+    c.data = ml_collections.ConfigDict()
+    c.data.source = "synthetic"  # "synthetic" | "cache"
+    c.data.cache_dir = ""  # "" with synthetic: cache/synthetic-n{scenarios}-s{seed}
+    c.data.synthetic_scenarios = 200
+    c.data.synthetic_seed = 0
+    c.data.train_windows = 0  # use only the first D windows of the shuffled train split (0: all)
+    c.data.workers = 0  # grain worker processes (0: in the training process)
+    c.data.augment = True  # the original's ego-pose perturbation (sample.py)
+    c.data.on_error = "raise"  # or "skip" bad records
+
+    c.optimizer = ml_collections.ConfigDict()
+    c.optimizer.lr = 5e-5  # peak; the original's (HF Trainer default)
+    c.optimizer.weight_decay = 0.01
+    c.optimizer.b1 = 0.9
+    c.optimizer.b2 = 0.999
+    c.optimizer.eps = 1e-8
+    c.optimizer.warmup_steps = 50
+    c.optimizer.restart_period = 0  # cosine cycle length in steps (0: one cycle to the end)
+    c.optimizer.end_lr_ratio = 0.0  # lr at the end of each cycle / peak
+    c.optimizer.grad_clip = 1.0  # global-norm clipping (0: off)
+    c.optimizer.accumulation = 1  # micro-batches per step (the batch is split, gradients averaged)
+
+    c.mesh = ml_collections.ConfigDict(dataclasses.asdict(MeshConfig()))
+
+    c.checkpoint = ml_collections.ConfigDict()
+    c.checkpoint.every = 100  # steps (and always at the end)
+    c.checkpoint.keep = 3
+    c.checkpoint.async_save = True
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.every = 0  # steps (0: only at the end; -1: never)
+    c.eval.batches = 8  # validation batches per evaluation (0: the whole split)
+    c.eval.batch_size = 8
+    c.eval.ols_rate = "1hz"  # "1hz" (nuPlan) | "10hz" (the original code)
+
+    c.log = ml_collections.ConfigDict()
+    c.log.every = 10  # steps between scalar records
+    c.log.progress = True  # the tqdm bar
+    c.log.tensorboard = True
+
+    c.profile = ml_collections.ConfigDict()
+    c.profile.start = -1  # first profiled step (-1: off)
+    c.profile.steps = 3
+    return c
+
+
+def paper(size: str, sequence: str) -> ml_collections.ConfigDict:
+    """The paper-sized configs (configs/str2_*.py): the original's recipe (ANCHOR_NOTES.md): AdamW lr
+    5e-5, weight decay 0.01, 50 warm-up steps, cosine with hard restarts, global batch 128, bf16
+    compute (parameters and optimizer state stay f32).
+
+    Data: synthetic by default, so the config runs anywhere; for real logs build a cache and point
+    the run at it:
+
+        python -m str2_jax.data.cache --source av2 --input /data/av2/train --output /data/cache/av2
+        python -m str2_jax.train --config configs/str2_cks_100m.py --workdir runs/cks100m \\
+            --config.data.source=cache --config.data.cache_dir=/data/cache/av2
+    """
+    c = base(size, sequence=sequence, dtype="bfloat16")
+    c.steps = 100_000
+    c.batch_size = 128
+    c.optimizer.lr = 5e-5
+    c.optimizer.weight_decay = 0.01
+    c.optimizer.warmup_steps = 50
+    c.optimizer.restart_period = 20_000  # cosine cycles of 20k steps, each restarting at the peak
+    c.data.synthetic_scenarios = 20_000
+    c.data.workers = 8
+    c.checkpoint.every = 1000
+    c.eval.every = 5000
+    c.eval.batches = 64
+    c.eval.batch_size = 64
+    c.log.every = 50
+    if sequence == "cpks":
+        c.proposals_path = (
+            "cache/proposals-k512.npy"  # python -m str2_jax.proposals --cache ... --out
+        )
+    return c
+
+
+def _walk(d: ml_collections.ConfigDict, prefix: str = ""):
+    for k, v in d.items():
+        if isinstance(v, ml_collections.ConfigDict):
+            yield from _walk(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def validate(config: ml_collections.ConfigDict) -> None:
+    """Raises ConfigError naming the first unknown key, wrong type or impossible combination."""
+    schema = dict(_walk(base(config.get("model_name", "ladder-0"))))
+    for key, value in _walk(config):
+        if key not in schema:
+            close = difflib.get_close_matches(key, schema, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"unknown config key {key!r}{hint}")
+        want = schema[key]
+        if want is not None and value is not None and not _same_kind(want, value):
+            raise ConfigError(
+                f"config key {key!r} is {type(value).__name__} {value!r}, expected {type(want).__name__}"
+            )
+    try:
+        model = model_config(config)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"config section 'model': {e}") from e
+    _check(config.data.source in ("synthetic", "cache"), "data.source", "'synthetic' or 'cache'")
+    _check(
+        config.data.source != "cache" or bool(config.data.cache_dir),
+        "data.cache_dir",
+        "a cache folder when data.source='cache'",
+    )
+    _check(config.steps > 0, "steps", "> 0")
+    _check(config.batch_size > 0, "batch_size", "> 0")
+    acc = config.optimizer.accumulation
+    _check(
+        acc >= 1 and config.batch_size % acc == 0,
+        "optimizer.accumulation",
+        f">= 1 and a divisor of batch_size {config.batch_size}",
+    )
+    _check(config.optimizer.lr > 0, "optimizer.lr", "> 0")
+    _check(config.optimizer.warmup_steps >= 0, "optimizer.warmup_steps", ">= 0")
+    _check(config.optimizer.restart_period >= 0, "optimizer.restart_period", ">= 0")
+    _check(config.checkpoint.every > 0, "checkpoint.every", "> 0")
+    _check(config.checkpoint.keep >= 1, "checkpoint.keep", ">= 1")
+    _check(config.log.every > 0, "log.every", "> 0")
+    _check(config.eval.ols_rate in ("1hz", "10hz"), "eval.ols_rate", "'1hz' or '10hz'")
+    _check(config.data.on_error in ("raise", "skip"), "data.on_error", "'raise' or 'skip'")
+    _check(
+        model.sequence != "cpks" or bool(config.proposals_path),
+        "proposals_path",
+        "the K-means proposals file for a CPKS model (python -m str2_jax.proposals)",
+    )
+
+
+def _same_kind(want: Any, value: Any) -> bool:
+    if isinstance(want, bool) or isinstance(value, bool):
+        return isinstance(want, bool) == isinstance(value, bool)
+    if isinstance(want, (int, float)):
+        return isinstance(value, (int, float)) and (
+            isinstance(want, float) or float(value).is_integer()
+        )
+    return isinstance(value, type(want))
+
+
+def _check(ok: bool, key: str, expected: str) -> None:
+    if not ok:
+        raise ConfigError(f"config key {key!r}: expected {expected}")
+
+
+def model_config(config: ml_collections.ConfigDict) -> ModelConfig:
+    """The ModelConfig of the `model` section (ints kept ints, tuples restored)."""
+    fields = {f.name: f for f in dataclasses.fields(ModelConfig)}
+    values = {k: v for k, v in config.model.to_dict().items() if k in fields}
+    return ModelConfig(**values)
+
+
+def mesh_config(config: ml_collections.ConfigDict) -> MeshConfig:
+    return MeshConfig(**config.mesh.to_dict())
+
+
+def cache_dir(config: ml_collections.ConfigDict) -> str:
+    """Where the samples' cache folder is (the synthetic default is named by its settings)."""
+    d = config.data
+    if d.cache_dir:
+        return d.cache_dir
+    return f"cache/synthetic-n{d.synthetic_scenarios}-s{d.synthetic_seed}"
+
+
+def pipeline_config(
+    config: ml_collections.ConfigDict, split: str, batch_size: int, process_count: int = 1
+) -> PipelineConfig:
+    """The grain pipeline for `split` ("train": shuffled, repeated, augmented; else one ordered
+    pass, no augmentation). `batch_size` is global; each process reads its share."""
+    train = split == "train"
+    return PipelineConfig(
+        cache_dir=cache_dir(config),
+        split=split,
+        batch_size=batch_size // process_count,
+        seed=config.seed,
+        shuffle=train,
+        num_epochs=None if train else 1,
+        workers=config.data.workers,
+        on_error=config.data.on_error,
+        limit=config.data.train_windows if train else 0,
+        sample=SampleConfig(augment=train and config.data.augment),
+    )

@@ -1,0 +1,207 @@
+"""Open-loop evaluation of a checkpoint on a split of the config's data.
+
+    python -m str2_jax.evaluate --config configs/tiny.py --checkpoint WORKDIR[/checkpoints[/STEP]] \\
+        [--split val] [--batches 0] --out metrics.json [--config.key=value ...]
+
+For every window of the split (in order, one pass, no augmentation), `generate` (the KV-cached
+inference path) predicts the 8 s trajectory; `metrics.with_baselines` scores it beside the
+constant-velocity floor and the log-replay ceiling. The teacher-forced validation loss (the paper's
+test loss) is averaged over the same batches. Used by the train CLI for its periodic evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+from jax.experimental import multihost_utils
+
+from str2_jax import checkpoint, metrics
+from str2_jax import config as cfg
+from str2_jax.data import pipeline
+from str2_jax.model import str2
+
+MODEL_KEYS = ("raster_high", "raster_low", "ego_past", "target", "target_valid")
+
+
+def model_inputs(batch: dict[str, np.ndarray], sharding) -> dict[str, jax.Array]:
+    """The model's arrays of a host batch, as global arrays on the mesh."""
+    return pipeline.device_put_batch({k: batch[k] for k in MODEL_KEYS}, sharding)
+
+
+def _gather_host(x: np.ndarray) -> np.ndarray:
+    """Every process's rows of a host array, in process order (the global batch's row order)."""
+    if jax.process_count() == 1:
+        return x
+    return np.concatenate(list(np.asarray(multihost_utils.process_allgather(x))))
+
+
+class Evaluator:
+    """Jitted `generate` and loss for one model config on one mesh; `__call__` runs a split."""
+
+    def __init__(self, model: str2.ModelConfig, mesh, batch_sharding, proposals=None):
+        self.model, self.mesh, self.sharding, self.proposals = (
+            model,
+            mesh,
+            batch_sharding,
+            proposals,
+        )
+        self._generate = jax.jit(
+            lambda p, b, props: str2.generate(model, p, b, proposals=props, mesh=mesh)
+        )
+        self._loss = jax.jit(
+            lambda p, b, props: str2.loss(model, p, b, proposals=props, mesh=mesh)[1]
+        )
+
+    def __call__(
+        self, params, batches, ols_rate: str = "1hz", max_batches: int = 0
+    ) -> dict[str, Any]:
+        """Metrics of `params` over the host batches of an iterator (at most `max_batches`, 0: all)."""
+        keep: dict[str, list] = {k: [] for k in ("pred", "target", "valid", "scenario", "ego_past")}
+        losses: list[dict[str, float]] = []
+        n = 0
+        for batch in batches:
+            x = model_inputs(batch, self.sharding)
+            out = self._generate(params, x, self.proposals)
+            parts = self._loss(params, x, self.proposals)
+            losses.append({k: float(v) for k, v in parts.items() if np.ndim(v) == 0})
+            keep["pred"].append(
+                np.asarray(multihost_utils.process_allgather(out["trajectory"], tiled=True))
+            )
+            for key, name in (
+                ("target", "target"),
+                ("valid", "target_valid"),
+                ("scenario", "record"),
+                ("ego_past", "ego_past"),
+            ):
+                keep[key].append(_gather_host(np.asarray(batch[name])))
+            n += 1
+            if max_batches and n >= max_batches:
+                break
+        if n == 0:
+            raise ValueError(
+                "the evaluation split gave no full batch (fewer windows than the batch size?)"
+            )
+        a = {k: np.concatenate(v) for k, v in keep.items()}
+        report = metrics.with_baselines(
+            a["pred"], a["target"], a["valid"], a["scenario"], a["ego_past"], ols_rate
+        )
+        report["loss"] = {k: float(np.mean([d[k] for d in losses])) for k in losses[0]}
+        report["batches"] = n
+        return report
+
+
+def summary(report: dict[str, Any]) -> dict[str, float]:
+    """The flat scalars of a report worth logging (val/... keys)."""
+    m, cv = report["model"], report["constant_velocity"]
+    out = {f"val/loss/{k}": v for k, v in report["loss"].items()}
+    for k in ("ade_8s", "fde_8s", "ade_3s", "ahe_8s", "miss_rate", "ols"):
+        out[f"val/{k}"] = m[k]
+        out[f"val/cv_{k}"] = cv[k]
+    return out
+
+
+def load_proposals(config: ml_collections.ConfigDict, model: str2.ModelConfig):
+    """The CPKS proposals [K, 80, 3] float32 (None for CKS); errors name the file."""
+    if model.sequence != "cpks":
+        return None
+    path = Path(config.proposals_path)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{path}: proposals file not found (make it with python -m str2_jax.proposals)"
+        )
+    props = np.load(path, allow_pickle=False)
+    if props.shape != (model.proposals, str2.FUTURE, 3):
+        raise ValueError(
+            f"{path}: proposals of shape {props.shape}, the model wants {(model.proposals, str2.FUTURE, 3)}"
+        )
+    return jax.numpy.asarray(props, jax.numpy.float32)
+
+
+def _checkpoint_dir(path: Path) -> tuple[Path, int | None]:
+    """A workdir, its checkpoints folder, or one step's folder -> (checkpoints folder, step)."""
+    if (path / "checkpoints").is_dir():
+        return path / "checkpoints", None
+    if path.name.isdigit() and (path / "params").exists():
+        return path.parent, int(path.name)
+    return path, None
+
+
+def main(argv: list[str] | None = None) -> int:
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    from str2_jax.train import quiet_logs
+
+    config_flags.DEFINE_config_file("config", None, "training config file (configs/*.py)")
+    flags.DEFINE_string("checkpoint", None, "workdir, its checkpoints/ folder, or checkpoints/STEP")
+    flags.DEFINE_string("split", "val", "train | val | all")
+    flags.DEFINE_integer("batches", 0, "at most this many batches (0: the whole split)")
+    flags.DEFINE_string("out", None, "metrics JSON file to write")
+    flags.mark_flags_as_required(["config", "checkpoint", "out"])
+
+    def run(_):
+        quiet_logs()
+        FLAGS = flags.FLAGS
+        config = FLAGS.config
+        cfg.validate(config)
+        model = cfg.model_config(config)
+        from str2_jax import parallel
+        from str2_jax.data.cache_source import WindowSource
+
+        ckpt_dir, step = _checkpoint_dir(Path(FLAGS.checkpoint))
+        if not ckpt_dir.is_dir():
+            raise SystemExit(f"error: {FLAGS.checkpoint}: no such checkpoint folder")
+        mngr = checkpoint.manager(ckpt_dir, read_only=True)
+        step = mngr.latest_step() if step is None else step
+        if step is None:
+            raise SystemExit(f"error: {ckpt_dir}: no finished checkpoint in this folder")
+        mesh = parallel.make_mesh(cfg.mesh_config(config))
+        like = train_like_params(model, config.seed, mesh)
+        try:
+            params, _ = checkpoint.restore_params(mngr, step, like)
+        except checkpoint.CheckpointMismatch as e:
+            raise SystemExit(f"error: the checkpoint does not match the config: {e}") from e
+        try:
+            WindowSource(cfg.cache_dir(config), FLAGS.split)
+        except Exception as e:
+            raise SystemExit(f"error: {e}") from e
+        pc = cfg.pipeline_config(config, FLAGS.split, config.eval.batch_size, jax.process_count())
+        it = iter(pipeline.make_dataset(pc))
+        evaluator = Evaluator(
+            model, mesh, parallel.batch_sharding(mesh), load_proposals(config, model)
+        )
+        report = evaluator(params, it, config.eval.ols_rate, FLAGS.batches)
+        report.update(checkpoint=str(ckpt_dir / str(step)), step=step, split=FLAGS.split)
+        report["data"] = cfg.cache_dir(config)
+        Path(FLAGS.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(FLAGS.out).write_text(json.dumps(report, indent=1, default=str))
+        m, cv = report["model"], report["constant_velocity"]
+        print(
+            f"{FLAGS.split}: {m['samples']} samples of {m['scenarios']} scenarios | "
+            f"model ADE8 {m['ade_8s']:.3f} m FDE8 {m['fde_8s']:.3f} m miss {m['miss_rate']:.3f} OLS {m['ols']:.3f} | "
+            f"constant velocity ADE8 {cv['ade_8s']:.3f} m OLS {cv['ols']:.3f} -> {FLAGS.out}"
+        )
+
+    app.run(run, argv=argv or sys.argv)
+    return 0
+
+
+def train_like_params(model: str2.ModelConfig, seed: int, mesh):
+    """ShapeDtypeStructs of the parameters, sharded over `mesh` by their logical axes."""
+    from str2_jax import parallel
+
+    shapes = jax.eval_shape(lambda: str2.init(model, jax.random.key(seed)))
+    shardings = parallel.param_shardings(str2.logical_axes(model), shapes, mesh)
+    return jax.tree.map(
+        lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,394 @@
+"""Training: `python -m str2_jax.train --config configs/X.py [--config.key=value ...] --workdir DIR`.
+
+The loop, per step: the next host batch from the grain pipeline -> global arrays on the mesh ->
+one jitted `train_step` (donating the state) -> scalars to the progress bar, TensorBoard and
+`metrics.jsonl` every `log.every` steps -> a checkpoint every `checkpoint.every` steps and at the
+end -> an evaluation on the validation split every `eval.every` steps and at the end.
+
+Run the same command again and it resumes from the latest checkpoint in `WORKDIR/checkpoints`:
+parameters, optimizer state, step, rng and the data iterator come back, so it continues with the
+exact batches and reaches the same parameters as a run that was never stopped. SIGTERM / SIGINT
+save a checkpoint after the current step and exit 0 (what a preempted cluster job wants). A loss or
+gradient norm that is not finite stops the run (exit 3) before anything is saved, leaving the last
+good checkpoint as the latest.
+
+WORKDIR after a run: config.json (the resolved config), metrics.jsonl (one JSON object per record:
+{"step", "kind": "train" | "eval", ...scalars}), tensorboard/ (event files), checkpoints/<step>/,
+eval_<step>.json (the full evaluation reports), profile/ (when profiling was asked for).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from str2_jax import checkpoint, optim, parallel
+from str2_jax import config as cfg
+from str2_jax.data import pipeline
+from str2_jax.evaluate import Evaluator, load_proposals, model_inputs, summary
+from str2_jax.model import params as counting
+from str2_jax.model import str2
+
+EXIT_NOT_FINITE = 3
+
+
+# ---------------------------------------------------------------------- state and step
+def init_state(model: str2.ModelConfig, tx, seed: int, mesh) -> dict[str, Any]:
+    """{"params", "opt_state", "step", "rng"}, each array laid out on `mesh` (params by their
+    logical axes; the optimizer moments follow their parameters)."""
+    shapes = jax.eval_shape(lambda: str2.init(model, jax.random.key(seed)))
+    p_sh = parallel.param_shardings(str2.logical_axes(model), shapes, mesh)
+    params = jax.jit(lambda: str2.init(model, jax.random.key(seed)), out_shardings=p_sh)()
+    opt_state = jax.jit(tx.init)(params)
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return {
+        "params": params,
+        "opt_state": opt_state,
+        "step": jax.device_put(jnp.zeros((), jnp.int32), replicated),
+        "rng": jax.device_put(jax.random.key_data(jax.random.key(seed + 1)), replicated),
+    }
+
+
+def make_train_step(model: str2.ModelConfig, tx, lr_schedule, mesh, accumulation: int = 1):
+    """train_step(state, batch, proposals) -> (state, scalars), jitted, donating `state`.
+
+    With `accumulation` k > 1 the global batch is cut into k micro-batches (row j of each device's
+    block goes to micro-batch j mod k, so every micro-batch stays spread over all devices) and the
+    gradients are averaged over a `lax.scan`: the same update as one batch, in 1/k of the memory.
+    """
+
+    def loss_fn(params, batch, proposals):
+        return str2.loss(model, params, batch, proposals=proposals, mesh=mesh)
+
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def step(state, batch, proposals):
+        params = state["params"]
+        if accumulation == 1:
+            (_, aux), grads = grad_fn(params, batch, proposals)
+        else:
+            k = accumulation
+            micro = jax.tree.map(
+                lambda x: x.reshape(x.shape[0] // k, k, *x.shape[1:]).swapaxes(0, 1), batch
+            )
+
+            def body(acc, mb):
+                (_, aux), g = grad_fn(params, mb, proposals)
+                return jax.tree.map(jnp.add, acc, g), aux
+
+            zeros = jax.tree.map(jnp.zeros_like, params)
+            grads, auxs = jax.lax.scan(body, zeros, micro)
+            grads = jax.tree.map(lambda g: g / k, grads)
+            aux = jax.tree.map(lambda a: a.mean(0), auxs)
+        updates, opt_state = tx.update(grads, state["opt_state"], params)
+        new = {
+            "params": optax.apply_updates(params, updates),
+            "opt_state": opt_state,
+            "step": state["step"] + 1,
+            "rng": state["rng"],
+        }
+        scalars = {**aux, "grad_norm": optax.global_norm(grads), "lr": lr_schedule(state["step"])}
+        return new, scalars
+
+    return jax.jit(step, donate_argnums=0)
+
+
+# ---------------------------------------------------------------------- logging
+class Writer:
+    """Scalars to metrics.jsonl and TensorBoard (tensorboardX event files) in the workdir."""
+
+    def __init__(self, workdir: Path, tensorboard: bool, resume_step: int, enabled: bool = True):
+        self.enabled = enabled
+        self.path = workdir / "metrics.jsonl"
+        self.tb = None
+        if not enabled:
+            return
+        if self.path.exists():  # drop records a killed run wrote after its last checkpoint
+            keep = [
+                line
+                for line in self.path.read_text().splitlines()
+                if line.strip() and json.loads(line)["step"] <= resume_step
+            ]
+            self.path.write_text("".join(line + "\n" for line in keep))
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(str(workdir / "tensorboard"), purge_step=resume_step + 1)
+
+    def write(self, step: int, kind: str, scalars: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        flat: dict[str, float] = {}
+        for k, v in scalars.items():
+            v = np.asarray(v)
+            if v.ndim == 0:
+                flat[k] = float(v)
+            else:  # e.g. the expert load [E]
+                flat.update({f"{k}/{i}": float(x) for i, x in enumerate(v.ravel())})
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, "kind": kind, **flat}) + "\n")
+        if self.tb is not None:
+            for k, v in flat.items():
+                self.tb.add_scalar(k if "/" in k else f"{kind}/{k}", v, step)
+            self.tb.flush()
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+# ---------------------------------------------------------------------- data
+def ensure_data(config: ml_collections.ConfigDict) -> str:
+    """The cache folder of the config; for the synthetic source, builds it first if needed (under
+    a file lock, so concurrent runs of a sweep build it once)."""
+    directory = Path(cfg.cache_dir(config))
+    if config.data.source == "cache":
+        if not (directory / "manifest.json").exists():
+            raise SystemExit(
+                f"error: data.cache_dir {directory}: not a cache folder (build one with python -m str2_jax.data.cache)"
+            )
+        return str(directory)
+    from str2_jax.data import cache
+
+    settings = cache.Settings(
+        source="synthetic",
+        input=None,
+        num_scenarios=config.data.synthetic_scenarios,
+        seed=config.data.synthetic_seed,
+        shards=8,
+        val_fraction=0.1,
+        on_error="raise",
+    )
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    with open(directory.parent / f".{directory.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (directory / "manifest.json").exists():
+            print(f"building the synthetic cache {directory} ...", file=sys.stderr)
+        cache.build(settings, directory, progress=False)
+    return str(directory)
+
+
+class _Stop:
+    """Set by SIGTERM / SIGINT; the loop checks it after each step."""
+
+    def __init__(self):
+        self.signal: int | None = None
+        for s in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(s, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal is not None:  # a second signal: stop now
+            raise KeyboardInterrupt
+        self.signal = signum
+
+
+# ---------------------------------------------------------------------- main
+def quiet_logs() -> None:
+    """orbax logs every file it writes at INFO through absl; keep warnings and errors only."""
+    from absl import logging
+
+    logging.set_verbosity(logging.WARNING)
+
+
+def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
+    """Runs (or resumes) the training of `config` in `workdir`; returns the exit code."""
+    cfg.validate(config)
+    workdir = Path(workdir)
+    index, count = parallel.initialize()
+    primary = index == 0
+    workdir.mkdir(parents=True, exist_ok=True)
+    model = cfg.model_config(config)
+    mesh = parallel.make_mesh(cfg.mesh_config(config))
+    if config.batch_size % count or (config.batch_size // config.optimizer.accumulation) % (
+        mesh.size // max(mesh.shape["tensor"], 1)
+    ):
+        raise SystemExit(
+            f"error: batch_size {config.batch_size} / accumulation {config.optimizer.accumulation} "
+            f"does not split over {count} processes and {mesh.size} devices"
+        )
+    saved_config = workdir / "config.json"
+    if saved_config.exists():
+        before = json.loads(saved_config.read_text())["model"]
+        for k, v in config.model.to_dict().items():
+            if before.get(k) != v:
+                raise SystemExit(
+                    f"error: {workdir} holds a run of another model (model.{k} was {before.get(k)!r}, now {v!r}); "
+                    "use a new --workdir"
+                )
+    if primary:
+        saved_config.write_text(config.to_json_best_effort(indent=1) + "\n")
+    ensure_data(config)
+    proposals = load_proposals(config, model)
+
+    tx = optim.make(config.optimizer, config.steps)
+    lr = optim.schedule(config.optimizer, config.steps)
+    state = init_state(model, tx, config.seed, mesh)
+    mngr = checkpoint.manager(
+        workdir / "checkpoints",
+        keep=config.checkpoint.keep,
+        async_save=config.checkpoint.async_save,
+    )
+    train_ds = pipeline.make_dataset(
+        cfg.pipeline_config(config, "train", config.batch_size, count), index, count
+    )
+    it = iter(train_ds)
+    start = 0
+    latest = mngr.latest_step()
+    if latest is not None:
+        state, data_state, _ = checkpoint.restore(mngr, latest, state)
+        it.set_state(data_state)
+        start = int(latest)
+        print(f"resumed from {workdir}/checkpoints/{latest}", file=sys.stderr)
+    meta = {"model": config.model.to_dict(), "model_name": config.model_name}
+    if start >= config.steps:
+        print(f"{workdir}: already trained to step {start} of {config.steps}", file=sys.stderr)
+        mngr.close()
+        return 0
+
+    b_sh = parallel.batch_sharding(mesh)
+    step_fn = make_train_step(model, tx, lr, mesh, config.optimizer.accumulation)
+    evaluator = Evaluator(model, mesh, b_sh, proposals)
+    writer = Writer(workdir, config.log.tensorboard, start, enabled=primary)
+    stop = _Stop()
+    n = counting.counts(model)
+    flops = counting.flops_per_sample(model)["forward_backward"]
+    if primary:
+        print(
+            f"{config.model_name}: {n['total'] / 1e6:.2f}M parameters ({n['active'] / 1e6:.2f}M active), "
+            f"{model.seq_len} tokens, batch {config.batch_size}, {config.steps} steps, "
+            f"mesh {dict(mesh.shape)}, data {cfg.cache_dir(config)}",
+            file=sys.stderr,
+        )
+
+    def run_eval(step: int) -> None:
+        val = iter(
+            pipeline.make_dataset(
+                cfg.pipeline_config(config, "val", config.eval.batch_size, count), index, count
+            )
+        )
+        report = evaluator(state["params"], val, config.eval.ols_rate, config.eval.batches)
+        if hasattr(val, "close"):
+            val.close()
+        writer.write(step, "eval", summary(report))
+        if primary:
+            (workdir / f"eval_{step}.json").write_text(json.dumps(report, indent=1, default=str))
+
+    bar = None
+    if primary and config.log.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
+    code = 0
+    step = start
+    window_t, window_n = time.perf_counter(), 0
+    last_saved = latest
+    profiling = False
+    try:
+        while step < config.steps:
+            if config.profile.start >= 0 and step == config.profile.start and primary:
+                jax.profiler.start_trace(str(workdir / "profile"))
+                profiling = True
+            t0 = time.perf_counter()
+            host = next(it)
+            t_data = time.perf_counter() - t0
+            state, scalars = step_fn(state, model_inputs(host, b_sh), proposals)
+            step += 1
+            loss, gnorm = float(scalars["total"]), float(scalars["grad_norm"])
+            if not (np.isfinite(loss) and np.isfinite(gnorm)):
+                print(
+                    f"\nerror: step {step}: the loss ({loss}) or gradient norm ({gnorm}) is not finite; "
+                    f"stopping without saving. The last good checkpoint is "
+                    f"{workdir / 'checkpoints' / str(last_saved) if last_saved is not None else 'none'}.",
+                    file=sys.stderr,
+                )
+                code = EXIT_NOT_FINITE
+                break
+            if profiling and step >= config.profile.start + config.profile.steps:
+                jax.profiler.stop_trace()
+                profiling = False
+            window_n += 1
+            if step % config.log.every == 0 or step == config.steps:
+                dt = (time.perf_counter() - window_t) / window_n
+                rate = config.batch_size / dt
+                writer.write(
+                    step,
+                    "train",
+                    {
+                        **{k: v for k, v in scalars.items()},
+                        "samples_per_s": rate,
+                        "step_time_s": dt,
+                        "data_time_s": t_data,
+                        "model_flops_per_s": rate * flops,
+                    },
+                )
+                window_t, window_n = time.perf_counter(), 0
+                if bar is not None:
+                    bar.set_postfix(loss=f"{loss:.4f}", samples_s=f"{rate:.1f}")
+            if bar is not None:
+                bar.update(1)
+            if step % config.checkpoint.every == 0 or step == config.steps or stop.signal:
+                checkpoint.save(mngr, step, state, it.get_state(), meta)
+                last_saved = step
+            if stop.signal:
+                print(
+                    f"\nsignal {signal.Signals(stop.signal).name}: saved step {step}, exiting",
+                    file=sys.stderr,
+                )
+                break
+            if config.eval.every != -1 and (
+                (config.eval.every > 0 and step % config.eval.every == 0) or step == config.steps
+            ):
+                run_eval(step)
+    finally:
+        if profiling:
+            jax.profiler.stop_trace()
+        if bar is not None:
+            bar.close()
+        mngr.wait_until_finished()
+        mngr.close()
+        writer.close()
+        if hasattr(it, "close"):
+            it.close()
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    config_flags.DEFINE_config_file(
+        "config", None, "training config file (configs/*.py)", lock_config=True
+    )
+    flags.DEFINE_string("workdir", None, "run folder: checkpoints, metrics, TensorBoard logs")
+    flags.mark_flags_as_required(["config", "workdir"])
+    result = {"code": 0}
+
+    def run(_):
+        quiet_logs()
+        try:
+            result["code"] = train(flags.FLAGS.config, flags.FLAGS.workdir)
+        except cfg.ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            result["code"] = 2
+
+    try:
+        app.run(run, argv=argv or sys.argv)
+    except SystemExit as e:
+        if e.code not in (None, 0):
+            raise
+    return result["code"]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,361 @@
+"""The train and evaluate CLIs: exact resume after SIGKILL, SIGTERM, the NaN guard, config errors,
+restoring onto another mesh, gradient accumulation, the schedule."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import pytest
+
+from str2_jax import checkpoint, optim, parallel, train
+from str2_jax import config as cfg
+from str2_jax.model import str2
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = str(ROOT / "configs" / "tiny.py")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> str:
+    """A 24-scenario synthetic cache, built the way the train CLI builds it."""
+    c = cfg.base()
+    c.data.cache_dir = str(tmp_path_factory.mktemp("data") / "synthetic")
+    c.data.synthetic_scenarios = 24
+    return train.ensure_data(c)
+
+
+def overrides(cache: str, **kw) -> list[str]:
+    base = {
+        "data.cache_dir": cache,
+        "data.synthetic_scenarios": 24,
+        "steps": 6,
+        "checkpoint.every": 2,
+        "eval.every": -1,
+        "log.every": 1,
+        "log.progress": False,
+    }
+    base.update(kw)
+    return [f"--config.{k}={v}" for k, v in base.items()]
+
+
+def env() -> dict:
+    e = dict(os.environ)
+    e["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+    e["JAX_PLATFORMS"] = "cpu"
+    return e
+
+
+def cli(module: str, *args) -> list[str]:
+    return [sys.executable, "-m", module, *args]
+
+
+def run(workdir, cache, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        cli("str2_jax.train", "--config", TINY, "--workdir", str(workdir), *overrides(cache, **kw)),
+        env=env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+def final_params(workdir: Path) -> dict[str, np.ndarray]:
+    mngr = checkpoint.manager(workdir / "checkpoints", read_only=True)
+    step = mngr.latest_step()
+    meta = mngr.item_metadata(step)["params"]
+    r = mngr.restore(
+        step,
+        args=checkpoint.ocp.args.Composite(
+            params=checkpoint.ocp.args.StandardRestore(
+                jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype), meta)
+            )
+        ),
+    )
+    mngr.close()
+    return {
+        jax.tree_util.keystr(k): np.asarray(v)
+        for k, v in jax.tree_util.tree_leaves_with_path(r["params"])
+    }, step
+
+
+def wait_for(pred, proc, timeout=300):
+    t = time.time()
+    while not pred():
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() - t < timeout, "timed out"
+        time.sleep(0.05)
+
+
+def test_resume_after_sigkill_is_exact(cache, tmp_path):
+    ref = run(tmp_path / "ref", cache)
+    assert ref.returncode == 0, ref.stderr
+    want, step = final_params(tmp_path / "ref")
+    assert step == 6
+
+    workdir = tmp_path / "killed"
+    cmd = cli("str2_jax.train", "--config", TINY, "--workdir", str(workdir), *overrides(cache))
+    proc = subprocess.Popen(
+        cmd, env=env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    wait_for(lambda: (workdir / "checkpoints" / "2").is_dir(), proc)
+    proc.send_signal(signal.SIGKILL)  # somewhere in steps 3 ... 4
+    proc.wait()
+    again = run(workdir, cache)
+    assert again.returncode == 0, again.stderr
+    assert "resumed from" in again.stderr
+    got, step = final_params(workdir)
+    assert step == 6
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    # the metrics log holds each step once, in order
+    steps = [json.loads(x)["step"] for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, 7))
+    assert list((workdir / "tensorboard").iterdir())
+    assert json.loads((workdir / "config.json").read_text())["steps"] == 6
+
+    # evaluate the finished run; a model that does not fit the checkpoint is refused by name
+    out = tmp_path / "metrics.json"
+    ok = subprocess.run(
+        cli(
+            "str2_jax.evaluate",
+            "--config",
+            TINY,
+            "--checkpoint",
+            str(workdir),
+            "--out",
+            str(out),
+            "--batches",
+            "2",
+            *overrides(cache),
+        ),
+        env=env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert ok.returncode == 0, ok.stderr
+    report = json.loads(out.read_text())
+    assert report["step"] == 6 and report["batches"] in (1, 2)
+    assert report["model"]["samples"] == 8 * report["batches"]
+    assert report["log_replay"]["ade_8s"] == 0.0
+    assert report["constant_velocity"]["ade_8s"] > 0
+    bad = subprocess.run(
+        cli(
+            "str2_jax.evaluate",
+            "--config",
+            TINY,
+            "--checkpoint",
+            str(workdir),
+            "--out",
+            str(out),
+            *overrides(cache),
+            "--config.model.mlp=128",
+        ),
+        env=env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert bad.returncode != 0
+    assert "does not match the config" in bad.stderr, bad.stderr
+    assert "['backbone']['blocks'][0]['moe']['w_down'] has shape (8, 64, 32)" in bad.stderr, (
+        bad.stderr
+    )
+    missing = subprocess.run(
+        cli(
+            "str2_jax.evaluate",
+            "--config",
+            TINY,
+            "--checkpoint",
+            str(tmp_path / "nothing"),
+            "--out",
+            str(out),
+            *overrides(cache),
+        ),
+        env=env(),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert missing.returncode != 0 and "no such checkpoint" in missing.stderr
+
+
+def test_sigterm_saves_and_exits_cleanly(cache, tmp_path):
+    workdir = tmp_path / "term"
+    cmd = cli(
+        "str2_jax.train",
+        "--config",
+        TINY,
+        "--workdir",
+        str(workdir),
+        *overrides(cache, steps=1000, **{"checkpoint.every": 500}),
+    )
+    proc = subprocess.Popen(
+        cmd, env=env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    log = workdir / "metrics.jsonl"
+    wait_for(lambda: log.exists() and len(log.read_text().splitlines()) >= 3, proc)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert "SIGTERM" in err
+    last = json.loads(log.read_text().splitlines()[-1])["step"]
+    mngr = checkpoint.manager(workdir / "checkpoints", read_only=True)
+    assert mngr.latest_step() == last  # saved at the step it stopped on, not at a periodic one
+    assert 3 <= last < 500
+
+
+def test_not_finite_loss_stops_and_keeps_the_last_good_checkpoint(cache, tmp_path):
+    workdir = tmp_path / "nan"
+    r = run(
+        workdir,
+        cache,
+        **{"optimizer.lr": 1e30, "optimizer.warmup_steps": 0, "checkpoint.every": 1, "steps": 20},
+    )
+    assert r.returncode == train.EXIT_NOT_FINITE, r.stderr
+    assert "not finite" in r.stderr
+    params, step = final_params(workdir)
+    assert 1 <= step < 20
+    assert all(np.isfinite(v).all() for v in params.values())
+    assert f"checkpoints/{step}" in r.stderr
+
+
+def test_config_errors_name_the_key(cache, tmp_path):
+    typo = run(tmp_path / "typo", cache, **{"optimizer.lrr": 1.0})
+    assert typo.returncode != 0
+    assert "lrr" in typo.stderr and 'Did you mean "lr"' in typo.stderr
+    bad = run(tmp_path / "acc", cache, **{"optimizer.accumulation": 3})
+    assert bad.returncode == 2 and "optimizer.accumulation" in bad.stderr
+
+    c = cfg.base()
+    c.optimizer.warmup = 3  # a key the schema does not have
+    with pytest.raises(cfg.ConfigError, match=r"did you mean 'optimizer\.warmup_steps'"):
+        cfg.validate(c)
+    d = cfg.base().to_dict()
+    d["steps"] = "many"  # a config file built without base()
+    c = ml_collections.ConfigDict(d)
+    with pytest.raises(cfg.ConfigError, match="'steps' is str"):
+        cfg.validate(c)
+    c = cfg.base("ladder-0", sequence="cpks")
+    with pytest.raises(cfg.ConfigError, match="proposals_path"):
+        cfg.validate(c)
+    c = cfg.base()
+    c.model.heads = 3
+    with pytest.raises(cfg.ConfigError, match="heads"):
+        cfg.validate(c)
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "tiny",
+        "ladder",
+        "str2_cks_100m",
+        "str2_cpks_100m",
+        "str2_cks_800m",
+        "str2_cpks_800m",
+        "str2_cks_1b",
+        "torch_ref",
+    ],
+)
+def test_shipped_configs_validate(name):
+    from ml_collections import config_flags
+
+    c = config_flags.config_flags._LoadConfigModule(
+        name, str(ROOT / "configs" / f"{name}.py")
+    ).get_config()
+    cfg.validate(c)
+    if name.startswith("str2_"):
+        assert c.model.dtype == "bfloat16" and c.optimizer.weight_decay == 0.01
+        assert c.model.sequence == name.split("_")[1]
+
+
+def _tiny_model():
+    return str2.ModelConfig(image=32, proposals=16, capacity_factor=8.0, balance_coef=0.0)
+
+
+def test_restore_onto_a_different_mesh(tmp_path):
+    model = _tiny_model()
+    tx = optim.make(cfg.base().optimizer, 10)
+    mesh_a = parallel.make_mesh(parallel.MeshConfig(data=8))
+    state = train.init_state(model, tx, 0, mesh_a)
+    state["params"] = jax.tree.map(lambda x: x + 0.5, state["params"])
+    mngr = checkpoint.manager(tmp_path / "ck")
+    checkpoint.save(mngr, 4, state, {"pos": 3}, {"model": {}})
+    mngr.wait_until_finished()
+
+    mesh_b = parallel.make_mesh(parallel.MeshConfig(data=2, expert=4))
+    like = train.init_state(model, tx, 1, mesh_b)  # other values, the new layout
+    got, data_state, meta = checkpoint.restore(mngr, 4, like)
+    assert data_state == {"pos": 3} and meta["step"] == 4
+    for a, b, l in zip(
+        jax.tree.leaves(state), jax.tree.leaves(got), jax.tree.leaves(like), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert b.sharding == l.sharding
+    experts = got["params"]["backbone"]["blocks"][0]["moe"]["w_up"]
+    assert experts.sharding.spec[0] == "expert"  # laid out for mesh b, not a
+
+    wrong = train.init_state(
+        str2.ModelConfig(image=32, proposals=16, d_model=32, heads=4, kv_heads=2), tx, 0, mesh_b
+    )
+    with pytest.raises(checkpoint.CheckpointMismatch, match="shape"):
+        checkpoint.restore(mngr, 4, wrong)
+    mngr.close()
+
+
+def test_gradient_accumulation_matches_one_batch():
+    model = _tiny_model()
+    opt = cfg.base().optimizer
+    tx = optim.make(opt, 10)
+    lr = optim.schedule(opt, 10)
+    mesh = parallel.make_mesh(parallel.MeshConfig(data=2), devices=jax.devices()[:2])
+    batch = str2.example_batch(model, 8)
+    sh = parallel.batch_sharding(mesh)
+    batch = jax.tree.map(lambda x: jax.device_put(x, sh), batch)
+    out = {}
+    for k in (1, 4):
+        state = train.init_state(model, tx, 0, mesh)
+        step = train.make_train_step(model, tx, lr, mesh, accumulation=k)
+        out[k] = step(state, batch, None)
+    for a, b in zip(
+        jax.tree.leaves(out[1][0]["params"]), jax.tree.leaves(out[4][0]["params"]), strict=True
+    ):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-6)
+    np.testing.assert_allclose(out[1][1]["total"], out[4][1]["total"], rtol=1e-4)
+
+
+def test_schedule_warmup_and_restarts():
+    opt = ml_collections.ConfigDict(cfg.base().optimizer.to_dict())
+    opt.lr, opt.warmup_steps, opt.restart_period, opt.end_lr_ratio = 1.0, 10, 20, 0.1
+    s = optim.schedule(opt, 70)
+    assert float(s(0)) == 0.0 and float(s(5)) == pytest.approx(0.5)
+    assert float(s(10)) == pytest.approx(1.0)
+    assert float(s(20)) == pytest.approx(0.1 + 0.9 * 0.5, abs=1e-6)  # half-way down the first cycle
+    assert float(s(29)) < 0.11 and float(s(30)) == pytest.approx(1.0)  # hard restart
+    assert float(s(50)) == pytest.approx(1.0)
+    # decay applies to matrices only
+    tx = optim.make(opt, 70)
+    params = {"kernel": jnp.ones((2, 2)), "bias": jnp.ones(2)}
+    state = tx.init(params)
+    zero = jax.tree.map(jnp.zeros_like, params)
+    upd, _ = tx.update(zero, state, params)
+    upd = jax.tree.map(np.asarray, upd)
+    assert np.all(upd["bias"] == 0) and np.all(upd["kernel"] == 0)  # lr(0) = 0
+    _, state = tx.update(zero, state, params)
+    upd, _ = tx.update(zero, state, params)
+    assert np.all(np.asarray(upd["bias"]) == 0) and np.all(np.asarray(upd["kernel"]) < 0)
+    assert isinstance(tx, optax.GradientTransformation)
