@@ -169,4 +169,3 @@ def restore_params(mngr: ocp.CheckpointManager, step: int, like_params) -> tuple
         ),
     )
     return r["params"], r["meta"]
-

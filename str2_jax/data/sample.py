@@ -48,6 +48,22 @@ def to_ego_frame(x, y, yaw, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return c * dx + s * dy, -s * dx + c * dy, wrap_angle(yaw - yaw0)
 
 
+def logged_future(scenario: Scenario, t0: int) -> tuple[np.ndarray, np.ndarray]:
+    """The logged ego future [80, 3] (x, y, yaw at t0 + 0.1 ... 8.0 s, in the t0 ego frame) and its
+    validity [80]: the `target` of an unaugmented sample, without drawing rasters."""
+    a = scenario.agents
+    e = a.ego
+    fut = np.arange(t0 + 1, t0 + FUTURE_STEPS + 1)
+    pose = (float(a.x[e, t0]), float(a.y[e, t0]), float(a.yaw[e, t0]))
+    x, y, yaw = to_ego_frame(
+        a.x[e, fut].astype(np.float64),
+        a.y[e, fut].astype(np.float64),
+        a.yaw[e, fut].astype(np.float64),
+        pose,
+    )
+    return np.stack([x, y, yaw], -1).astype(np.float32), a.valid[e, fut].copy()
+
+
 def perturbed_ego_track(
     scenario: Scenario, t0: int, offset: np.ndarray, config: SampleConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
