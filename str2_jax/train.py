@@ -283,6 +283,13 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
         writer.write(step, "eval", summary(report))
         if primary:
             (workdir / f"eval_{step}.json").write_text(json.dumps(report, indent=1, default=str))
+            m, cv = report["model"], report["constant_velocity"]
+            line = (
+                f"step {step} val ({m['samples']} samples): loss {report['loss']['total']:.2f}, "
+                f"ADE8 {m['ade_8s']:.2f} m, FDE8 {m['fde_8s']:.2f} m, OLS {m['ols']:.3f} "
+                f"(constant velocity: ADE8 {cv['ade_8s']:.2f} m, OLS {cv['ols']:.3f})"
+            )
+            (bar.write(line) if bar is not None else print(line))
 
     bar = None
     if primary and config.log.progress:
@@ -350,6 +357,11 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
                 (config.eval.every > 0 and step % config.eval.every == 0) or step == config.steps
             ):
                 run_eval(step)
+        if primary and code == 0:
+            print(
+                f"done: step {step}, checkpoints in {workdir / 'checkpoints'}, scalars in "
+                f"{workdir / 'metrics.jsonl'} and {workdir / 'tensorboard'}"
+            )
     finally:
         if profiling:
             jax.profiler.stop_trace()

@@ -1,0 +1,130 @@
+"""Training throughput: the whole train step against the input pipeline, on this machine.
+
+    python bench/train_bench.py [--sizes ladder-0,ladder-2,...] [--steps 3] [--pipeline-batches 20]
+
+1. The train step of str2_jax.train (forward + backward + clipping + AdamW, jitted, donated state,
+   float32, one device) on random inputs in the pipeline's format, per named size: samples/s,
+   tokens/s (samples x sequence length), model FLOP/s (params.flops_per_sample: the 6ND-style count
+   of the matmuls and attention), MFU where the device has a known peak, and the original PyTorch
+   code's whole-step rate on this machine class beside it (issue 6: the same sizes, float32,
+   2 threads, random inputs).
+2. The input pipeline (grain, synthetic cache, rasterizing on the fly) with 0 and 2 worker
+   processes, in samples/s, so the slower of the two stages is visible.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import jax  # noqa: E402
+from machine import describe  # noqa: E402
+from model_bench import BATCH, TORCH_SAMPLES_PER_S, timed  # noqa: E402
+
+from str2_jax import config as cfg  # noqa: E402
+from str2_jax import optim, parallel, train  # noqa: E402
+from str2_jax.data import cache, pipeline  # noqa: E402
+from str2_jax.model import params as counting  # noqa: E402
+from str2_jax.model import sizes, str2  # noqa: E402
+
+PEAK_FLOPS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}  # dense bf16 per chip
+
+
+def peak(device) -> float | None:
+    kind = getattr(device, "device_kind", "")
+    return next((v for k, v in PEAK_FLOPS.items() if k in kind), None)
+
+
+def step_rate(name: str, steps: int) -> dict:
+    model = sizes.get(name)
+    B = BATCH.get(name, 8)
+    opt = cfg.base().optimizer
+    tx = optim.make(opt, 1000)
+    mesh = parallel.make_mesh(parallel.MeshConfig(), devices=jax.devices()[:1])
+    state = train.init_state(model, tx, 0, mesh)
+    step = train.make_train_step(model, tx, optim.schedule(opt, 1000), mesh)
+    batch = str2.example_batch(model, B)
+    holder = {"state": state}
+
+    def one():
+        holder["state"], scalars = step(holder["state"], batch, None)
+        return scalars["total"]
+
+    t = timed(one, steps=steps)
+    rate = B / t
+    return {
+        "name": name,
+        "batch": B,
+        "params": counting.counts(model)["total"],
+        "rate": rate,
+        "tokens": rate * model.seq_len,
+        "flops": rate * counting.flops_per_sample(model)["forward_backward"],
+    }
+
+
+def pipeline_rate(batches: int, workers: int, directory: str) -> float:
+    pc = pipeline.PipelineConfig(directory, batch_size=8, workers=workers)
+    it = iter(pipeline.make_dataset(pc, 0, 1))
+    next(it)  # start-up (worker spawn, first reads) excluded
+    t = time.perf_counter()
+    for _ in range(batches):
+        next(it)
+    dt = time.perf_counter() - t
+    if hasattr(it, "close"):
+        it.close()
+    return 8 * batches / dt
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument(
+        "--sizes", default="ladder-0,ladder-2,ladder-4,torch-ref-d64,torch-ref-d128,torch-ref-d256"
+    )
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--pipeline-batches", type=int, default=20)
+    a = p.parse_args()
+    dev = jax.devices()[0]
+    print(describe(f"jax {jax.__version__} on {dev.platform} ({getattr(dev, 'device_kind', '')})"))
+    pk = peak(dev)
+
+    print(
+        "\n1. train step (fwd + bwd + clip + AdamW), float32, CKS, 1 device\n"
+        "   size              batch  params   samples/s   tokens/s   model GFLOP/s"
+        + ("   MFU" if pk else "")
+        + "   PyTorch samples/s   ratio"
+    )
+    rates = {}
+    for name in a.sizes.split(","):
+        r = step_rate(name, a.steps)
+        rates[name] = r["rate"]
+        ref = TORCH_SAMPLES_PER_S.get(name)
+        print(
+            f"   {name:<16} {r['batch']:>5} {r['params'] / 1e6:6.2f}M {r['rate']:11.2f} {r['tokens']:10.0f} "
+            f"{r['flops'] / 1e9:15.1f}"
+            + (f" {r['flops'] / pk:6.1%}" if pk else "")
+            + (f" {ref:19.2f} {r['rate'] / ref:6.2f}x" if ref else "")
+        )
+
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = cache.Settings("synthetic", None, 40, 0, 2, 0.1, "raise")
+        cache.build(settings, Path(tmp) / "c", progress=False)
+        print("\n2. input pipeline (grain, rasterizing on the fly), batch 8")
+        for w in (0, 2):
+            r = pipeline_rate(a.pipeline_batches, w, str(Path(tmp) / "c"))
+            print(f"   {w} workers: {r:8.1f} samples/s")
+        slowest = min(rates.values()) if rates else 0
+        print(
+            f"   the slowest train step above consumes {slowest:.1f} samples/s, the fastest "
+            f"{max(rates.values()) if rates else 0:.1f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
