@@ -94,11 +94,12 @@ def _arrays(points, n_count):
 
 
 def fit_with_intervals(
-    lw: laws.Law, logN, logD, logL, bootstrap: int, seed: int = 0
+    lw: laws.Law, logN, logD, logL, bootstrap: int, seed: int = 0, keep_samples: bool = False
 ) -> dict[str, Any]:
-    """Best fit, bootstrap percentile intervals, residual RMS (in log L)."""
+    """Best fit, bootstrap percentile intervals, residual RMS (in log L); `keep_samples` adds the
+    bootstrap fits' raw parameters (`theta_samples`, for prediction bands)."""
     best = laws.fit(lw, logN, logD, logL)
-    samples = []
+    samples, thetas = [], []
     rng = np.random.default_rng(seed)
     n = len(logL)
     for _ in range(bootstrap):
@@ -107,6 +108,7 @@ def fit_with_intervals(
             continue  # a resample with too few distinct points cannot identify the law
         f = laws.fit(lw, logN[idx], logD[idx], logL[idx], starts=[best.theta], check=False)
         samples.append(lw.natural(f.theta))
+        thetas.append(f.theta.tolist())
     out: dict[str, Any] = {"converged": best.converged, "theta": best.theta.tolist()}
     for k, v in lw.natural(best.theta).items():
         out[k] = v
@@ -116,6 +118,8 @@ def fit_with_intervals(
     resid = lw.log_pred(best.theta, logN, logD) - logL
     out["residual_rms"] = float(np.sqrt(np.mean(resid**2)))
     out["bootstrap"] = len(samples)
+    if keep_samples:
+        out["theta_samples"] = thetas
     return out
 
 
