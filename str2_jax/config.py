@@ -233,5 +233,8 @@ def pipeline_config(
         workers=config.data.workers,
         on_error=config.data.on_error,
         limit=config.data.train_windows if train else 0,
+        # one process evaluates every window (the evaluator pads the last batch); several drop
+        # the remainder so that every process feeds the same number of rows
+        drop_remainder=train or process_count > 1,
         sample=SampleConfig(augment=train and config.data.augment),
     )

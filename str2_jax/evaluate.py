@@ -34,6 +34,16 @@ def model_inputs(batch: dict[str, np.ndarray], sharding) -> dict[str, jax.Array]
     return pipeline.device_put_batch({k: batch[k] for k in MODEL_KEYS}, sharding)
 
 
+def _pad(batch: dict[str, np.ndarray], size: int) -> tuple[dict[str, np.ndarray], int]:
+    """A short last batch padded to `size` rows by repeating its last row; and its real rows.
+    (The padded rows' loss terms enter the mean loss of that batch only; their metrics are cut.)"""
+    real = len(batch["target"])
+    if real >= size or jax.process_count() > 1:
+        return batch, real
+    idx = np.minimum(np.arange(size), real - 1)
+    return {k: np.asarray(v)[idx] for k, v in batch.items()}, real
+
+
 def _gather_host(x: np.ndarray) -> np.ndarray:
     """Every process's rows of a host array, in process order (the global batch's row order)."""
     if jax.process_count() == 1:
@@ -44,13 +54,12 @@ def _gather_host(x: np.ndarray) -> np.ndarray:
 class Evaluator:
     """Jitted `generate` and loss for one model config on one mesh; `__call__` runs a split."""
 
-    def __init__(self, model: str2.ModelConfig, mesh, batch_sharding, proposals=None):
-        self.model, self.mesh, self.sharding, self.proposals = (
-            model,
-            mesh,
-            batch_sharding,
-            proposals,
-        )
+    def __init__(
+        self, model: str2.ModelConfig, mesh, batch_sharding, batch_size: int, proposals=None
+    ):
+        self.model, self.mesh, self.sharding = model, mesh, batch_sharding
+        self.batch_size = batch_size  # global rows per batch; a short last batch is padded
+        self.proposals = proposals
         self._generate = jax.jit(
             lambda p, b, props: str2.generate(model, p, b, proposals=props, mesh=mesh)
         )
@@ -66,12 +75,13 @@ class Evaluator:
         losses: list[dict[str, float]] = []
         n = 0
         for batch in batches:
+            batch, real = _pad(batch, self.batch_size)
             x = model_inputs(batch, self.sharding)
             out = self._generate(params, x, self.proposals)
             parts = self._loss(params, x, self.proposals)
             losses.append({k: float(v) for k, v in parts.items() if np.ndim(v) == 0})
             keep["pred"].append(
-                np.asarray(multihost_utils.process_allgather(out["trajectory"], tiled=True))
+                np.asarray(multihost_utils.process_allgather(out["trajectory"], tiled=True))[:real]
             )
             for key, name in (
                 ("target", "target"),
@@ -79,13 +89,13 @@ class Evaluator:
                 ("scenario", "record"),
                 ("ego_past", "ego_past"),
             ):
-                keep[key].append(_gather_host(np.asarray(batch[name])))
+                keep[key].append(_gather_host(np.asarray(batch[name]))[:real])
             n += 1
             if max_batches and n >= max_batches:
                 break
         if n == 0:
             raise ValueError(
-                "the evaluation split gave no full batch (fewer windows than the batch size?)"
+                "the evaluation split gave no batch (fewer windows than the processes' batch rows?)"
             )
         a = {k: np.concatenate(v) for k, v in keep.items()}
         report = metrics.with_baselines(
@@ -174,7 +184,11 @@ def main(argv: list[str] | None = None) -> int:
         pc = cfg.pipeline_config(config, FLAGS.split, config.eval.batch_size, jax.process_count())
         it = iter(pipeline.make_dataset(pc))
         evaluator = Evaluator(
-            model, mesh, parallel.batch_sharding(mesh), load_proposals(config, model)
+            model,
+            mesh,
+            parallel.batch_sharding(mesh),
+            config.eval.batch_size,
+            load_proposals(config, model),
         )
         report = evaluator(params, it, config.eval.ols_rate, FLAGS.batches)
         report.update(checkpoint=str(ckpt_dir / str(step)), step=step, split=FLAGS.split)

@@ -258,7 +258,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
 
     b_sh = parallel.batch_sharding(mesh)
     step_fn = make_train_step(model, tx, lr, mesh, config.optimizer.accumulation)
-    evaluator = Evaluator(model, mesh, b_sh, proposals)
+    evaluator = Evaluator(model, mesh, b_sh, config.eval.batch_size, proposals)
     writer = Writer(workdir, config.log.tensorboard, start, enabled=primary)
     stop = _Stop()
     n = counting.counts(model)

@@ -146,8 +146,12 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
     )
     assert ok.returncode == 0, ok.stderr
     report = json.loads(out.read_text())
-    assert report["step"] == 6 and report["batches"] in (1, 2)
-    assert report["model"]["samples"] == 8 * report["batches"]
+    from str2_jax.data.cache_source import WindowSource
+
+    assert report["step"] == 6
+    assert report["model"]["samples"] == min(
+        16, len(WindowSource(cache, "val"))
+    )  # the last batch padded, cut
     assert report["log_replay"]["ade_8s"] == 0.0
     assert report["constant_velocity"]["ade_8s"] > 0
     bad = subprocess.run(

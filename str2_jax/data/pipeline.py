@@ -46,6 +46,7 @@ class PipelineConfig:
         2  # batches prefetched by those threads (grain's default, 500, is 2.9 GB here)
     )
     on_error: str = "raise"  # or "skip" (see WindowSource)
+    drop_remainder: bool = True  # False: the last batch of a finite pass may be short
     limit: int = 0  # keep only the first `limit` windows of one fixed permutation (0: all)
     sample: SampleConfig = SampleConfig()
 
@@ -113,7 +114,7 @@ def make_dataset(
     ds = ds.repeat(config.num_epochs)
     ds = ds[process_index::process_count]
     ds = ds.random_map(WindowToSample(config.sample))
-    ds = ds.batch(config.batch_size, drop_remainder=True)
+    ds = ds.batch(config.batch_size, drop_remainder=config.drop_remainder)
     threads = config.read_threads or (1 if config.workers > 0 else 2)
     it = ds.to_iter_dataset(
         grain.ReadOptions(num_threads=threads, prefetch_buffer_size=config.read_buffer)
