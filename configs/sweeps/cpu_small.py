@@ -25,6 +25,7 @@ def get_config():
     c.max_steps = 120
     c.eval_points = 2
     c.overrides.data__synthetic_scenarios = 1000
+    c.overrides.data__cache_dir = ""  # "": cache/synthetic-n1000-s0
     c.overrides.eval__batches = 4
     c.overrides.eval__batch_size = 16
     c.overrides.optimizer__lr = 1e-3
