@@ -22,3 +22,18 @@ SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 @pytest.fixture(scope="session")
 def real_fixtures() -> Path:
     return REAL
+
+
+def assert_trees_close(got, want, rtol: float = 2e-4, scale_atol: float = 2e-6) -> None:
+    """Leaf by leaf allclose, with an absolute tolerance of `scale_atol` x the leaf's largest |value|:
+    gradients summed over thousands of patches in another order differ by float32 rounding relative
+    to the leaf's scale, and near-zero elements must not fail on that."""
+    import jax
+    import numpy as np
+
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want), strict=True
+    ):
+        b = np.asarray(b)
+        atol = scale_atol * max(float(np.abs(b).max()) if b.size else 0.0, 1.0)
+        np.testing.assert_allclose(a, b, rtol=rtol, atol=atol, err_msg=jax.tree_util.keystr(path))

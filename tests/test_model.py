@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_trees_close
 
 from str2_jax.model import params as counting
 from str2_jax.model import sizes, str2, transformer
@@ -94,10 +95,7 @@ def test_strategies_agree_on_the_whole_model(strategy):
     l_ref, g_ref = run(config)
     l, g = run(dataclasses.replace(config, moe_strategy=strategy))
     np.testing.assert_allclose(l, l_ref, rtol=1e-5)
-    for (path, a), b in zip(
-        jax.tree_util.tree_leaves_with_path(g), jax.tree.leaves(g_ref), strict=True
-    ):
-        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-6, err_msg=jax.tree_util.keystr(path))
+    assert_trees_close(g, g_ref)
 
 
 def test_backbone_is_causal():

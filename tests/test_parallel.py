@@ -3,6 +3,7 @@
 import jax
 import numpy as np
 import pytest
+from conftest import assert_trees_close
 
 from str2_jax import parallel
 from str2_jax.model import str2
@@ -77,13 +78,13 @@ def test_sharded_model_equals_one_device(shape, sequence):
     # gradients within f32 tolerance; parameters after the step within a quarter of the learning
     # rate: AdamW's first step is ~ lr * g / (|g| + eps), so a gradient near eps turns rounding
     # noise into a fraction of lr
-    for part, atol in ((1, 1e-5), (2, 0.25e-3)):
-        for (path, a), b in zip(
-            jax.tree_util.tree_leaves_with_path(got[part]), jax.tree.leaves(ref[part]), strict=True
-        ):
-            np.testing.assert_allclose(
-                a, b, rtol=2e-4, atol=atol, err_msg=jax.tree_util.keystr(path)
-            )
+    assert_trees_close(got[1], ref[1], scale_atol=1e-5)
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(got[2]), jax.tree.leaves(ref[2]), strict=True
+    ):
+        np.testing.assert_allclose(
+            a, b, rtol=2e-4, atol=0.25e-3, err_msg=jax.tree_util.keystr(path)
+        )
     if shape.get("expert", 1) > 1:
         assert got[1]["backbone"]["blocks"][0]["moe"]["w_up"].sharding.spec[0] == "expert"
 
@@ -120,9 +121,6 @@ def test_expert_parallel_model_equals_one_device(capacity_factor):
     np.testing.assert_allclose(m["dropped_fraction"], m_ref["dropped_fraction"], atol=1e-7)
     if capacity_factor < 1:
         assert float(m["dropped_fraction"]) > 0.01
-    for (path, a), b in zip(
-        jax.tree_util.tree_leaves_with_path(grads), jax.tree.leaves(grads_ref), strict=True
-    ):
-        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+    assert_trees_close(grads, grads_ref)
     hlo = ep.lower(jax.device_put(params, p_sh), jax.device_put(batch, b_sh)).compile().as_text()
     assert "all-to-all" in hlo
