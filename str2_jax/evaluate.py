@@ -21,7 +21,7 @@ import ml_collections
 import numpy as np
 from jax.experimental import multihost_utils
 
-from str2_jax import checkpoint, metrics
+from str2_jax import checkpoint, cli, metrics
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
 from str2_jax.model import str2
@@ -143,10 +143,8 @@ def _checkpoint_dir(path: Path) -> tuple[Path, int | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from absl import app, flags
+    from absl import flags
     from ml_collections import config_flags
-
-    from str2_jax.train import quiet_logs
 
     config_flags.DEFINE_config_file("config", None, "training config file (configs/*.py)")
     flags.DEFINE_string("checkpoint", None, "workdir, its checkpoints/ folder, or checkpoints/STEP")
@@ -155,8 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     flags.DEFINE_string("out", None, "metrics JSON file to write")
     flags.mark_flags_as_required(["config", "checkpoint", "out"])
 
-    def run(_):
-        quiet_logs()
+    def body() -> None:
         FLAGS = flags.FLAGS
         config = FLAGS.config
         cfg.validate(config)
@@ -202,8 +199,7 @@ def main(argv: list[str] | None = None) -> int:
             f"constant velocity ADE8 {cv['ade_8s']:.3f} m OLS {cv['ols']:.3f} -> {FLAGS.out}"
         )
 
-    app.run(run, argv=argv or sys.argv)
-    return 0
+    return cli.run(body, argv)
 
 
 def train_like_params(model: str2.ModelConfig, seed: int, mesh):

@@ -38,6 +38,7 @@ from typing import Any
 
 import ml_collections
 
+from str2_jax import cli
 from str2_jax.model import params as counting
 
 
@@ -254,7 +255,7 @@ exec {shlex.quote(sys.executable)} -m str2_jax.sweep --config {shlex.quote(confi
 
 
 def main(argv: list[str] | None = None) -> int:
-    from absl import app, flags
+    from absl import flags
     from ml_collections import config_flags
 
     config_flags.DEFINE_config_file(
@@ -266,9 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     flags.DEFINE_bool("submit", False, "slurm: also sbatch the job array")
     flags.DEFINE_string("only", None, "run only this run_id (what each slurm task does)")
     flags.mark_flags_as_required(["config"])
-    result = {"code": 0}
 
-    def run(_):
+    def body() -> int:
         F = flags.FLAGS
         sweep = F.config
         backend = F.backend or sweep.backend
@@ -293,30 +293,25 @@ def main(argv: list[str] | None = None) -> int:
         if backend == "print":
             for p in todo:
                 print(shlex.join(train_command(sweep, p)))
-            return
+            return 0
         if backend == "slurm":
             if not todo:
                 print(f"{sweep.directory}: nothing pending")
-                return
+                return 0
             path = write_slurm(sweep, todo, config_flags.get_config_filename(F["config"]))
             print(f"{path}: {len(todo)} array tasks")
             if F.submit and todo:
                 subprocess.run(["sbatch", str(path)], check=True)
-            return
+            return 0
         failed = run_local(sweep, todo, F.parallel or sweep.parallel)
         total = read_results(Path(sweep.directory) / "results.jsonl")
         ok = sum(r["status"] == "ok" for r in total.values())
         print(
             f"{sweep.directory}: {ok} of {len(points(sweep))} points finished, {failed} failed in this run"
         )
-        result["code"] = 1 if failed else 0
+        return 1 if failed else 0
 
-    try:
-        app.run(run, argv=argv or sys.argv)
-    except SystemExit as e:
-        if e.code not in (None, 0):
-            raise
-    return result["code"]
+    return cli.run(body, argv)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from str2_jax import checkpoint, optim, parallel
+from str2_jax import checkpoint, cli, optim, parallel
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
 from str2_jax.evaluate import Evaluator, load_proposals, model_inputs, summary
@@ -194,13 +194,6 @@ class _Stop:
 
 
 # ---------------------------------------------------------------------- main
-def quiet_logs() -> None:
-    """orbax logs every file it writes at INFO through absl; keep warnings and errors only."""
-    from absl import logging
-
-    logging.set_verbosity(logging.WARNING)
-
-
 def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
     """Runs (or resumes) the training of `config` in `workdir`; returns the exit code."""
     cfg.validate(config)
@@ -376,7 +369,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from absl import app, flags
+    from absl import flags
     from ml_collections import config_flags
 
     config_flags.DEFINE_config_file(
@@ -384,22 +377,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     flags.DEFINE_string("workdir", None, "run folder: checkpoints, metrics, TensorBoard logs")
     flags.mark_flags_as_required(["config", "workdir"])
-    result = {"code": 0}
 
-    def run(_):
-        quiet_logs()
+    def body() -> int:
         try:
-            result["code"] = train(flags.FLAGS.config, flags.FLAGS.workdir)
+            return train(flags.FLAGS.config, flags.FLAGS.workdir)
         except cfg.ConfigError as e:
             print(f"error: {e}", file=sys.stderr)
-            result["code"] = 2
+            return 2
 
-    try:
-        app.run(run, argv=argv or sys.argv)
-    except SystemExit as e:
-        if e.code not in (None, 0):
-            raise
-    return result["code"]
+    return cli.run(body, argv)
 
 
 if __name__ == "__main__":
