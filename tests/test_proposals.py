@@ -54,44 +54,29 @@ def test_cli_on_a_cache(tmp_path):
         futs[0], make_sample(item["scenario"], item["t0"])["target"], atol=1e-5
     )
     out = tmp_path / "p.npy"
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "str2_jax.proposals",
-            "--cache",
-            str(tmp_path / "c"),
-            "--k",
-            "8",
-            "--out",
-            str(out),
-            "--plot",
-            str(tmp_path / "p.png"),
-            "--no-progress",
-            "--epochs",
-            "2",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    cache_dir = str(tmp_path / "c")
+    r = proposals_cli(
+        "--cache",
+        cache_dir,
+        "--k",
+        "8",
+        "--out",
+        str(out),
+        "--plot",
+        str(tmp_path / "p.png"),
+        "--epochs",
+        "2",
     )
     assert r.returncode == 0, r.stderr
     assert np.load(out).shape == (8, 80, 3) and (tmp_path / "p.png").stat().st_size > 0
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "str2_jax.proposals",
-            "--cache",
-            str(tmp_path / "c"),
-            "--k",
-            "100000",
-            "--out",
-            str(out),
-            "--no-progress",
-        ],
+    bad = proposals_cli("--cache", cache_dir, "--k", "100000", "--out", str(out))
+    assert bad.returncode == 2 and "cannot make 100000 clusters" in bad.stderr
+
+
+def proposals_cli(*args) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "str2_jax.proposals", "--no-progress", *args],
         capture_output=True,
         text=True,
         timeout=300,
     )
-    assert bad.returncode == 2 and "cannot make 100000 clusters" in bad.stderr

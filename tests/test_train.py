@@ -18,6 +18,7 @@ import pytest
 
 from str2_jax import checkpoint, optim, parallel, train
 from str2_jax import config as cfg
+from str2_jax.data.cache_source import WindowSource
 from str2_jax.model import str2
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,68 +126,35 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
 
     # evaluate the finished run; a model that does not fit the checkpoint is refused by name
     out = tmp_path / "metrics.json"
-    ok = subprocess.run(
-        cli(
-            "str2_jax.evaluate",
-            "--config",
-            TINY,
-            "--checkpoint",
-            str(workdir),
-            "--out",
-            str(out),
-            "--batches",
-            "2",
-            *overrides(cache),
-        ),
-        env=env(),
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    ok = evaluate(workdir, out, cache, "--batches", "2")
     assert ok.returncode == 0, ok.stderr
     report = json.loads(out.read_text())
-    from str2_jax.data.cache_source import WindowSource
-
     assert report["step"] == 6
-    assert report["model"]["samples"] == min(
-        16, len(WindowSource(cache, "val"))
-    )  # the last batch padded, cut
+    # every window of the split, up to 2 batches (a short last batch is padded, then cut)
+    assert report["model"]["samples"] == min(16, len(WindowSource(cache, "val")))
     assert report["log_replay"]["ade_8s"] == 0.0
     assert report["constant_velocity"]["ade_8s"] > 0
-    bad = subprocess.run(
-        cli(
-            "str2_jax.evaluate",
-            "--config",
-            TINY,
-            "--checkpoint",
-            str(workdir),
-            "--out",
-            str(out),
-            *overrides(cache),
-            "--config.model.mlp=128",
-        ),
-        env=env(),
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    bad = evaluate(workdir, out, cache, "--config.model.mlp=128")
     assert bad.returncode != 0
     assert "does not match the config" in bad.stderr, bad.stderr
-    assert "['backbone']['blocks'][0]['moe']['w_down'] has shape (8, 64, 32)" in bad.stderr, (
-        bad.stderr
-    )
-    missing = subprocess.run(
+    want_msg = "['backbone']['blocks'][0]['moe']['w_down'] has shape (8, 64, 32)"
+    assert want_msg in bad.stderr, bad.stderr
+    missing = evaluate(tmp_path / "nothing", out, cache)
+    assert missing.returncode != 0 and "no such checkpoint" in missing.stderr
+
+
+def evaluate(checkpoint_dir, out, cache, *extra) -> subprocess.CompletedProcess:
+    return subprocess.run(
         cli(
             "str2_jax.evaluate",
             "--config",
             TINY,
             "--checkpoint",
-            str(tmp_path / "nothing"),
+            str(checkpoint_dir),
             "--out",
             str(out),
             *overrides(cache),
+            *extra,
         ),
         env=env(),
         cwd=ROOT,
@@ -194,7 +162,6 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
         text=True,
         timeout=600,
     )
-    assert missing.returncode != 0 and "no such checkpoint" in missing.stderr
 
 
 def test_sigterm_saves_and_exits_cleanly(cache, tmp_path):
