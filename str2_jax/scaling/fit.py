@@ -175,6 +175,18 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def _finite(x):
+    """JSON-safe: non-finite floats (an Nc beyond float range when alpha -> 0) become null; the
+    log10_ fields keep their value."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
 def plot(out: dict[str, Any], path: str | Path) -> None:
     """Points and the fitted single-variable law on log-log axes (L_ND: loss vs N per D)."""
     import matplotlib
@@ -206,8 +218,8 @@ def plot(out: dict[str, Any], path: str | Path) -> None:
         var = out["law"][-1]
         ax.loglog(x, y, "o", label="runs")
         grid = np.geomspace(x.min() / 1.5, x.max() * 1.5, 100)
-        c = out[f"{var}c"]
-        pred = (c / grid) ** out["alpha"] + out.get("E", 0.0)
+        log_c = out[f"log10_{var}c"] * np.log(10)
+        pred = np.exp(out["alpha"] * (log_c - np.log(grid))) + out.get("E", 0.0)
         ci = out.get("alpha_ci")
         label = f"$({var}_c/{var})^\\alpha$, $\\alpha$={out['alpha']:.3f}" + (
             f" [{ci[0]:.3f}, {ci[1]:.3f}]" if ci else ""
@@ -244,10 +256,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(out, indent=1))
+    Path(a.out).write_text(json.dumps(_finite(out), indent=1, allow_nan=False))
     if a.plot:
         plot(out, a.plot)
-    keys = [k for k in ("alpha", "Nc", "Dc", "E") if k in out]
+    keys = [k for k in ("alpha", "log10_Nc", "log10_Dc", "E") if k in out]
     print(
         f"{a.law}: {out['n_points']} points; "
         + ", ".join(f"{k} {out[k]:.4g} {out.get(k + '_ci')}" for k in keys)

@@ -49,7 +49,11 @@ def _single(var: str, offset: bool) -> Law:
         return np.logaddexp(power, theta[2])
 
     def natural(theta):
-        out = {f"{var}c": float(np.exp(theta[0])), "alpha": float(theta[1])}
+        out = {
+            f"{var}c": float(np.exp(min(theta[0], 700.0))) if theta[0] < 700 else float("inf"),
+            f"log10_{var}c": float(theta[0] / np.log(10)),
+            "alpha": float(theta[1]),
+        }
         if offset:
             out["E"] = float(np.exp(theta[2]))
         return out
@@ -82,8 +86,10 @@ def _kaplan() -> Law:
 
     def natural(theta):
         return {
-            "Nc": float(np.exp(theta[0])),
-            "Dc": float(np.exp(theta[1])),
+            "Nc": float(np.exp(theta[0])) if theta[0] < 700 else float("inf"),
+            "Dc": float(np.exp(theta[1])) if theta[1] < 700 else float("inf"),
+            "log10_Nc": float(theta[0] / np.log(10)),
+            "log10_Dc": float(theta[1] / np.log(10)),
             "alpha_N": float(theta[2]),
             "alpha_D": float(theta[3]),
         }
