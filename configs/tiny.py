@@ -1,5 +1,5 @@
 """The README's first run: a ~0.2M-parameter STR2-CKS on 200 synthetic scenarios, a few minutes on
-a 2-core CPU. The loss falls from about 60 to below 10; the run checkpoints, logs and evaluates.
+a 2-core CPU. The loss (m²) falls from ~1300 to ~80; the run checkpoints, logs and evaluates.
 
     python -m str2_jax.train --config configs/tiny.py --workdir runs/tiny
 """
