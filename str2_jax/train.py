@@ -36,7 +36,7 @@ import optax
 from str2_jax import checkpoint, cli, optim, parallel
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
-from str2_jax.evaluate import Evaluator, load_proposals, model_inputs, summary
+from str2_jax.evaluate import Evaluator, load_proposals, model_inputs, summary, train_like_params
 from str2_jax.model import params as counting
 from str2_jax.model import str2
 
@@ -47,8 +47,7 @@ EXIT_NOT_FINITE = 3
 def init_state(model: str2.ModelConfig, tx, seed: int, mesh) -> dict[str, Any]:
     """{"params", "opt_state", "step", "rng"}, each array laid out on `mesh` (params by their
     logical axes; the optimizer moments follow their parameters)."""
-    shapes = jax.eval_shape(lambda: str2.init(model, jax.random.key(seed)))
-    p_sh = parallel.param_shardings(str2.logical_axes(model), shapes, mesh)
+    p_sh = jax.tree.map(lambda s: s.sharding, train_like_params(model, seed, mesh))
     params = jax.jit(lambda: str2.init(model, jax.random.key(seed)), out_shardings=p_sh)()
     opt_state = jax.jit(tx.init)(params)
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
@@ -224,30 +223,30 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
     ensure_data(config)
     proposals = load_proposals(config, model)
 
-    tx = optim.make(config.optimizer, config.steps)
-    lr = optim.schedule(config.optimizer, config.steps)
-    state = init_state(model, tx, config.seed, mesh)
     mngr = checkpoint.manager(
         workdir / "checkpoints",
         keep=config.checkpoint.keep,
         async_save=config.checkpoint.async_save,
     )
+    latest = mngr.latest_step()
+    if latest is not None and latest >= config.steps:
+        print(f"{workdir}: already trained to step {latest} of {config.steps}", file=sys.stderr)
+        mngr.close()
+        return 0
+    tx = optim.make(config.optimizer, config.steps)
+    lr = optim.schedule(config.optimizer, config.steps)
+    state = init_state(model, tx, config.seed, mesh)
     train_ds = pipeline.make_dataset(
         cfg.pipeline_config(config, "train", config.batch_size, count), index, count
     )
     it = iter(train_ds)
     start = 0
-    latest = mngr.latest_step()
     if latest is not None:
         state, data_state, _ = checkpoint.restore(mngr, latest, state)
         it.set_state(data_state)
         start = int(latest)
         print(f"resumed from {workdir}/checkpoints/{latest}", file=sys.stderr)
     meta = {"model": config.model.to_dict(), "model_name": config.model_name}
-    if start >= config.steps:
-        print(f"{workdir}: already trained to step {start} of {config.steps}", file=sys.stderr)
-        mngr.close()
-        return 0
 
     b_sh = parallel.batch_sharding(mesh)
     step_fn = make_train_step(model, tx, lr, mesh, config.optimizer.accumulation)
