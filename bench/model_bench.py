@@ -58,11 +58,10 @@ def main() -> None:
 
     # 1. MoE FFN vs dense SwiGLU with the same active FLOPs
     d, h, T = 256, 1024, a.tokens
-    x = jax.random.normal(jax.random.key(0), (T, d))
+    x = jax.random.normal(jax.random.key(0), (1, T, d))
     print(f"\n1. FFN forward + backward, {T} tokens, d {d}, expert hidden {h}, top-2 of 8 (ms)")
-    dense_cfg = moe.MoEConfig(
-        d, 2 * h, experts=1, top_k=1, strategy="dense"
-    )  # one SwiGLU of hidden 2h
+    # one SwiGLU of hidden 2h: the FLOPs of the two experts each token runs
+    dense_cfg = moe.MoEConfig(d, 2 * h, experts=1, top_k=1, strategy="dense")
     dense_params = moe.init(dense_cfg, jax.random.key(1))
 
     def ffn_grad(cfg):
@@ -71,13 +70,18 @@ def main() -> None:
         )
 
     t_dense = timed(ffn_grad(dense_cfg), dense_params, x, steps=a.steps)
-    print(f"   dense SwiGLU (hidden {2 * h})          {t_dense * 1e3:9.1f}")
-    for strategy in ("capacity", "dense", "ragged"):
+    print(f"   dense SwiGLU (hidden {2 * h})              {t_dense * 1e3:9.1f}")
+    for strategy, note in (
+        ("blocked", "dropless, CPU default"),
+        ("ragged", "dropless, GPU/TPU default"),
+        ("dense", "all 8 experts"),
+        ("capacity", "cf 1.25, drops"),
+    ):
         cfg = moe.MoEConfig(d, h, experts=8, top_k=2, strategy=strategy, capacity_factor=1.25)
         params = moe.init(cfg, jax.random.key(2))
         t = timed(ffn_grad(cfg), params, x, steps=a.steps)
         print(
-            f"   MoE {strategy:<9} (cf 1.25)          {t * 1e3:9.1f}   ratio to dense SwiGLU {t / t_dense:5.2f}"
+            f"   MoE {strategy:<9} ({note:<26}) {t * 1e3:9.1f}   ratio to dense SwiGLU {t / t_dense:5.2f}"
         )
 
     # 2. generate: cached vs uncached

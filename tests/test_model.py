@@ -11,7 +11,7 @@ from conftest import assert_trees_close
 from str2_jax.model import params as counting
 from str2_jax.model import sizes, str2, transformer
 
-TINY = str2.ModelConfig(image=32, proposals=16, capacity_factor=8.0)  # 4 patches per frame image
+TINY = str2.ModelConfig(image=32, proposals=16)  # 4 patches per frame image; dropless MoE
 B = 2
 
 
@@ -83,9 +83,10 @@ def test_logical_axes_match_the_parameters(model):
     )
 
 
-@pytest.mark.parametrize("strategy", ["capacity", "ragged"])
+@pytest.mark.parametrize("strategy", ["blocked", "ragged", "capacity"])
 def test_strategies_agree_on_the_whole_model(strategy):
-    config = dataclasses.replace(TINY, moe_strategy="dense")
+    """Dropless strategies equal dense; so does capacity when its slots hold every token."""
+    config = dataclasses.replace(TINY, moe_strategy="dense", capacity_factor=4.0)
     params = str2.init(config, jax.random.key(3))
     batch = make_batch(config, seed=4)
 
@@ -112,7 +113,7 @@ def test_backbone_is_causal():
 
 def test_teacher_forced_inputs_never_change_earlier_outputs():
     config = dataclasses.replace(
-        TINY, sequence="cpks", capacity_factor=0.5
+        TINY, sequence="cpks", moe_strategy="capacity", capacity_factor=0.5
     )  # a capacity that drops
     params = str2.init(config, jax.random.key(0))
     batch = make_batch(config)
@@ -146,6 +147,92 @@ def test_kv_cached_generate_equals_the_uncached_reference(model):
     np.testing.assert_allclose(cached["trajectory"], reference["trajectory"], rtol=1e-5, atol=1e-5)
     if config.sequence == "cpks":
         np.testing.assert_array_equal(cached["proposal_choice"], reference["proposal_choice"])
+
+
+def skewed(params: dict, config) -> dict:
+    """The same weights with every router scaled and tilted towards experts 0 and 1, so routing
+    is sharp and unequal: a capacity dispatch at factor 1.25 drops a share of the assignments."""
+    blocks = []
+    for blk in params["backbone"]["blocks"]:
+        r = blk["moe"]["router"] * 60.0
+        r = r.at[:, :2].add(0.3)
+        blocks.append({**blk, "moe": {**blk["moe"], "router": r}})
+    return {**params, "backbone": {**params["backbone"], "blocks": blocks}}
+
+
+@pytest.fixture(scope="module")
+def skewed_model():
+    config = TINY
+    params = skewed(str2.init(config, jax.random.key(11)), config)
+    batch = str2.example_batch(config, 8, seed=12)
+    capacity = dataclasses.replace(config, moe_strategy="capacity", capacity_factor=1.25)
+    dropped = float(loss(capacity, params, batch)[1]["dropped_fraction"])
+    assert dropped > 0.05, dropped  # the skew is strong enough to make a capacity path drop
+    return config, params, batch
+
+
+def test_generate_is_the_same_alone_and_in_a_batch_of_8(skewed_model):
+    config, params, batch = skewed_model
+    together = generate(config, params, batch)
+    _, metrics = loss(config, params, batch)
+    assert float(metrics["dropped_fraction"]) == 0.0
+    assert float(metrics["load_max_over_uniform"].max()) > 1.5
+    for i in (0, 5):
+        alone = generate(config, params, jax.tree.map(lambda x: x[i : i + 1], batch))
+        np.testing.assert_allclose(
+            alone["trajectory"][0], together["trajectory"][i], rtol=1e-5, atol=1e-4
+        )
+        np.testing.assert_allclose(
+            alone["key_points"][0], together["key_points"][i], rtol=1e-5, atol=1e-4
+        )
+
+
+def test_generate_equals_uncached_under_a_skewed_router(skewed_model):
+    config, params, batch = skewed_model
+    cached = generate(config, params, batch)
+    reference = jax.jit(str2.generate_uncached, static_argnums=0)(config, params, batch)
+    np.testing.assert_allclose(cached["key_points"], reference["key_points"], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(cached["trajectory"], reference["trajectory"], rtol=1e-5, atol=1e-4)
+
+
+def test_generate_refuses_a_capacity_moe():
+    config = dataclasses.replace(TINY, moe_strategy="capacity")
+    params = str2.init(config, jax.random.key(0))
+    with pytest.raises(ValueError, match="generate needs a dropless MoE"):
+        str2.generate(config, params, make_batch(config))
+    assert str2.dropless_for_inference(config).moe_strategy == "dropless"
+
+
+@pytest.mark.parametrize("strategy", ["dropless", "blocked", "ragged", "dense"])
+def test_dropless_strategies_report_no_drops(skewed_model, strategy):
+    config, params, batch = skewed_model
+    _, metrics = loss(dataclasses.replace(config, moe_strategy=strategy), params, batch)
+    assert float(metrics["dropped_fraction"]) == 0.0
+
+
+def test_masked_target_steps_never_reach_the_loss():
+    """NaN at masked steps (a key point's among them) changes no loss term and no gradient."""
+    config = TINY
+    params = str2.init(config, jax.random.key(0))
+    batch = make_batch(config)
+    valid = batch["target_valid"].at[0, 60:].set(False).at[1, 4].set(False)
+    clean = {**batch, "target_valid": valid}
+    poisoned = {**clean, "target": jnp.where(valid[..., None], batch["target"], jnp.nan)}
+    zeroed = {**clean, "target": jnp.where(valid[..., None], batch["target"], 0.0)}
+
+    def run(b):
+        return jax.jit(jax.value_and_grad(lambda p: str2.loss(config, p, b), has_aux=True))(params)
+
+    (l_p, m_p), g_p = run(poisoned)
+    (l_z, m_z), g_z = run(zeroed)
+    assert np.isfinite(float(l_p))
+    for k in ("trajectory_xy", "trajectory_yaw", "key_points", "ade8"):
+        assert float(m_p[k]) == pytest.approx(float(m_z[k]), rel=1e-6), k
+    assert_trees_close(g_p, g_z)
+    # the key-point term skips sample 1's masked key point (step 4): moving it changes nothing
+    moved = {**zeroed, "target": zeroed["target"].at[1, 4].set(50.0)}
+    (_, m_moved), _ = run(moved)
+    assert float(m_moved["key_points"]) == pytest.approx(float(m_z["key_points"]), rel=1e-6)
 
 
 def test_bfloat16_compute_keeps_f32_parameters():
@@ -253,7 +340,7 @@ def test_the_model_object_binds_the_pure_functions():
     batch = make_batch(TINY)
     taught = model.apply(params, batch, train=True, rng=jax.random.key(1))
     np.testing.assert_allclose(
-        taught["trajectory"], apply(TINY, params, batch)["trajectory"], rtol=1e-5, atol=1e-6
+        taught["trajectory"], apply(TINY, params, batch)["trajectory"], rtol=1e-5, atol=1e-5
     )
     total, metrics = model.loss(params, batch, jax.random.key(2))
     assert "trajectory_xy" in metrics

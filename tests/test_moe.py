@@ -1,4 +1,5 @@
-"""The MoE feed-forward layer: the three dispatch strategies agree; routing losses by hand."""
+"""The MoE feed-forward layer: the dropless strategies equal dense; capacity drops by hand; the
+load-balancing loss equals Hugging Face Mixtral's `load_balancing_loss_func`."""
 
 import dataclasses
 
@@ -9,27 +10,37 @@ import pytest
 
 from str2_jax.model import moe
 
-CFG = moe.MoEConfig(embed=16, mlp=32, experts=8, top_k=2, capacity_factor=8.0)
+CFG = moe.MoEConfig(embed=16, mlp=32, experts=8, top_k=2, block=8)
+
+
+def one_layer(stats: dict) -> dict:
+    return moe.summarize(jax.tree.map(lambda s: s[None], stats), CFG.top_k)
 
 
 @pytest.fixture(scope="module")
 def setup():
     params = moe.init(CFG, jax.random.key(0))
-    x = jax.random.normal(jax.random.key(1), (24, CFG.embed))
+    # a skewed router: most tokens pick the same two experts, so groups are very unequal
+    params["router"] = params["router"].at[:, :2].add(0.5) * 20
+    x = jax.random.normal(jax.random.key(1), (3, 24, CFG.embed)) + 0.5
     return params, x
 
 
-@pytest.mark.parametrize("strategy", ["capacity", "ragged"])
+@pytest.mark.parametrize("strategy", ["blocked", "ragged", "dropless", "capacity"])
 def test_strategies_match_dense_outputs_and_gradients(setup, strategy):
+    """Dropless strategies equal dense; capacity equals it too when its slots hold every token."""
     params, x = setup
 
     def loss(p, x, strategy):
-        y, m = moe.apply(p, x, dataclasses.replace(CFG, strategy=strategy))
+        cfg = dataclasses.replace(CFG, strategy=strategy, capacity_factor=CFG.experts / CFG.top_k)
+        y, stats = moe.apply(p, x, cfg)
+        m = one_layer(stats)
         return jnp.sum(y**2) + m["balance_loss"], (y, m)
 
     (l_ref, (y_ref, m_ref)), g_ref = jax.value_and_grad(loss, has_aux=True)(params, x, "dense")
     (l, (y, m)), g = jax.value_and_grad(loss, has_aux=True)(params, x, strategy)
-    assert float(m["dropped_fraction"]) == 0.0  # capacity factor 8: nothing dropped
+    assert float(m["dropped_fraction"]) == 0.0
+    assert float(m_ref["load_max_over_uniform"][0]) > 2.0  # the skew is real
     np.testing.assert_array_equal(m["expert_counts"], m_ref["expert_counts"])  # same routing
     np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(l, l_ref, rtol=1e-5)
@@ -38,69 +49,153 @@ def test_strategies_match_dense_outputs_and_gradients(setup, strategy):
         assert float(jnp.abs(g[k]).max()) > 0, k
 
 
+def test_blocked_skips_foreign_experts_and_handles_empty_groups():
+    """Ids outside [0, E) (other devices' experts under expert parallelism) contribute nothing;
+    experts nobody picks leave no trace; the row bound may be below N k."""
+    w = {
+        k: v
+        for k, v in moe.init(moe.MoEConfig(embed=8, mlp=16, experts=4), jax.random.key(3)).items()
+        if k != "router"
+    }
+    x = jax.random.normal(jax.random.key(4), (10, 8))
+    experts = jnp.array([[0, -1], [4, 1], [1, 0], [-1, 7], [0, 1]] * 2)
+    weights = jax.nn.softmax(jax.random.normal(jax.random.key(5), (10, 2)), -1)
+    got = moe.blocked_experts(x, w, experts, weights, rows=12, block=8)
+    want = moe.dense_experts(x, w, experts, weights)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(got[3], 0.0)  # both of token 3's experts live elsewhere
+
+
+def test_block_size_follows_the_call():
+    assert moe.block_rows(16, 8, 128) == 8  # a decoding step of 8 tokens, top-2
+    assert moe.block_rows(8 * 873 * 2, 8, 128) == 128
+    assert moe.block_rows(200, 8, 128) == 32
+
+
 def test_dropped_fraction_matches_a_hand_count():
     """8 tokens, 4 experts, top-1, capacity factor 1 -> C = 2 slots per expert. Tokens 0-4 pick
     expert 0, 5-6 expert 1, 7 expert 2: expert 0 keeps tokens 0, 1 and drops 2, 3, 4 (3 of 8)."""
     cfg = moe.MoEConfig(embed=4, mlp=8, experts=4, top_k=1, capacity_factor=1.0)
     choice = jnp.array([0, 0, 0, 0, 0, 1, 1, 2])
-    logits = jax.nn.one_hot(choice, 4) * 10.0
-    r = moe.route_logits(logits, 1)
-    dispatch, combine, dropped = moe.dispatch_masks(r, 8, cfg)
-    assert moe.capacity_of(8, cfg) == 2
-    assert float(dropped) == pytest.approx(3 / 8)
-    kept = np.asarray(dispatch.sum(axis=(1, 2)))
-    assert kept.tolist() == [1, 1, 0, 0, 0, 1, 1, 1]
-    assert np.allclose(np.asarray(combine.sum(axis=(1, 2))), kept)  # top-1: weight 1 where kept
+    experts, weights = moe.route(jax.nn.one_hot(choice, 4) * 10.0, 1)
+    C = moe.capacity_of(8, cfg)
+    dispatch, combine, kept = moe.dispatch_masks(experts, weights, C, 4)
+    assert C == 2
+    assert float(1 - kept.mean()) == pytest.approx(3 / 8)
+    kept_tokens = np.asarray(dispatch.sum(axis=(1, 2)))
+    assert kept_tokens.tolist() == [1, 1, 0, 0, 0, 1, 1, 1]
+    assert np.allclose(np.asarray(combine.sum(axis=(1, 2))), kept_tokens)
 
 
 def test_earlier_tokens_take_slots_first():
     """2 tokens, 2 experts, top-2, C = 1: token 0 fills both experts' only slot, token 1 is dropped
     from both, whatever its preferences: a later token never displaces an earlier one."""
     cfg = moe.MoEConfig(embed=4, mlp=8, experts=2, top_k=2, capacity_factor=0.5)
-    logits = jnp.array([[2.0, 1.0], [1.0, 2.0]])
-    r = moe.route_logits(logits, 2)
-    dispatch, _, dropped = moe.dispatch_masks(r, 2, cfg)
-    assert moe.capacity_of(2, cfg) == 1
+    experts, weights = moe.route(jnp.array([[2.0, 1.0], [1.0, 2.0]]), 2)
+    C = moe.capacity_of(2, cfg)
+    dispatch, _, kept = moe.dispatch_masks(experts, weights, C, 2)
+    assert C == 1
     assert np.asarray(dispatch[:, :, 0]).tolist() == [[1, 1], [0, 0]]
-    assert float(dropped) == pytest.approx(0.5)
+    assert float(1 - kept.mean()) == pytest.approx(0.5)
 
 
-def test_capacity_routing_is_causal():
-    """With a capacity that drops, changing later tokens changes nothing for earlier ones."""
-    cfg = moe.MoEConfig(embed=16, mlp=32, experts=4, top_k=2, capacity_factor=0.5)
+def test_capacity_is_per_sample_and_causal():
+    """A sample's capacity output never depends on its batch-mates, nor on its later tokens."""
+    cfg = moe.MoEConfig(embed=16, mlp=32, experts=4, top_k=2, strategy="capacity", capacity_factor=0.5)
     params = moe.init(cfg, jax.random.key(0))
-    x = jax.random.normal(jax.random.key(1), (32, 16))
-    y, m = moe.apply(params, x, cfg)
-    assert float(m["dropped_fraction"]) > 0.2
-    y2, _ = moe.apply(params, x.at[20:].set(jax.random.normal(jax.random.key(2), (12, 16))), cfg)
-    np.testing.assert_array_equal(y2[:20], y[:20])
+    params["router"] = params["router"] * 50
+    x = jax.random.normal(jax.random.key(1), (4, 32, 16))
+    y, stats = moe.apply(params, x, cfg)
+    assert float(stats["dropped"]) / (4 * 32 * 2) > 0.2
+    alone, _ = moe.apply(params, x[2:3], cfg)
+    np.testing.assert_allclose(alone[0], y[2], rtol=1e-6, atol=1e-6)
+    later = x.at[:, 20:].set(jax.random.normal(jax.random.key(2), (4, 12, 16)))
+    y2, _ = moe.apply(params, later, cfg)
+    np.testing.assert_array_equal(y2[:, :20], y[:, :20])
 
 
-def test_balance_loss_by_hand_and_its_uniform_minimum():
-    E = 4
-    # 4 tokens, top-1; logits chosen so the softmax rows are known exactly
+def test_index_dispatch_equals_the_mask_formulation_when_dropping():
+    """`capacity`'s scatter/gather path equals GShard's one-hot dispatch/combine einsums."""
+    cfg = moe.MoEConfig(embed=16, mlp=32, experts=4, top_k=2, strategy="capacity", capacity_factor=0.6)
+    params = moe.init(cfg, jax.random.key(4))
+    params["router"] = params["router"] * 50
+    x = jax.random.normal(jax.random.key(5), (40, 16))
+    y, stats = moe.apply(params, x[None], cfg)
+    experts, weights = moe.route(x @ params["router"], 2)
+    dispatch, combine, kept = moe.dispatch_masks(experts, weights, moe.capacity_of(40, cfg), 4)
+    expert_in = jnp.einsum("tec,td->ecd", dispatch, x)
+    expert_out = jax.vmap(moe.swiglu)(expert_in, params["w_gate"], params["w_up"], params["w_down"])
+    np.testing.assert_allclose(
+        y[0], jnp.einsum("tec,ecd->td", combine, expert_out), rtol=1e-5, atol=1e-6
+    )
+    assert float(stats["dropped"]) == float((~kept).sum()) and float((~kept).mean()) > 0.1
+
+
+def hf_load_balancing_loss(layer_logits: list[np.ndarray], num_experts: int, top_k: int) -> float:
+    """Hugging Face's `load_balancing_loss_func` (modeling_mixtral.py, no attention mask),
+    transcribed in numpy: the router logits of all layers concatenated, then
+    num_experts * sum(tokens_per_expert [k, E] * router_prob_per_expert [E])."""
+    logits = np.concatenate(layer_logits, axis=0)
+    probs = np.exp(logits - logits.max(-1, keepdims=True))
+    probs /= probs.sum(-1, keepdims=True)
+    selected = np.argsort(-probs, axis=-1, kind="stable")[:, :top_k]
+    mask = np.eye(num_experts)[selected]  # [N, k, E]
+    tokens_per_expert = mask.mean(0)
+    router_prob_per_expert = probs.mean(0)
+    return float(num_experts * np.sum(tokens_per_expert * router_prob_per_expert[None]))
+
+
+def test_balance_loss_equals_hugging_face_pooled_over_layers():
+    rng = np.random.default_rng(0)
+    E, k = 8, 2
+    layers = [rng.normal(size=(50, E)) * s for s in (0.3, 2.0, 5.0)]  # three unequal layers
+    stats = []
+    for lg in layers:
+        experts, _ = moe.route(jnp.asarray(lg, jnp.float32), k)
+        stats.append(moe.routing_stats(jnp.asarray(lg, jnp.float32), experts))
+    pooled = moe.summarize(jax.tree.map(lambda *s: jnp.stack(s), *stats), k)["balance_loss"]
+    want = hf_load_balancing_loss(layers, E, k)
+    assert float(pooled) == pytest.approx(want, rel=1e-5)
+    per_layer_mean = np.mean([hf_load_balancing_loss([lg], E, k) for lg in layers])
+    assert abs(want - per_layer_mean) > 1e-3  # pooling is not the mean of per-layer losses
+
+
+def test_balance_loss_by_hand():
+    """4 tokens, 4 experts, top-1, softmax rows known exactly: counts (2, 1, 1, 0), probability
+    sums (1.6, 1.0, 1.0, 0.4): 4 x sum (n_e / 4)(P_e / 4) = 4 x 5.2 / 16 = 1.3. Uniform routing
+    gives exactly top_k; z-loss is mean(logsumexp^2)."""
     logits = jnp.log(
         jnp.array(
             [[0.7, 0.1, 0.1, 0.1], [0.7, 0.1, 0.1, 0.1], [0.1, 0.7, 0.1, 0.1], [0.1, 0.1, 0.7, 0.1]]
         )
     )
-    r = moe.route_logits(logits, 1)
-    f = np.array([2, 1, 1, 0]) / 4  # assignments per expert / (T k)
-    p = np.array([1.6, 1.0, 1.0, 0.4]) / 4  # mean router probability
-    assert float(r.balance_loss) == pytest.approx(E * np.sum(f * p), rel=1e-6)
-    assert np.asarray(r.counts).tolist() == [2, 1, 1, 0]
+    experts, _ = moe.route(logits, 1)
+    m = moe.summarize(jax.tree.map(lambda s: s[None], moe.routing_stats(logits, experts)), 1)
+    assert float(m["balance_loss"]) == pytest.approx(1.3, rel=1e-6)
+    assert np.asarray(m["expert_counts"][0]).tolist() == [2, 1, 1, 0]
+    assert float(m["load_max_over_uniform"][0]) == pytest.approx(2.0)
+    assert float(m["load_entropy"][0]) == pytest.approx(-(0.5 * np.log(0.5) + 0.5 * np.log(0.25)))
     z = np.mean(np.log(np.exp(np.asarray(logits)).sum(-1)) ** 2)
-    assert float(r.z_loss) == pytest.approx(z, abs=1e-6)
-    # uniform routing (every expert equally likely and equally used) gives exactly 1
-    uniform = moe.route_logits(jnp.log(jnp.eye(E) * 0.4 + 0.15), 1)
-    assert float(uniform.balance_loss) == pytest.approx(1.0, rel=1e-6)
-    assert float(r.balance_loss) > float(uniform.balance_loss)
+    assert float(m["z_loss"]) == pytest.approx(z, abs=1e-6)
+    balanced = {
+        1: jnp.log(jnp.eye(4) * 0.4 + 0.15),
+        2: jnp.log(jnp.array([[0.4, 0.4, 0.1, 0.1], [0.1, 0.1, 0.4, 0.4]])),
+    }
+    for top_k, uniform in balanced.items():
+        ue, _ = moe.route(uniform, top_k)
+        u = moe.summarize(jax.tree.map(lambda s: s[None], moe.routing_stats(uniform, ue)), top_k)
+        assert float(u["balance_loss"]) == pytest.approx(top_k, rel=1e-6)
+        assert float(u["load_max_over_uniform"][0]) == pytest.approx(1.0)
 
 
-def test_unknown_strategy_is_named(setup):
-    params, x = setup
+def test_router_init_is_hugging_face_normal_002():
+    router = moe.init(moe.MoEConfig(embed=256, mlp=8, experts=8), jax.random.key(0))["router"]
+    assert float(jnp.std(router)) == pytest.approx(0.02, rel=0.05)
+
+
+def test_unknown_strategy_is_named():
     with pytest.raises(ValueError, match="unknown MoE strategy 'sparse'"):
-        moe.apply(params, x, dataclasses.replace(CFG, strategy="sparse"))
+        moe.MoEConfig(embed=4, mlp=4, strategy="sparse")
 
 
 def test_logical_axes_cover_every_parameter():
@@ -109,21 +204,3 @@ def test_logical_axes_cover_every_parameter():
     assert axes.keys() == params.keys()
     for k, v in params.items():
         assert len(axes[k]) == v.ndim, k
-
-
-def test_index_dispatch_equals_the_mask_formulation_when_dropping():
-    """`capacity`'s scatter/gather path equals GShard's one-hot dispatch/combine einsums."""
-    cfg = moe.MoEConfig(embed=16, mlp=32, experts=4, top_k=2, capacity_factor=0.6)
-    params = moe.init(cfg, jax.random.key(4))
-    x = jax.random.normal(jax.random.key(5), (40, 16))
-    y, m = moe.apply(params, x, cfg)
-    r = moe.route_logits(x @ params["router"], 2)
-    dispatch, combine, dropped = moe.dispatch_masks(r, 40, cfg)
-    expert_in = jnp.einsum("tec,td->ecd", dispatch, x)
-    expert_out = jax.vmap(moe._swiglu)(
-        expert_in, params["w_gate"], params["w_up"], params["w_down"]
-    )
-    np.testing.assert_allclose(
-        y, jnp.einsum("tec,ecd->td", combine, expert_out), rtol=1e-5, atol=1e-6
-    )
-    assert float(m["dropped_fraction"]) == pytest.approx(float(dropped)) and float(dropped) > 0.1

@@ -1,4 +1,7 @@
-"""Expert parallelism (shard_map + all_to_all) equals the unsharded MoE, on 8 fake CPU devices."""
+"""Expert parallelism (shard_map) equals the single-device MoE, strategy for strategy, on 8 fake
+CPU devices: the dropless ring (all_gather + psum_scatter) and the capacity all_to_all."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -11,13 +14,17 @@ from str2_jax import parallel
 from str2_jax.model import moe, moe_ep
 
 TOKEN_AXES = ("data", "fsdp", "expert")
+MESHES = [dict(data=2, expert=4), dict(data=1, expert=8), dict(fsdp=2, expert=4)]
 
 
-def setup(mesh_shape, capacity_factor, tokens=64):
-    cfg = moe.MoEConfig(embed=16, mlp=32, experts=8, top_k=2, capacity_factor=capacity_factor)
+def setup(mesh_shape, strategy="dropless", capacity_factor=1.25, samples=8, tokens=12):
+    cfg = moe.MoEConfig(
+        embed=16, mlp=32, experts=8, top_k=2, strategy=strategy, capacity_factor=capacity_factor
+    )
     mesh = parallel.make_mesh(parallel.MeshConfig(**mesh_shape))
     params = moe.init(cfg, jax.random.key(0))
-    x = jax.random.normal(jax.random.key(1), (tokens, 16))
+    params["router"] = params["router"] * 40  # skewed: a capacity would drop, groups are unequal
+    x = jax.random.normal(jax.random.key(1), (samples, tokens, 16)) + 0.3
     specs = {
         "router": P(None, "expert"),
         "w_gate": P("expert"),
@@ -29,61 +36,73 @@ def setup(mesh_shape, capacity_factor, tokens=64):
     return cfg, mesh, params, x, params_sh, x_sh
 
 
-@pytest.mark.parametrize(
-    "mesh_shape", [dict(data=2, expert=4), dict(data=1, expert=8), dict(fsdp=2, expert=4)]
-)
-def test_expert_parallel_equals_dense_when_nothing_drops(mesh_shape):
-    cfg, mesh, params, x, params_sh, x_sh = setup(mesh_shape, capacity_factor=8.0)
-    y, m = jax.jit(lambda p, x: moe_ep.apply(p, x, cfg, mesh))(params_sh, x_sh)
-    y_ref, m_ref = moe.apply(params, x, moe.MoEConfig(**{**cfg.__dict__, "strategy": "dense"}))
-    assert float(m["dropped_fraction"]) == 0.0
-    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(m["balance_loss"], m_ref["balance_loss"], rtol=1e-6)
-    np.testing.assert_allclose(m["z_loss"], m_ref["z_loss"], rtol=1e-6)
-    np.testing.assert_array_equal(m["expert_counts"], m_ref["expert_counts"])
+def summary(stats):
+    return moe.summarize(jax.tree.map(lambda s: s[None], stats), 2)
 
 
-@pytest.mark.parametrize("mesh_shape", [dict(data=2, expert=4), dict(data=1, expert=8)])
-def test_expert_parallel_drops_exactly_like_grouped_capacity(mesh_shape):
-    cfg, mesh, params, x, params_sh, x_sh = setup(mesh_shape, capacity_factor=0.75)
-    y, m = jax.jit(lambda p, x: moe_ep.apply(p, x, cfg, mesh))(params_sh, x_sh)
-    reference = moe_ep.grouped_reference(cfg, groups=8)
-    y_ref, m_ref = moe.apply(params, x, reference)
-    assert float(m_ref["dropped_fraction"]) > 0.05
+def loss_of(apply):
+    def loss(p, x):
+        y, stats = apply(p, x)
+        return jnp.sum(y**2) + summary(stats)["balance_loss"]
+
+    return loss
+
+
+@pytest.mark.parametrize("strategy", ["dropless", "dense", "capacity"])
+@pytest.mark.parametrize("mesh_shape", MESHES)
+def test_expert_parallel_equals_one_device(mesh_shape, strategy):
+    cfg, mesh, params, x, params_sh, x_sh = setup(mesh_shape, strategy, capacity_factor=0.75)
+    y, stats = jax.jit(lambda p, x: moe_ep.apply(p, x, cfg, mesh))(params_sh, x_sh)
+    y_ref, stats_ref = moe.apply(params, x, cfg)
+    m, m_ref = summary(stats), summary(stats_ref)
+    if strategy == "capacity":
+        assert float(m_ref["dropped_fraction"]) > 0.05
+    else:
+        assert float(m["dropped_fraction"]) == 0.0
     assert float(m["dropped_fraction"]) == pytest.approx(float(m_ref["dropped_fraction"]), abs=1e-7)
-    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-6)
-
-
-def test_expert_parallel_gradients_equal_unsharded():
-    cfg, mesh, params, x, params_sh, x_sh = setup(dict(data=2, expert=4), capacity_factor=0.75)
-    reference = moe_ep.grouped_reference(cfg, groups=8)
-
-    def loss_ep(p, x):
-        y, m = moe_ep.apply(p, x, cfg, mesh)
-        return jnp.sum(y**2) + m["balance_loss"]
-
-    def loss_ref(p, x):
-        y, m = moe.apply(p, x, reference)
-        return jnp.sum(y**2) + m["balance_loss"]
-
-    g = jax.jit(jax.grad(loss_ep, argnums=(0, 1)))(params_sh, x_sh)
-    g_ref = jax.grad(loss_ref, argnums=(0, 1))(params, x)
+    np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
+    for k in ("balance_loss", "z_loss"):
+        np.testing.assert_allclose(m[k], m_ref[k], rtol=1e-5, err_msg=k)
+    np.testing.assert_array_equal(m["expert_counts"], m_ref["expert_counts"])
+    g = jax.jit(jax.grad(loss_of(lambda p, x: moe_ep.apply(p, x, cfg, mesh)), argnums=(0, 1)))(
+        params_sh, x_sh
+    )
+    g_ref = jax.grad(loss_of(lambda p, x: moe.apply(p, x, cfg)), argnums=(0, 1))(params, x)
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
-def test_compiled_step_has_all_to_all_and_sharded_experts():
-    cfg, mesh, _, _, params_sh, x_sh = setup(dict(data=2, expert=4), capacity_factor=1.25)
+def collectives(hlo: str) -> dict[str, int]:
+    return {
+        op: hlo.count(f" {op}(") + hlo.count(f" {op}-start(")
+        for op in ("all-gather", "reduce-scatter", "all-to-all", "all-reduce")
+    }
+
+
+def test_compiled_ring_has_all_gather_and_reduce_scatter_and_no_all_to_all():
+    cfg, mesh, _, _, params_sh, x_sh = setup(dict(data=2, expert=4), "dropless")
     step = jax.jit(jax.grad(lambda p, x: jnp.sum(moe_ep.apply(p, x, cfg, mesh)[0] ** 2)))
-    hlo = step.lower(params_sh, x_sh).compile().as_text()
-    assert hlo.count("all-to-all") >= 4  # dispatch and return, forward and backward
+    ops = collectives(step.lower(params_sh, x_sh).compile().as_text())
+    # forward: gather of tokens / ids / weights, one reduce-scatter; backward: their transposes
+    assert ops["all-gather"] >= 3 and ops["reduce-scatter"] >= 1 and ops["all-to-all"] == 0, ops
     w = params_sh["w_gate"]
     assert {s.data.shape[0] for s in w.addressable_shards} == {cfg.experts // 4}
 
 
-def test_bad_expert_split_is_named():
+def test_compiled_capacity_step_has_all_to_all():
+    cfg, mesh, _, _, params_sh, x_sh = setup(dict(data=2, expert=4), "capacity")
+    step = jax.jit(jax.grad(lambda p, x: jnp.sum(moe_ep.apply(p, x, cfg, mesh)[0] ** 2)))
+    ops = collectives(step.lower(params_sh, x_sh).compile().as_text())
+    # forward: dispatch and return; backward (to the parameters): the return's transpose
+    assert ops["all-to-all"] >= 3 and ops["reduce-scatter"] == 0, ops
+
+
+def test_bad_splits_are_named():
     cfg = moe.MoEConfig(embed=16, mlp=32, experts=6, top_k=2)
     mesh = parallel.make_mesh(parallel.MeshConfig(data=2, expert=4))
     params = moe.init(cfg, jax.random.key(0))
     with pytest.raises(ValueError, match="6 experts do not split over the 4 devices"):
-        moe_ep.apply(params, jnp.zeros((64, 16)), cfg, mesh)
+        moe_ep.apply(params, jnp.zeros((8, 4, 16)), cfg, mesh)
+    cfg8 = dataclasses.replace(cfg, experts=8)
+    with pytest.raises(ValueError, match="a batch of 4 samples does not split into 8 shards"):
+        moe_ep.apply(moe.init(cfg8, jax.random.key(0)), jnp.zeros((4, 4, 16)), cfg8, mesh)

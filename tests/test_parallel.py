@@ -57,7 +57,10 @@ def test_sharded_model_equals_one_device(shape, sequence):
     config = dataclasses.replace(TINY, sequence=sequence, proposals=16)
     params = str2.init(config, jax.random.key(0))
     batch = str2.example_batch(config, 8, seed=1)
-    tx = optax.adamw(1e-3, weight_decay=0.01)
+    # eps 1e-5, not 1e-8: AdamW's first step is ~ lr * g / (|g| + eps), so with a tiny eps a
+    # gradient element within f32 rounding of 0 (near-uniform routing makes some) flips sign and
+    # moves by 2 lr; with 1e-5 the step is still AdamW's and rounding moves it by < lr / 10
+    tx = optax.adamw(1e-3, weight_decay=0.01, eps=1e-5)
 
     def step(p, b, mesh=None):
         (loss, _), grads = jax.value_and_grad(
@@ -75,9 +78,7 @@ def test_sharded_model_equals_one_device(shape, sequence):
     got = sharded(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
     np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
     np.testing.assert_allclose(got[3], ref[3], rtol=1e-4, atol=1e-5)
-    # gradients within f32 tolerance; parameters after the step within a quarter of the learning
-    # rate: AdamW's first step is ~ lr * g / (|g| + eps), so a gradient near eps turns rounding
-    # noise into a fraction of lr
+    # gradients within f32 tolerance; parameters after the step within a quarter of the learning rate
     assert_trees_close(got[1], ref[1], scale_atol=1e-5)
     for (path, a), b in zip(
         jax.tree_util.tree_leaves_with_path(got[2]), jax.tree.leaves(ref[2]), strict=True
@@ -98,16 +99,24 @@ def test_tiny_dimensions_stay_replicated():
     )
 
 
-@pytest.mark.parametrize("capacity_factor", [8.0, 0.75])  # nothing dropped / tokens dropped
-def test_expert_parallel_model_equals_one_device(capacity_factor):
-    """The whole model with its experts expert-parallel (shard_map + all_to_all over `expert`) equals
-    the single-device model with the same capacity groups (one group per token shard)."""
+@pytest.mark.parametrize(
+    "mesh_shape,strategy",
+    [
+        (dict(data=2, expert=4), "dropless"),
+        (dict(data=1, expert=8), "dropless"),
+        (dict(fsdp=2, expert=4), "dropless"),
+        (dict(data=2, expert=4), "capacity"),
+    ],
+)
+def test_expert_parallel_model_equals_one_device(mesh_shape, strategy):
+    """The whole model with its experts expert-parallel (the dropless ring, or the capacity
+    all_to_all) equals the single-device model of the same strategy: loss, drops, gradients."""
     import dataclasses
 
-    config = dataclasses.replace(TINY, capacity_factor=capacity_factor, moe_groups=8)
+    config = dataclasses.replace(TINY, moe_strategy=strategy, capacity_factor=0.75)
     params = str2.init(config, jax.random.key(0))
     batch = str2.example_batch(config, 8, seed=2)
-    mesh = parallel.make_mesh(parallel.MeshConfig(data=2, expert=4))
+    mesh = parallel.make_mesh(parallel.MeshConfig(**mesh_shape))
 
     def grad_fn(p, b, mesh=None):
         return jax.value_and_grad(lambda p: str2.loss(config, p, b, mesh=mesh), has_aux=True)(p)
@@ -119,8 +128,12 @@ def test_expert_parallel_model_equals_one_device(capacity_factor):
     (loss, m), grads = ep(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
     np.testing.assert_allclose(loss, loss_ref, rtol=1e-5)
     np.testing.assert_allclose(m["dropped_fraction"], m_ref["dropped_fraction"], atol=1e-7)
-    if capacity_factor < 1:
+    np.testing.assert_allclose(m["balance_loss"], m_ref["balance_loss"], rtol=1e-5)
+    if strategy == "capacity":
         assert float(m["dropped_fraction"]) > 0.01
+    else:
+        assert float(m["dropped_fraction"]) == 0.0
     assert_trees_close(grads, grads_ref)
     hlo = ep.lower(jax.device_put(params, p_sh), jax.device_put(batch, b_sh)).compile().as_text()
-    assert "all-to-all" in hlo
+    # the MoE's own collectives (GSPMD may add all-to-alls of its own to reshard FSDP weights)
+    assert ("all-to-all" if strategy == "capacity" else "reduce-scatter") in hlo

@@ -1,19 +1,35 @@
 """Mixtral-style Mixture-of-Experts feed-forward layer, as pure functions.
 
-Routing, capacity and dispatch are kept apart (MaxText style):
-- `route`: router logits (f32) -> top-k experts per token, softmax over the chosen k, and the
-  auxiliary terms: Switch-style load balancing E * sum_e f_e P_e (f_e: share of the token-expert
-  assignments that go to e, P_e: mean router probability of e; 1.0 for uniform routing), the router
-  z-loss mean(logsumexp(logits)^2), and per-expert assignment counts.
-- three dispatch strategies with one meaning, chosen by `MoEConfig.strategy`:
-  `dense` runs every expert on every token and weights the outputs (the numerical reference);
-  `capacity` dispatches into a static [E, C, d] buffer, C = ceil(capacity_factor * T * k / E), dropping
-  assignments past an expert's capacity. Slots go in token order (all of token 0's choices, then
-  token 1's, ...), not GShard's "every top-1 before any top-2": in a causal decoder a token's slot,
-  and whether it is dropped, must never depend on later tokens;
-  `ragged` sorts the assignments by expert and uses `jax.lax.ragged_dot` (dropless; for GPU/TPU,
-  slow on XLA:CPU).
-Experts are SwiGLU: (silu(x Wg) * (x Wu)) Wd. Shapes: T tokens, d = embed, h = mlp, E = experts.
+Routing, dispatch and the routing statistics are kept apart (MaxText style):
+- `route`: router logits (f32) -> top-k experts per token and their weights (softmax over the
+  chosen k, which is Hugging Face Mixtral's renormalised top-k of the full softmax).
+- `routing_stats` / `summarize`: per-layer sums (assignments per expert, router probability per
+  expert, squared logsumexp, tokens) from which the losses are computed *pooled over layers*, as
+  HF's `load_balancing_loss_func` does over the concatenated router logits of all layers:
+
+      balance = E * sum_e (n_e / N) * (P_e / N)
+
+  with n_e the top-k assignments to expert e and P_e the summed router probability of e over all N
+  tokens of all layers. Uniform routing gives top_k (2 for Mixtral's top-2), a collapsed router up
+  to E. The router z-loss is mean(logsumexp(logits)^2) over the same tokens.
+- dispatch, chosen by `MoEConfig.strategy`; all but `capacity` are dropless (HF Mixtral's
+  semantics: every token reaches its k experts, and a sample's output never depends on the other
+  samples of its batch):
+  `dropless`  the default: `ragged` on GPU / TPU, `blocked` on CPU (chosen when traced);
+  `blocked`   megablocks-style: the assignments sorted by expert, each expert's group padded to a
+              multiple of `block` rows, and one batched matmul over the blocks, each with its
+              expert's weights. Static shapes; at most E blocks of padding;
+  `ragged`    the sorted assignments through `jax.lax.ragged_dot` (grouped matmul; fast on GPU and
+              TPU, about 8x slower than `blocked` on XLA:CPU);
+  `dense`     every expert on every token, weighted: the numerical reference, E / k times the FLOPs;
+  `capacity`  opt-in, for training under static shapes only: each *sample* gets C =
+              ceil(capacity_factor * T * k / E) slots per expert, handed out in token order, and
+              assignments past them are dropped. Per sample, so batch-mates never interact; in
+              token order, so in a causal decoder a token's drop never depends on later tokens.
+              Which tokens drop still depends on the call's length T, so a model trained this way
+              computes another function in `generate` (str2.generate refuses it).
+Experts are SwiGLU: (silu(x Wg) * (x Wu)) Wd. Shapes: B samples, T tokens, d = embed, h = mlp,
+E = experts, k = top_k, A = assignments (tokens x k).
 Parameters are a plain dict; `logical_axes` names their axes for the sharding rules.
 """
 
@@ -25,6 +41,10 @@ import math
 import jax
 import jax.numpy as jnp
 
+STRATEGIES = ("dropless", "blocked", "ragged", "dense", "capacity")
+DROPLESS = ("dropless", "blocked", "ragged", "dense")
+ROUTER_INIT_STD = 0.02  # HF Mixtral's initializer_range, for the router
+
 
 @dataclasses.dataclass(frozen=True)
 class MoEConfig:
@@ -32,23 +52,28 @@ class MoEConfig:
     mlp: int
     experts: int = 8
     top_k: int = 2
-    strategy: str = "capacity"  # dense | capacity | ragged
-    capacity_factor: float = 1.25
-    groups: int = (
-        1  # capacity: tokens split into this many contiguous groups, C per expert per group
-    )
+    strategy: str = "dropless"  # see STRATEGIES and the module docstring
+    capacity_factor: float = 1.25  # `capacity` only
+    block: int = 128  # `blocked`: rows per block (fewer when a call has few assignments)
     dtype: str = "float32"  # compute dtype of the experts; routing is always f32
+
+    def __post_init__(self):
+        if self.strategy not in STRATEGIES:
+            raise ValueError(
+                f"unknown MoE strategy {self.strategy!r}: one of {', '.join(STRATEGIES)}"
+            )
 
 
 def init(config: MoEConfig, rng: jax.Array) -> dict[str, jax.Array]:
-    """Parameters (f32): router [d, E], w_gate / w_up [E, d, h], w_down [E, h, d]."""
+    """Parameters (f32): router [d, E] ~ normal(0.02) as HF Mixtral; w_gate / w_up [E, d, h] and
+    w_down [E, h, d] fan-in scaled."""
     d, h, E = config.embed, config.mlp, config.experts
     k_r, k_g, k_u, k_d = jax.random.split(rng, 4)
     normal = jax.nn.initializers.variance_scaling(
         1.0, "fan_in", "truncated_normal", in_axis=-2, out_axis=-1
     )
     return {
-        "router": normal(k_r, (d, E), jnp.float32),
+        "router": ROUTER_INIT_STD * jax.random.normal(k_r, (d, E), jnp.float32),
         "w_gate": normal(k_g, (E, d, h), jnp.float32),
         "w_up": normal(k_u, (E, d, h), jnp.float32),
         "w_down": normal(k_d, (E, h, d), jnp.float32),
@@ -64,82 +89,195 @@ def logical_axes(config: MoEConfig) -> dict[str, tuple[str, ...]]:
     }
 
 
-@dataclasses.dataclass(frozen=True)
-class Routing:
-    experts: jax.Array  # [T, k] int32
-    weights: jax.Array  # [T, k] f32, sum to 1 per token
-    balance_loss: jax.Array  # [] f32
-    z_loss: jax.Array  # [] f32
-    counts: jax.Array  # [E] f32, assignments per expert
+def resolve(strategy: str) -> str:
+    """The concrete dispatch of a strategy on the current backend (`dropless` -> ragged / blocked)."""
+    if strategy == "dropless":
+        return "ragged" if jax.default_backend() in ("gpu", "tpu") else "blocked"
+    return strategy
 
 
-def route_logits(logits: jax.Array, top_k: int) -> Routing:
-    """Routing from router logits [T, E] (f32)."""
+# ---------------------------------------------------------------------- routing
+def route(logits: jax.Array, top_k: int) -> tuple[jax.Array, jax.Array]:
+    """Router logits [N, E] -> (experts [N, k] int32, weights [N, k] f32 summing to 1 per token)."""
+    top_logits, experts = jax.lax.top_k(logits.astype(jnp.float32), top_k)
+    return experts.astype(jnp.int32), jax.nn.softmax(top_logits, axis=-1)
+
+
+def routing_stats(logits: jax.Array, experts: jax.Array, kept: jax.Array | None = None) -> dict:
+    """One layer's sums over its N tokens: counts [E] (assignments), prob_sum [E] (router
+    probability), z_sum [] (logsumexp^2), tokens [], dropped [] (assignments past a capacity)."""
     logits = logits.astype(jnp.float32)
-    T, E = logits.shape
-    top_logits, experts = jax.lax.top_k(logits, top_k)  # [T, k]
-    weights = jax.nn.softmax(top_logits, axis=-1)
-    probs = jax.nn.softmax(logits, axis=-1)  # [T, E]
-    assign = jax.nn.one_hot(experts, E, dtype=jnp.float32).sum(axis=1)  # [T, E]
-    counts = assign.sum(axis=0)
-    f = counts / (T * top_k)
-    p = probs.mean(axis=0)
-    balance = E * jnp.sum(f * p)
-    z = jnp.mean(jax.nn.logsumexp(logits, axis=-1) ** 2)
-    return Routing(experts.astype(jnp.int32), weights, balance, z, counts)
+    E = logits.shape[-1]
+    counts = jax.nn.one_hot(experts, E, dtype=jnp.float32).sum(axis=(0, 1))
+    return {
+        "counts": counts,
+        "prob_sum": jax.nn.softmax(logits, axis=-1).sum(0),
+        "z_sum": jnp.sum(jax.nn.logsumexp(logits, axis=-1) ** 2),
+        "tokens": jnp.float32(logits.shape[0]),
+        "dropped": jnp.float32(0.0) if kept is None else jnp.sum(~kept).astype(jnp.float32),
+    }
 
 
-def _swiglu(x, w_gate, w_up, w_down):
+def psum_stats(stats: dict, axes) -> dict:
+    """Routing sums over the token shards of a mesh (inside a shard_map): E + 4 floats per device."""
+    return jax.tree.map(lambda s: jax.lax.psum(s, axes), stats)
+
+
+def summarize(stats: dict, top_k: int) -> dict[str, jax.Array]:
+    """Losses and load statistics from per-layer routing sums (each leaf stacked over L layers:
+    counts / prob_sum [L, E], the rest [L]), pooled over layers as HF Mixtral.
+
+    balance_loss, z_loss, dropped_fraction: []; expert_counts / expert_load [L, E] (the load is each
+    layer's share of its assignments); load_entropy [L] (nats, log E when balanced);
+    load_max_over_uniform [L] (1 when balanced, E / k when every token picks the same k experts)."""
+    counts, prob_sum = stats["counts"], stats["prob_sum"]
+    E = counts.shape[-1]
+    N = jnp.maximum(stats["tokens"].sum(), 1.0)
+    balance = E * jnp.sum((counts.sum(0) / N) * (prob_sum.sum(0) / N))
+    load = counts / jnp.maximum(counts.sum(-1, keepdims=True), 1.0)
+    entropy = -jnp.sum(jnp.where(load > 0, load * jnp.log(jnp.maximum(load, 1e-30)), 0.0), -1)
+    return {
+        "balance_loss": balance,
+        "z_loss": stats["z_sum"].sum() / N,
+        "dropped_fraction": stats["dropped"].sum() / (N * top_k),
+        "expert_counts": counts,
+        "expert_load": load,
+        "load_entropy": entropy,
+        "load_max_over_uniform": load.max(-1) * E,
+    }
+
+
+# ---------------------------------------------------------------------- the layer
+def apply(
+    params: dict[str, jax.Array], x: jax.Array, config: MoEConfig
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """x [B, T, d] -> (y [B, T, d], this layer's routing sums, see `routing_stats`)."""
+    B, T, d = x.shape
+    dtype = jnp.dtype(config.dtype)
+    flat = x.reshape(B * T, d)
+    logits = flat.astype(jnp.float32) @ params["router"]
+    experts, weights = route(logits, config.top_k)
+    w = {k: params[k].astype(dtype) for k in ("w_gate", "w_up", "w_down")}
+    xc = flat.astype(dtype)
+    kept = None
+    strategy = resolve(config.strategy)
+    if strategy == "dense":
+        y = dense_experts(xc, w, experts, weights)
+    elif strategy == "blocked":
+        y = blocked_experts(xc, w, experts, weights, rows=B * T * config.top_k, block=config.block)
+    elif strategy == "ragged":
+        y = ragged_experts(xc, w, experts, weights)
+    else:  # capacity, per sample
+        y, kept = capacity_experts(
+            xc.reshape(B, T, d),
+            w,
+            experts.reshape(B, T, -1),
+            weights.reshape(B, T, -1),
+            capacity_of(T, config),
+        )
+        y, kept = y.reshape(B * T, d), kept.reshape(B * T, -1)
+    return y.reshape(B, T, d).astype(x.dtype), routing_stats(logits, experts, kept)
+
+
+def swiglu(x: jax.Array, w_gate: jax.Array, w_up: jax.Array, w_down: jax.Array) -> jax.Array:
     """x [..., d] with one expert's weights -> [..., d]."""
     return (jax.nn.silu(x @ w_gate) * (x @ w_up)) @ w_down
 
 
-def apply(
-    params: dict[str, jax.Array], x: jax.Array, config: MoEConfig
-) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """x [T, d] -> (y [T, d], metrics: balance_loss, z_loss, expert_counts [E], dropped_fraction)."""
-    dtype = jnp.dtype(config.dtype)
-    r = route_logits(x.astype(jnp.float32) @ params["router"], config.top_k)
-    w = {k: params[k].astype(dtype) for k in ("w_gate", "w_up", "w_down")}
-    xc = x.astype(dtype)
-    if config.strategy == "dense":
-        y, dropped = _dense(xc, w, r, config), jnp.float32(0.0)
-    elif config.strategy == "capacity":
-        y, dropped = _capacity(xc, w, r, config)
-    elif config.strategy == "ragged":
-        y, dropped = _ragged(xc, w, r, config), jnp.float32(0.0)
-    else:
-        raise ValueError(f"unknown MoE strategy {config.strategy!r}: dense, capacity or ragged")
-    metrics = {
-        "balance_loss": r.balance_loss,
-        "z_loss": r.z_loss,
-        "expert_counts": r.counts,
-        "dropped_fraction": dropped,
-    }
-    return y.astype(x.dtype), metrics
+def dense_experts(x, w, experts, weights) -> jax.Array:
+    """Every expert on every token x [N, d], combined with the routing weights: [N, d]. Experts
+    outside [0, E) contribute nothing (expert parallelism passes other devices' experts that way)."""
+    E = w["w_gate"].shape[0]
+    out = jax.vmap(swiglu, in_axes=(None, 0, 0, 0))(x, w["w_gate"], w["w_up"], w["w_down"])
+    gate = (jax.nn.one_hot(experts, E) * weights[..., None]).sum(1)  # [N, E]
+    return jnp.einsum("ne,end->nd", gate.astype(out.dtype), out)
 
 
-def _dense(x, w, r: Routing, config: MoEConfig):
-    out = jax.vmap(_swiglu, in_axes=(None, 0, 0, 0))(
-        x, w["w_gate"], w["w_up"], w["w_down"]
-    )  # [E, T, d]
-    gate = (jax.nn.one_hot(r.experts, config.experts) * r.weights[..., None]).sum(1)  # [T, E]
-    return jnp.einsum("te,etd->td", gate.astype(out.dtype), out)
+def _sorted_groups(experts: jax.Array, num_experts: int):
+    """Assignments [N, k] sorted by expert (ids outside [0, E) last): (order [A], expert of each
+    sorted assignment [A] (E for skipped ones), group sizes [E])."""
+    flat = experts.reshape(-1)
+    key = jnp.where((flat >= 0) & (flat < num_experts), flat, num_experts)
+    order = jnp.argsort(key, stable=True)
+    sizes = jnp.bincount(key, length=num_experts + 1)[:num_experts].astype(jnp.int32)
+    return order, key[order], sizes
 
 
+def block_rows(assignments: int, num_experts: int, block: int) -> int:
+    """The block size for a call: `block`, or less when the assignments are few (a decoding step
+    routes a handful of tokens; padding each expert's group to 128 rows would be mostly zeros)."""
+    per_expert = max(1, -(-assignments // num_experts))
+    return max(8, min(block, 1 << (per_expert - 1).bit_length()))
+
+
+def blocked_experts(x, w, experts, weights, *, rows: int, block: int = 128) -> jax.Array:
+    """Dropless grouped SwiGLU by blocks (megablocks-style), static shapes: x [N, d] -> [N, d].
+
+    `rows` bounds the assignments that can reach these experts (N k on one device; fewer under
+    expert parallelism, where `experts` holds -1 / out-of-range ids for other devices' experts).
+    Each expert's sorted group starts at a multiple of the block, so every block belongs to one
+    expert: nb = ceil(rows / block) + E blocks, one batched matmul [nb, block, d] x [nb, d, h] with
+    the weights gathered per block. Rows are moved by gathers (their gradients are scatter-adds)."""
+    N, d = x.shape
+    k = experts.shape[1]
+    E = w["w_gate"].shape[0]
+    block = block_rows(rows, E, block)
+    order, sorted_expert, sizes = _sorted_groups(experts, E)
+    padded = -(-sizes // block) * block
+    padded_end = jnp.cumsum(padded)
+    padded_start = padded_end - padded
+    start = jnp.cumsum(sizes) - sizes
+    nb = -(-rows // block) + E
+    R = nb * block
+    e = jnp.minimum(sorted_expert, E - 1)
+    A = N * k
+    dest_sorted = jnp.where(
+        sorted_expert < E, padded_start[e] + jnp.arange(A) - start[e], R
+    )  # row of each sorted assignment; R: skipped
+    dest = jnp.zeros(A, jnp.int32).at[order].set(dest_sorted.astype(jnp.int32))  # [A], unsorted
+    source = jnp.full(R + 1, A, jnp.int32).at[dest].set(jnp.arange(A, dtype=jnp.int32))[:R]
+    x_pad = jnp.concatenate([x, jnp.zeros((1, d), x.dtype)])
+    rows_in = x_pad[source // k].reshape(nb, block, d)  # padding rows read the zero row
+    block_expert = jnp.minimum(
+        jnp.searchsorted(padded_end, jnp.arange(nb) * block, side="right"), E - 1
+    )
+    wg, wu, wd = (w[n][block_expert] for n in ("w_gate", "w_up", "w_down"))
+    h = jax.nn.silu(jnp.einsum("bnd,bdh->bnh", rows_in, wg)) * jnp.einsum(
+        "bnd,bdh->bnh", rows_in, wu
+    )
+    out = jnp.einsum("bnh,bhd->bnd", h, wd).reshape(R, d)
+    out = jnp.concatenate([out, jnp.zeros((1, d), out.dtype)])  # row R: skipped assignments
+    picked = out[dest].reshape(N, k, d)
+    return jnp.einsum("nkd,nk->nd", picked, weights.astype(out.dtype))
+
+
+def ragged_experts(x, w, experts, weights) -> jax.Array:
+    """Dropless grouped SwiGLU with `jax.lax.ragged_dot`: x [N, d] -> [N, d]. Assignments to
+    experts outside [0, E) sort last, beyond the groups, and come back as zeros."""
+    N, d = x.shape
+    k = experts.shape[1]
+    E = w["w_gate"].shape[0]
+    order, sorted_expert, sizes = _sorted_groups(experts, E)
+    token = order // k
+    xs = x[token]  # [A, d], grouped by expert
+    h = jax.nn.silu(jax.lax.ragged_dot(xs, w["w_gate"], sizes)) * jax.lax.ragged_dot(
+        xs, w["w_up"], sizes
+    )
+    out = jax.lax.ragged_dot(h, w["w_down"], sizes)  # [A, d]; rows past sum(sizes) are 0
+    out = jnp.where((sorted_expert < E)[:, None], out, 0)
+    weighted = out * weights.reshape(-1)[order][:, None].astype(out.dtype)
+    return jax.ops.segment_sum(weighted, token, num_segments=N)
+
+
+# ---------------------------------------------------------------------- capacity (opt-in)
 def capacity_of(tokens: int, config: MoEConfig) -> int:
+    """Slots per expert for a sample of `tokens` tokens."""
     return max(1, math.ceil(config.capacity_factor * tokens * config.top_k / config.experts))
 
 
-def slots(r: Routing, tokens: int, config: MoEConfig) -> tuple[jax.Array, jax.Array]:
-    """Each assignment's slot in its expert [T, k] and whether it fits the capacity [T, k].
-
-    Slots go to assignments in token order (causal: see the module docstring)."""
-    return slots_of(r.experts, capacity_of(tokens, config), config.experts)
-
-
 def slots_of(experts: jax.Array, capacity: int, num_experts: int) -> tuple[jax.Array, jax.Array]:
-    """`slots` for expert choices [T, k] and a capacity C."""
+    """Each assignment's slot in its expert [T, k] and whether it fits the capacity [T, k], for one
+    sample's choices [T, k]: slots go in token order (all of token 0's choices, then token 1's)."""
     onehot = jax.nn.one_hot(experts, num_experts, dtype=jnp.int32)  # [T, k, E], token-major
     position = jnp.cumsum(onehot.reshape(-1, num_experts), axis=0).reshape(onehot.shape) - 1
     position = (position * onehot).sum(-1)
@@ -147,51 +285,25 @@ def slots_of(experts: jax.Array, capacity: int, num_experts: int) -> tuple[jax.A
 
 
 def dispatch_masks(
-    r: Routing, tokens: int, config: MoEConfig
+    experts: jax.Array, weights: jax.Array, capacity: int, num_experts: int
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The dispatch as dense masks (the GShard formulation; `_capacity` computes the same with
-    indices): dispatch [T, E, C] (0/1), combine [T, E, C] (routing weights), dropped fraction."""
-    C = capacity_of(tokens, config)
-    position, kept = slots(r, tokens, config)
-    onehot = jax.nn.one_hot(r.experts, config.experts, dtype=jnp.float32)  # [T, k, E]
-    slot = jax.nn.one_hot(
-        jnp.where(kept, position, C), C, dtype=jnp.float32
-    )  # [T, k, C]; dropped: 0
+    """One sample's dispatch as dense masks (the GShard formulation; `capacity_experts` computes
+    the same with indices): dispatch [T, E, C] (0/1), combine [T, E, C] (routing weights), kept [T, k]."""
+    position, kept = slots_of(experts, capacity, num_experts)
+    onehot = jax.nn.one_hot(experts, num_experts, dtype=jnp.float32)  # [T, k, E]
+    slot = jax.nn.one_hot(jnp.where(kept, position, capacity), capacity, dtype=jnp.float32)
     dispatch = jnp.einsum("tke,tkc->tec", onehot, slot)
-    combine = jnp.einsum("tke,tkc,tk->tec", onehot, slot, r.weights)
-    return dispatch, combine, (1.0 - kept.sum() / kept.size).astype(jnp.float32)
-
-
-def _capacity(x, w, r: Routing, config: MoEConfig):
-    """Scatter the kept assignments into a static [E, C, d] buffer per group, run the experts on all
-    groups' slots, gather back: O(T k d) data movement (the one-hot einsums of `dispatch_masks`
-    would cost O(T^2 d)). Groups are what expert parallelism shards over (moe_ep.py)."""
-    T, d = x.shape
-    G = config.groups
-    if T % G:
-        raise ValueError(f"{T} tokens do not split into {G} MoE groups")
-    Tg, E, k = T // G, config.experts, config.top_k
-    C = capacity_of(Tg, config)
-    experts, gates = r.experts.reshape(G, Tg, k), r.weights.reshape(G, Tg, k)
-    buffers, flat, kept = jax.vmap(lambda xg, eg: scatter_to_slots(xg, eg, C, E))(
-        x.reshape(G, Tg, d), experts
-    )
-    expert_in = buffers.transpose(1, 0, 2, 3).reshape(E, G * C, d)  # [E, G C, d]
-    expert_out = jax.vmap(_swiglu)(expert_in, w["w_gate"], w["w_up"], w["w_down"])
-    expert_out = expert_out.reshape(E, G, C, d).transpose(1, 0, 2, 3)  # [G, E, C, d]
-    y = jax.vmap(gather_from_slots)(expert_out, flat, (gates * kept).astype(x.dtype))
-    return y.reshape(T, d), (1.0 - kept.sum() / kept.size).astype(jnp.float32)
+    combine = jnp.einsum("tke,tkc,tk->tec", onehot, slot, weights)
+    return dispatch, combine, kept
 
 
 def scatter_to_slots(x: jax.Array, experts: jax.Array, capacity: int, num_experts: int):
-    """One group's tokens x [T, d] with choices [T, k] -> (buffer [E, C, d], flat slot [T, k]
+    """One sample's tokens x [T, d] with choices [T, k] -> (buffer [E, C, d], flat slot [T, k]
     (E C for dropped), kept [T, k])."""
     T, d = x.shape
     k = experts.shape[1]
     position, kept = slots_of(experts, capacity, num_experts)
-    flat = jnp.where(
-        kept, experts * capacity + position, num_experts * capacity
-    )  # dropped -> spare row
+    flat = jnp.where(kept, experts * capacity + position, num_experts * capacity)
     token = jnp.broadcast_to(jnp.arange(T)[:, None], (T, k))
     buffer = (
         jnp.zeros((num_experts * capacity + 1, d), x.dtype)
@@ -202,22 +314,23 @@ def scatter_to_slots(x: jax.Array, experts: jax.Array, capacity: int, num_expert
 
 
 def gather_from_slots(expert_out: jax.Array, flat: jax.Array, gate: jax.Array) -> jax.Array:
-    """One group's expert outputs [E, C, d] back to its tokens: sum over k of gate [T, k] x slot."""
+    """One sample's expert outputs [E, C, d] back to its tokens: sum over k of gate [T, k] x slot."""
     d = expert_out.shape[-1]
     rows = jnp.concatenate([expert_out.reshape(-1, d), jnp.zeros((1, d), expert_out.dtype)])
     return (rows[flat] * gate[..., None]).sum(axis=1)
 
 
-def _ragged(x, w, r: Routing, config: MoEConfig):
-    T, k, E = x.shape[0], config.top_k, config.experts
-    flat_expert = r.experts.reshape(-1)  # [T k]
-    order = jnp.argsort(flat_expert, stable=True)
-    token = order // k
-    xs = x[token]  # [T k, d], grouped by expert
-    sizes = jnp.bincount(flat_expert, length=E).astype(jnp.int32)
-    h = jax.nn.silu(jax.lax.ragged_dot(xs, w["w_gate"], sizes)) * jax.lax.ragged_dot(
-        xs, w["w_up"], sizes
-    )
-    out = jax.lax.ragged_dot(h, w["w_down"], sizes)  # [T k, d]
-    weighted = out * r.weights.reshape(-1)[order][:, None].astype(out.dtype)
-    return jax.ops.segment_sum(weighted, token, num_segments=T)
+def capacity_experts(x, w, experts, weights, capacity: int):
+    """Per-sample capacity dispatch: x [B, T, d], choices [B, T, k] -> (y [B, T, d], kept [B, T, k]).
+    Each sample's kept assignments are scattered into its [E, C, d] slots, the experts run on all
+    samples' slots at once ([E, B C, d]) and the results are gathered back: O(B T k d) movement."""
+    B, T, d = x.shape
+    E = w["w_gate"].shape[0]
+    buffers, flat, kept = jax.vmap(lambda xs, es: scatter_to_slots(xs, es, capacity, E))(
+        x, experts
+    )  # [B, E, C, d]
+    expert_in = buffers.transpose(1, 0, 2, 3).reshape(E, B * capacity, d)
+    expert_out = jax.vmap(swiglu)(expert_in, w["w_gate"], w["w_up"], w["w_down"])
+    expert_out = expert_out.reshape(E, B, capacity, d).transpose(1, 0, 2, 3)
+    y = jax.vmap(gather_from_slots)(expert_out, flat, (weights * kept).astype(x.dtype))
+    return y, kept

@@ -1,23 +1,34 @@
-"""Expert parallelism for the MoE layer: `jax.shard_map` with `all_to_all` dispatch at a fixed capacity.
+"""Expert parallelism for the MoE layer with `jax.shard_map`: the same function as `moe.apply`,
+for every strategy, with the experts [E, ...] split over `expert_axis` (E / n_ep per device) and
+the samples [B, ...] split over `token_axes` (the batch axes, which include `expert_axis`).
 
-Tokens [N, d] are split into contiguous shards over `token_axes` (each device holds one group of
-N / n tokens); experts [E, ...] are split over `expert_axis` (each device holds E / n_ep of them).
-Per device:
+Dropless strategies (`dropless`, `blocked`, `ragged`, `dense`) use a ring over the expert axis
+(grug's layout): per device,
 
-    route its tokens (f32)  ->  scatter into a static buffer [E, C, d] (C = capacity per expert for
-    this group)  ->  all_to_all over `expert_axis`: chunk j of the E axis goes to expert device j
-    ->  run the local experts on [E / n_ep, n_ep C, d]  ->  reverse all_to_all  ->  gather back
-    into its tokens.
+    route its own tokens (f32)  ->  all_gather tokens, expert ids and weights over `expert_axis`
+    ->  run this device's E / n_ep experts on the assignments that chose them (the strategy's
+    local dispatch; others' ids are skipped)  ->  psum_scatter the partial outputs over
+    `expert_axis`: each device gets the sum over all experts for its own tokens.
 
-This computes exactly `moe.apply` with `strategy="capacity"` and `groups` = the number of token
-shards, drops included (tested), so the dropped fraction is the unsharded one. The balancing loss,
-z-loss, expert counts and dropped fraction use global statistics: `psum` over the token axes.
-Static shapes throughout, so it runs on every backend.
+  Collectives per layer and direction, with n_ep devices on the expert axis, N_l tokens per device:
+  the all_gather brings in (n_ep - 1) N_l d values, the psum_scatter reduces as many. An all_to_all
+  dispatch would move (n_ep - 1) / n_ep N_l k d each way, n_ep / k times less, but needs either a
+  fixed capacity (drops) or `ragged_all_to_all`, which XLA:CPU lacks. Under static shapes, the
+  local `blocked` dispatch must size its blocks for the worst case (every gathered token choosing
+  this device's experts): n_ep N_l min(k, E / n_ep) rows, so on CPU each device computes up to
+  n_ep min(k, E / n_ep) / k times its share. `ragged_dot` on GPU / TPU computes the actual groups.
+
+`capacity` (opt-in) keeps the all_to_all at a fixed capacity: each device scatters its samples'
+tokens into per-sample [E, C, d] slots (C from the sample length, so exactly `moe.apply`'s drops),
+the all_to_all sends each expert device its experts' slots ((n_ep - 1) / n_ep of B_l E C d values
+out and as many in), the local experts run, and the reverse all_to_all brings the results back.
+
+Routing sums (counts, probabilities, z, tokens, drops) are `psum`-ed over the token axes inside the
+map, so the pooled losses equal the single-device ones.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax
@@ -37,70 +48,76 @@ def apply(
     token_axes: tuple[str, ...] = ("data", "fsdp", "expert"),
     expert_axis: str = "expert",
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """x [N, d] (N split over `token_axes`) -> (y [N, d], metrics as moe.apply)."""
+    """x [B, T, d] (samples split over `token_axes`) -> (y [B, T, d], routing sums as moe.apply)."""
     n_ep = mesh.shape[expert_axis]
-    E, k, d = config.experts, config.top_k, x.shape[1]
+    E, k = config.experts, config.top_k
     if E % n_ep:
         raise ValueError(
             f"{E} experts do not split over the {n_ep} devices of mesh axis {expert_axis!r}"
         )
     shards = math.prod(mesh.shape[a] for a in token_axes)
     if x.shape[0] % shards:
-        raise ValueError(f"{x.shape[0]} tokens do not split into {shards} shards over {token_axes}")
-    Tg = x.shape[0] // shards
-    C = moe.capacity_of(Tg, config)
+        raise ValueError(
+            f"a batch of {x.shape[0]} samples does not split into {shards} shards over {token_axes}"
+        )
     E_local = E // n_ep
     dtype = jnp.dtype(config.dtype)
+    strategy = moe.resolve(config.strategy)
+
+    def ring(x_local, experts, weights, w):
+        """Dropless: [B_l T, d] local tokens -> [B_l T, d], through all_gather / psum_scatter."""
+        N_l = x_local.shape[0]
+        gather = lambda a: jax.lax.all_gather(a, expert_axis, tiled=True)  # noqa: E731
+        xs, es, ws = gather(x_local), gather(experts), gather(weights)  # [n_ep N_l, ...]
+        first = jax.lax.axis_index(expert_axis) * E_local
+        mine = jnp.where((es >= first) & (es < first + E_local), es - first, -1)
+        if strategy == "dense":
+            y = moe.dense_experts(xs, w, mine, ws)
+        elif strategy == "ragged":
+            y = moe.ragged_experts(xs, w, mine, ws)
+        else:
+            rows = n_ep * N_l * min(k, E_local)
+            y = moe.blocked_experts(xs, w, mine, ws, rows=rows, block=config.block)
+        return jax.lax.psum_scatter(y, expert_axis, scatter_dimension=0, tiled=True)
+
+    def all_to_all(x_local, experts, weights, w, B_l, T):
+        """Capacity: per-sample slots, all_to_all there and back. -> ([B_l T, d], kept [B_l T, k])."""
+        d = x_local.shape[-1]
+        C = moe.capacity_of(T, config)
+        buffers, flat, kept = jax.vmap(lambda xs, es: moe.scatter_to_slots(xs, es, C, E))(
+            x_local.reshape(B_l, T, d), experts.reshape(B_l, T, k)
+        )  # [B_l, E, C, d]
+        send = buffers.transpose(1, 0, 2, 3).reshape(n_ep, E_local, B_l * C, d)
+        recv = jax.lax.all_to_all(send, expert_axis, split_axis=0, concat_axis=0, tiled=True)
+        h = recv.transpose(1, 0, 2, 3).reshape(E_local, n_ep * B_l * C, d)
+        out = jax.vmap(moe.swiglu)(h, w["w_gate"], w["w_up"], w["w_down"])
+        back = out.reshape(E_local, n_ep, B_l * C, d).transpose(1, 0, 2, 3)
+        mine = jax.lax.all_to_all(back, expert_axis, split_axis=0, concat_axis=0, tiled=True)
+        mine = mine.reshape(E, B_l, C, d).transpose(1, 0, 2, 3)  # [B_l, E, C, d]
+        gate = (weights.reshape(B_l, T, k) * kept).astype(dtype)
+        y = jax.vmap(moe.gather_from_slots)(mine, flat, gate)
+        return y.reshape(B_l * T, d), kept.reshape(B_l * T, k)
 
     def body(router, w_gate, w_up, w_down, x_local):
-        logits = x_local.astype(jnp.float32) @ router  # [Tg, E]
-        r = moe.route_logits(logits, k)
-        buffer, flat, kept = moe.scatter_to_slots(
-            x_local.astype(dtype), r.experts, C, E
-        )  # [E, C, d]
-        # all_to_all over the expert axis: this device keeps 1/n_ep of its buffer and sends each other
-        # expert device the E/n_ep x C x d slots for that device's experts: (n_ep - 1)/n_ep of E C d values
-        # out and as many in, the minimum for dispatching C slots per expert.
-        send = buffer.reshape(n_ep, E_local, C, d)
-        recv = jax.lax.all_to_all(
-            send, expert_axis, split_axis=0, concat_axis=0, tiled=True
-        )  # [n_ep src, E_local, C, d]
-        h = recv.transpose(1, 0, 2, 3).reshape(E_local, n_ep * C, d)
-        out = jax.vmap(moe._swiglu)(
-            h, w_gate.astype(dtype), w_up.astype(dtype), w_down.astype(dtype)
-        )
-        back = out.reshape(E_local, n_ep, C, d).transpose(1, 0, 2, 3)  # [n_ep dest, E_local, C, d]
-        # the reverse all_to_all: the same volume, each expert's results back to the devices whose tokens they are
-        mine = jax.lax.all_to_all(
-            back, expert_axis, split_axis=0, concat_axis=0, tiled=True
-        ).reshape(E, C, d)
-        y = moe.gather_from_slots(mine, flat, (r.weights * kept).astype(dtype))
-        # global routing statistics: psum over the token axes moves E + 3 floats per device
-        n_tokens = Tg * shards
-        counts = jax.lax.psum(r.counts, token_axes)
-        prob_mean = jax.lax.psum(jax.nn.softmax(logits, axis=-1).sum(0), token_axes) / n_tokens
-        balance = E * jnp.sum(counts / (n_tokens * k) * prob_mean)
-        z = jax.lax.psum(jnp.sum(jax.nn.logsumexp(logits, axis=-1) ** 2), token_axes) / n_tokens
-        dropped = 1.0 - jax.lax.psum(kept.sum(), token_axes) / (n_tokens * k)
-        return y.astype(x_local.dtype), balance, z, counts, dropped.astype(jnp.float32)
+        B_l, T, d = x_local.shape
+        flat = x_local.reshape(B_l * T, d)
+        logits = flat.astype(jnp.float32) @ router  # [B_l T, E]
+        experts, weights = moe.route(logits, k)
+        w = {"w_gate": w_gate.astype(dtype), "w_up": w_up.astype(dtype)}
+        w["w_down"] = w_down.astype(dtype)
+        kept = None
+        if strategy == "capacity":
+            y, kept = all_to_all(flat.astype(dtype), experts, weights, w, B_l, T)
+        else:
+            y = ring(flat.astype(dtype), experts, weights, w)
+        stats = moe.psum_stats(moe.routing_stats(logits, experts, kept), token_axes)
+        return y.reshape(B_l, T, d).astype(x_local.dtype), stats
 
+    stats_spec = {k: P() for k in ("counts", "prob_sum", "z_sum", "tokens", "dropped")}
     mapped = jax.shard_map(
         body,
         mesh=mesh,
         in_specs=(P(), P(expert_axis), P(expert_axis), P(expert_axis), P(token_axes)),
-        out_specs=(P(token_axes), P(), P(), P(), P()),
+        out_specs=(P(token_axes), stats_spec),
     )
-    y, balance, z, counts, dropped = mapped(
-        params["router"], params["w_gate"], params["w_up"], params["w_down"], x
-    )
-    return y, {
-        "balance_loss": balance,
-        "z_loss": z,
-        "expert_counts": counts,
-        "dropped_fraction": dropped,
-    }
-
-
-def grouped_reference(config: moe.MoEConfig, groups: int) -> moe.MoEConfig:
-    """The unsharded config `apply` equals: capacity dispatch with one group per token shard."""
-    return dataclasses.replace(config, strategy="capacity", groups=groups)
+    return mapped(params["router"], params["w_gate"], params["w_up"], params["w_down"], x)

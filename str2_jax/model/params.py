@@ -11,8 +11,8 @@
         final RMSNorm d
     input embeddings: ego state 8 d, key point 3 d, state query d, patch projection (2 w + 1) d when 2 w != d;
         CPKS: candidates 241 d, proposal points 4 d
-    heads (residual MLP d -> d -> o): d^2 + d + 2 d + 2 d o + o, for the key points (o = 2), the
-        trajectory (o = 3) and, CPKS, the proposals (o = K)
+    heads (residual MLP d -> n -> o, n = head_width = 4 d by default): d n + n + 2 n + (n + d) o + o,
+        for the key points (o = 2), the trajectory (o = 3) and, CPKS, the proposals (o = K)
 
 Active parameters per token count top_k of the E experts. Non-embedding parameters (Kaplan's N)
 leave out the input embeddings and the position table: the patch embedding, the ViT position table,
@@ -85,8 +85,10 @@ def formula(config: ModelConfig) -> dict[str, int]:
     embeds = 8 * d + 3 * d + d + (241 * d + 4 * d if config.sequence == "cpks" else 0)
     proj = (2 * w + 1) * d if 2 * w != d else 0
 
+    n = config.head_width
+
     def head(o: int) -> int:
-        return d * d + d + 2 * d + 2 * d * o + o
+        return d * n + n + 2 * n + (n + d) * o + o
 
     heads = head(2) + head(3) + (head(config.proposals) if config.sequence == "cpks" else 0)
     total = vit_total + backbone_core + proj + embeds + heads
@@ -111,8 +113,9 @@ def flops_per_sample(config: ModelConfig) -> dict[str, float]:
     token_matmul = config.layers * (attn + d * config.experts + 3 * config.top_k * d * config.mlp)
     backbone_fwd = 2 * T * token_matmul + config.layers * 4 * T * T * b.heads * b.head_dim
     head_positions = {2: len(KEY_POINT_STEPS), 3: FUTURE, config.proposals: 1}
+    hw = config.head_width
     heads_fwd = sum(
-        2 * n * (d * d + 2 * d * o)
+        2 * n * (d * hw + (hw + d) * o)
         for o, n in head_positions.items()
         if o != config.proposals or config.sequence == "cpks"
     )

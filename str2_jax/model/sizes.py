@@ -1,9 +1,11 @@
 """Named model sizes: the paper's backbones, the four configs the original was timed at on this
 machine class (for bench/train_bench.py), and a ladder of small sizes for CPU scaling sweeps.
 
-Paper (Table I), all with 8 kv heads, 8 experts, top-2, a 12-layer ViT whose width is half of d:
-MoE-100m d 320 / 16 layers / hidden 1280 / 16 heads; MoE-800m 512 / 32 / 2048 / 32; MoE-1b
-1024 / 16 / 4096 / 16.
+Paper (Table I), all with 8 kv heads, 8 experts, top-2, a 12-layer ViT whose width is half of d and
+whose MLP is 768 wide at every size (the original's `vit_intermediate_size`): MoE-100m d 320 /
+16 layers / hidden 1280 / 16 heads; MoE-800m 512 / 32 / 2048 / 32; MoE-1b 1024 / 16 / 4096 / 16.
+Every size has output heads of hidden width 4 d (the original's `n_inner`, ModelConfig.head_mlp).
+The ladder keeps a ViT MLP of 4 x its ViT width.
 """
 
 from __future__ import annotations
@@ -29,9 +31,9 @@ def _size(d, layers, heads, kv, mlp, vit_depth, **kw) -> ModelConfig:
 
 SIZES: dict[str, ModelConfig] = {
     # the paper's backbones
-    "moe-100m": _size(320, 16, 16, 8, 1280, 12),
-    "moe-800m": _size(512, 32, 32, 8, 2048, 12),
-    "moe-1b": _size(1024, 16, 16, 8, 4096, 12),
+    "moe-100m": _size(320, 16, 16, 8, 1280, 12, vit_mlp=768),
+    "moe-800m": _size(512, 32, 32, 8, 2048, 12, vit_mlp=768),
+    "moe-1b": _size(1024, 16, 16, 8, 4096, 12, vit_mlp=768),
     # the original's PyTorch timings on a 2-core CPU (ViT MLP 4 x width, ViT heads = backbone heads)
     "torch-ref-d64": _size(64, 2, 4, 2, 256, 2),
     "torch-ref-d128": _size(128, 4, 8, 4, 512, 4),

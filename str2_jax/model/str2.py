@@ -53,15 +53,14 @@ class ModelConfig:
     mlp: int = 256  # expert hidden width
     experts: int = 8
     top_k: int = 2
-    moe_strategy: str = "capacity"  # dense | capacity | ragged
-    capacity_factor: float = 1.25
-    moe_groups: int = (
-        1  # capacity groups of whole samples; = the token shards under expert parallelism
-    )
+    moe_strategy: str = "dropless"  # dropless | blocked | ragged | dense | capacity (moe.py)
+    capacity_factor: float = 1.25  # moe_strategy="capacity" only (per sample)
+    moe_block: int = 128  # rows per block of the `blocked` dropless dispatch
     vit_width: int = 32
     vit_depth: int = 2
     vit_heads: int = 4
-    vit_mlp: int | None = None  # default 4 x vit_width
+    vit_mlp: int | None = None  # default 4 x vit_width; the original's vit_intermediate_size is 768
+    head_mlp: int | None = None  # hidden width of the output heads; default 4 x d_model (n_inner)
     image: int = 224
     patch: int = 16
     frames: int = raster.FRAMES
@@ -107,7 +106,7 @@ class ModelConfig:
             top_k=self.top_k,
             strategy=self.moe_strategy,
             capacity_factor=self.capacity_factor,
-            groups=self.moe_groups,
+            block=self.moe_block,
             dtype=self.dtype,
         )
         return transformer.BackboneConfig(
@@ -120,6 +119,10 @@ class ModelConfig:
             self.attention_impl,
             self.attention_block,
         )
+
+    @property
+    def head_width(self) -> int:
+        return self.head_mlp or 4 * self.d_model
 
     @property
     def context_len(self) -> int:
@@ -149,15 +152,17 @@ def init(config: ModelConfig, rng: jax.Array) -> dict:
         "key_point_embed": layers.init_dense(ks[2], 2, d),
         "state_query": 0.02 * jax.random.normal(ks[3], (d,), jnp.float32),
         "backbone": transformer.init(config.backbone, ks[4]),
-        "key_point_head": layers.init_head(ks[5], d, d, 2),
-        "trajectory_head": layers.init_head(ks[6], d, d, 3),
+        "key_point_head": layers.init_head(ks[5], d, config.head_width, 2),
+        "trajectory_head": layers.init_head(ks[6], d, config.head_width, 3),
     }
     if 2 * config.vit_width != d:
         p["patch_proj"] = layers.init_dense(ks[7], 2 * config.vit_width, d)
     if config.sequence == "cpks":
         p["candidate_embed"] = layers.init_dense(ks[8], FUTURE * 3, d)
         p["proposal_point_embed"] = layers.init_dense(ks[9], 3, d)
-        p["proposal_head"] = layers.init_head(jax.random.fold_in(ks[9], 1), d, d, config.proposals)
+        p["proposal_head"] = layers.init_head(
+            jax.random.fold_in(ks[9], 1), d, config.head_width, config.proposals
+        )
     return p
 
 
@@ -239,6 +244,8 @@ def nearest_proposal(
     target: jax.Array, proposals: jax.Array, valid: jax.Array | None = None
 ) -> tuple[jax.Array, jax.Array]:
     """ADE (m) of each proposal to each target [B, K] over valid steps, and the nearest index [B]."""
+    if valid is not None:
+        target = jnp.where(valid[..., None], target, 0.0)  # masked steps may hold NaN
     d = jnp.linalg.norm(target[:, None, :, :2] - proposals[None, :, :, :2], axis=-1)  # [B, K, 80]
     w = jnp.ones(target.shape[:2]) if valid is None else valid.astype(jnp.float32)
     ade = (d * w[:, None]).sum(-1) / jnp.maximum(w.sum(-1, keepdims=True), 1.0)
@@ -278,9 +285,8 @@ def apply(
         if proposals is None:
             raise ValueError("a CPKS model needs `proposals` [K, 80, 3]")
         if proposal_choice is None:
-            proposal_choice = nearest_proposal(
-                batch["target"], proposals, batch.get("target_valid")
-            )[1]
+            target, valid = _masked_target(batch)
+            proposal_choice = nearest_proposal(target, proposals, valid)[1]
         cands = _embed_candidates(params, proposals, config, dtype)
         pieces += [
             jnp.broadcast_to(cands, (B, *cands.shape)),
@@ -292,8 +298,8 @@ def apply(
             ),
         ]
         out["proposal_choice"] = proposal_choice
-    if key_points is None:
-        key_points = batch["target"][:, jnp.array(KEY_POINT_STEPS), :2]
+    if key_points is None:  # teacher forcing; a masked key point is fed as 0
+        key_points = _masked_target(batch)[0][:, jnp.array(KEY_POINT_STEPS), :2]
     pieces += [
         _embed_points(params["key_point_embed"], key_points, dtype, _point_scale(config, 2)),
         _states(params, B, dtype),
@@ -323,18 +329,21 @@ def loss(
 ) -> tuple[jax.Array, dict]:
     """Total loss and its parts (each weight 1, as the original):
     trajectory = MSE of x, y (per coordinate) + mean squared wrapped yaw error, over valid steps;
-    key_points = MSE of the 5 key points' x, y; proposal (CPKS) = soft cross-entropy against
-    softmax(-ADE) with proposals farther than `proposal_mask_m` masked; + balance_coef x
-    load-balancing loss + z_coef x router z-loss."""
+    key_points = MSE of the 5 key points' x, y over the valid ones; proposal (CPKS) = soft
+    cross-entropy against softmax(-ADE) with proposals farther than `proposal_mask_m` masked;
+    + balance_coef x load-balancing loss (HF Mixtral's, pooled over layers) + z_coef x router z-loss.
+    A masked target step never enters a term, whatever it holds (NaN included)."""
     out = apply(config, params, batch, proposals=proposals, mesh=mesh)
-    target = batch["target"].astype(jnp.float32)
-    valid = batch.get("target_valid", jnp.ones(target.shape[:2], bool)).astype(jnp.float32)
-    n = jnp.maximum(valid.sum(), 1.0)
-    err = out["trajectory"] - target
-    traj_xy = ((err[..., :2] ** 2).mean(-1) * valid).sum() / n
-    traj_yaw = ((wrap_angle(err[..., 2]) ** 2) * valid).sum() / n
-    kp_target = target[:, jnp.array(KEY_POINT_STEPS), :2]
-    kp = ((out["key_points"] - kp_target) ** 2).mean()
+    target, valid = _masked_target(batch)
+    w = valid.astype(jnp.float32)
+    n = jnp.maximum(w.sum(), 1.0)
+    err = jnp.where(valid[..., None], out["trajectory"] - target, 0.0)
+    traj_xy = ((err[..., :2] ** 2).mean(-1) * w).sum() / n
+    traj_yaw = ((wrap_angle(err[..., 2]) ** 2) * w).sum() / n
+    kp_steps = jnp.array(KEY_POINT_STEPS)
+    kp_w = w[:, kp_steps]
+    kp_err = jnp.where(valid[:, kp_steps, None], out["key_points"] - target[:, kp_steps, :2], 0.0)
+    kp = ((kp_err**2).mean(-1) * kp_w).sum() / jnp.maximum(kp_w.sum(), 1.0)
     m = out["moe"]
     parts = {"trajectory_xy": traj_xy, "trajectory_yaw": traj_yaw, "key_points": kp}
     total = (
@@ -345,7 +354,7 @@ def loss(
         + config.z_coef * m["z_loss"]
     )
     if config.sequence == "cpks":
-        ade, _ = nearest_proposal(target, proposals, batch.get("target_valid"))
+        ade, _ = nearest_proposal(target, proposals, valid)
         far = ade > config.proposal_mask_m
         far = far & ~(ade == ade.min(-1, keepdims=True))  # always keep the nearest
         soft = jax.nn.softmax(jnp.where(far, -jnp.inf, -ade), axis=-1)
@@ -354,14 +363,29 @@ def loss(
         total = total + prop
     metrics = {
         **parts,
-        "balance_loss": m["balance_loss"],
-        "z_loss": m["z_loss"],
-        "dropped_fraction": m["dropped_fraction"],
-        "expert_load": m["expert_counts"].sum(0) / jnp.maximum(m["expert_counts"].sum(), 1.0),
-        "ade8": (jnp.linalg.norm(err[..., :2], axis=-1) * valid).sum() / n,
+        **{k: m[k] for k in MOE_METRICS},
+        "ade8": (jnp.linalg.norm(err[..., :2], axis=-1) * w).sum() / n,
         "total": total,
     }
     return total, metrics
+
+
+# the MoE statistics `loss` reports: pooled losses and drops, and per layer [L] / [L, E] the load
+MOE_METRICS = (
+    "balance_loss",
+    "z_loss",
+    "dropped_fraction",
+    "expert_load",
+    "load_entropy",
+    "load_max_over_uniform",
+)
+
+
+def _masked_target(batch: dict) -> tuple[jax.Array, jax.Array]:
+    """target [B, 80, 3] f32 with masked steps zeroed (so no NaN reaches a gradient), valid [B, 80]."""
+    target = batch["target"].astype(jnp.float32)
+    valid = batch.get("target_valid", jnp.ones(target.shape[:2], bool)).astype(bool)
+    return jnp.where(valid[..., None], target, 0.0), valid
 
 
 # ---------------------------------------------------------------------- generate (KV cache)
@@ -371,7 +395,8 @@ def generate(
     """Inference: one prefill over the context (and candidates), then the chosen proposal and the 5
     key points decoded with a KV cache, then the trajectory head over the 80 state positions.
     Returns trajectory [B, 80, 3], key_points [B, 5, 2], and for CPKS proposal_choice [B] and
-    proposal_logits [B, K]."""
+    proposal_logits [B, K]. Refuses `moe_strategy="capacity"` (see `check_generates`)."""
+    check_generates(config)
     dtype = jnp.dtype(config.dtype)
     bb = config.backbone
     ctx = _context(params, batch, config, dtype)
@@ -412,6 +437,25 @@ def generate(
     out["key_points"] = jnp.stack(points, axis=1)
     out["trajectory"] = _trajectory_out(config, layers.head(params["trajectory_head"], h))
     return out
+
+
+def check_generates(config: ModelConfig) -> None:
+    """Raises ValueError for a capacity (token-dropping) MoE: its drops depend on how many tokens a
+    call holds, so the prefill and each decoding step would compute another function than training
+    did. Evaluate such a model dropless, and say so (`dropless_for_inference`)."""
+    if config.moe_strategy == "capacity":
+        raise ValueError(
+            "generate needs a dropless MoE: moe_strategy='capacity' drops tokens per call, so the "
+            "cached decoding steps would not compute the trained function; use "
+            "dropless_for_inference(config) (moe_strategy='dropless')"
+        )
+
+
+def dropless_for_inference(config: ModelConfig) -> ModelConfig:
+    """The config `generate` accepts: a capacity MoE evaluated without drops (same parameters)."""
+    if config.moe_strategy == "capacity":
+        return dataclasses.replace(config, moe_strategy="dropless")
+    return config
 
 
 def generate_uncached(

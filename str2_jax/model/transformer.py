@@ -76,14 +76,15 @@ def apply(
     index: jax.Array | int = 0,
     mesh=None,
 ) -> tuple[jax.Array, dict[str, jax.Array], list | None]:
-    """x [B, T, d] -> (hidden [B, T, d], MoE metrics averaged over layers, updated cache).
+    """x [B, T, d] -> (hidden [B, T, d], MoE metrics pooled over layers (`moe.summarize`),
+    updated cache).
     `mesh`: run the experts expert-parallel over its `expert` axis (see `_moe`)."""
     positions = jnp.arange(x.shape[1]) + index
     # keep activations batch-sharded between blocks (FSDP shards the weights, not them)
     if mesh is not None:
         batch_spec = NamedSharding(mesh, P(BATCH_AXES))
         x = jax.lax.with_sharding_constraint(x, batch_spec)
-    new_cache, metrics = [], []
+    new_cache, stats = [], []
     for i, blk in enumerate(params["blocks"]):
         h, c = attention.apply(
             blk["attn"],
@@ -97,17 +98,12 @@ def apply(
         )
         new_cache.append(c)
         x = x + h
-        y, m = _moe(blk["moe"], layers.rms_norm(blk["ffn_norm"], x), config, mesh)
+        y, s = _moe(blk["moe"], layers.rms_norm(blk["ffn_norm"], x), config, mesh)
         x = x + y
         if mesh is not None:
             x = jax.lax.with_sharding_constraint(x, batch_spec)
-        metrics.append(m)
-    merged = {
-        "balance_loss": jnp.mean(jnp.stack([m["balance_loss"] for m in metrics])),
-        "z_loss": jnp.mean(jnp.stack([m["z_loss"] for m in metrics])),
-        "dropped_fraction": jnp.mean(jnp.stack([m["dropped_fraction"] for m in metrics])),
-        "expert_counts": jnp.stack([m["expert_counts"] for m in metrics]),  # [layers, E]
-    }
+        stats.append(s)
+    merged = moe.summarize(jax.tree.map(lambda *s: jnp.stack(s), *stats), config.moe.top_k)
     return (
         layers.rms_norm(params["final_norm"], x),
         merged,
@@ -116,17 +112,8 @@ def apply(
 
 
 def _moe(params: dict, h: jax.Array, config: BackboneConfig, mesh) -> tuple[jax.Array, dict]:
-    """The MoE FFN over h [B, T, d]. Tokens are split into `moe.groups` groups of whole samples
-    (the expert-parallel token shards), each flattened position-major ([T, B / G]): with a capacity,
-    slots are handed out in that order, so a token's slot never depends on a later position.
-    With a mesh whose expert axis has more than one device, the experts run expert-parallel."""
-    B, T, d = h.shape
-    G = config.moe.groups
-    if B % G:
-        raise ValueError(f"batch {B} does not split into {G} MoE groups")
-    flat = h.reshape(G, B // G, T, d).transpose(0, 2, 1, 3).reshape(G * T * (B // G), d)
+    """The MoE FFN over h [B, T, d] -> (y [B, T, d], routing sums). With a mesh whose expert axis
+    has more than one device, the experts run expert-parallel with the same strategy."""
     if mesh is not None and mesh.shape.get("expert", 1) > 1:
-        y, m = moe_ep.apply(params, flat, config.moe, mesh)
-    else:
-        y, m = moe.apply(params, flat, config.moe)
-    return y.reshape(G, T, B // G, d).transpose(0, 2, 1, 3).reshape(B, T, d), m
+        return moe_ep.apply(params, h, config.moe, mesh)
+    return moe.apply(params, h, config.moe)

@@ -29,7 +29,7 @@ from str2_jax import parallel  # noqa: E402
 from str2_jax.model import str2  # noqa: E402
 
 index, count = parallel.initialize(a.coordinator, a.num_processes, a.process_id)
-config = str2.ModelConfig(image=32, capacity_factor=0.75, moe_groups=8)
+config = str2.ModelConfig(image=32)  # dropless: the ring over the expert axis
 mesh = parallel.make_mesh(parallel.MeshConfig(data=2, expert=4))
 params = str2.init(config, jax.random.key(0))  # identical on every process
 p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
