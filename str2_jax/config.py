@@ -18,6 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import fcntl
+import math
+import sys
+from pathlib import Path
 from typing import Any
 
 import ml_collections
@@ -238,3 +242,49 @@ def pipeline_config(
         drop_remainder=train or process_count > 1,
         sample=SampleConfig(augment=train and config.data.augment),
     )
+
+
+def check_batch_split(config: ml_collections.ConfigDict, mesh, processes: int) -> None:
+    """Raises ConfigError unless the train batch (per micro-batch) and the evaluation batch split
+    evenly over the processes and the mesh's data-parallel devices (all but `tensor`)."""
+    shards = mesh.size // max(mesh.shape["tensor"], 1)
+    micro = config.batch_size // config.optimizer.accumulation
+    for key, rows in (("batch_size", micro), ("eval.batch_size", config.eval.batch_size)):
+        total = config.batch_size if key == "batch_size" else rows
+        if total % processes or rows % shards:
+            what = " / optimizer.accumulation" if key == "batch_size" and micro != total else ""
+            raise ConfigError(
+                f"config key {key!r}: {total}{what} rows do not split over {processes} "
+                f"process(es) and the {shards} data-parallel devices of mesh {dict(mesh.shape)}; "
+                f"use a multiple of {math.lcm(shards, processes)}"
+            )
+
+
+def ensure_data(config: ml_collections.ConfigDict) -> str:
+    """The cache folder of the config; for the synthetic source, builds it first if needed (under
+    a file lock, so concurrent runs of a sweep build it once)."""
+    directory = Path(cache_dir(config))
+    if config.data.source == "cache":
+        if not (directory / "manifest.json").exists():
+            raise SystemExit(
+                f"error: data.cache_dir {directory}: not a cache folder (build one with python -m str2_jax.data.cache)"
+            )
+        return str(directory)
+    from str2_jax.data import cache
+
+    settings = cache.Settings(
+        source="synthetic",
+        input=None,
+        num_scenarios=config.data.synthetic_scenarios,
+        seed=config.data.synthetic_seed,
+        shards=8,
+        val_fraction=0.1,
+        on_error="raise",
+    )
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    with open(directory.parent / f".{directory.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (directory / "manifest.json").exists():
+            print(f"building the synthetic cache {directory} ...", file=sys.stderr)
+        cache.build(settings, directory, progress=False)
+    return str(directory)

@@ -7,6 +7,11 @@ For every window of the split (in order, one pass, no augmentation), `generate` 
 inference path) predicts the 8 s trajectory; `metrics.with_baselines` scores it beside the
 constant-velocity floor and the log-replay ceiling. The teacher-forced validation loss (the paper's
 test loss) is averaged over the same batches. Used by the train CLI for its periodic evaluation.
+
+A model whose MoE was trained with the opt-in `capacity` strategy is generated dropless (its
+capacity drops depend on how many tokens a call holds, so no cached decoding step could compute
+the trained function); the report says so under `generate_moe_strategy`. Its teacher-forced loss
+keeps the trained (per-sample) capacity. The synthetic cache a config names is built when missing.
 """
 
 from __future__ import annotations
@@ -60,8 +65,16 @@ class Evaluator:
         self.model, self.mesh, self.sharding = model, mesh, batch_sharding
         self.batch_size = batch_size  # global rows per batch; a short last batch is padded
         self.proposals = proposals
+        inference = str2.dropless_for_inference(model)
+        self.generate_strategy = inference.moe_strategy
+        if inference != model:
+            print(
+                f"note: model.moe_strategy={model.moe_strategy!r} drops tokens per call; generating "
+                f"with moe_strategy={inference.moe_strategy!r} (the same parameters, no drops)",
+                file=sys.stderr,
+            )
         self._generate = jax.jit(
-            lambda p, b, props: str2.generate(model, p, b, proposals=props, mesh=mesh)
+            lambda p, b, props: str2.generate(inference, p, b, proposals=props, mesh=mesh)
         )
         self._loss = jax.jit(
             lambda p, b, props: str2.loss(model, p, b, proposals=props, mesh=mesh)[1]
@@ -80,6 +93,8 @@ class Evaluator:
             out = self._generate(params, x, self.proposals)
             parts = self._loss(params, x, self.proposals)
             losses.append({k: float(v) for k, v in parts.items() if np.ndim(v) == 0})
+            for k in ("load_max_over_uniform", "load_entropy"):  # per layer [L]
+                losses[-1].update({f"{k}/{i}": float(v) for i, v in enumerate(parts[k])})
             keep["pred"].append(
                 np.asarray(multihost_utils.process_allgather(out["trajectory"], tiled=True))[:real]
             )
@@ -103,6 +118,7 @@ class Evaluator:
         )
         report["loss"] = {k: float(np.mean([d[k] for d in losses])) for k in losses[0]}
         report["batches"] = n
+        report["generate_moe_strategy"] = self.generate_strategy
         return report
 
 
@@ -156,7 +172,10 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> None:
         FLAGS = flags.FLAGS
         config = FLAGS.config
-        cfg.validate(config)
+        try:
+            cfg.validate(config)
+        except cfg.ConfigError as e:
+            raise SystemExit(f"error: {e}") from e
         model = cfg.model_config(config)
         from str2_jax import parallel
         from str2_jax.data.cache_source import WindowSource
@@ -168,12 +187,17 @@ def main(argv: list[str] | None = None) -> int:
         step = mngr.latest_step() if step is None else step
         if step is None:
             raise SystemExit(f"error: {ckpt_dir}: no finished checkpoint in this folder")
-        mesh = parallel.make_mesh(cfg.mesh_config(config))
+        try:
+            mesh = parallel.make_mesh(cfg.mesh_config(config))
+            cfg.check_batch_split(config, mesh, jax.process_count())
+        except (ValueError, cfg.ConfigError) as e:
+            raise SystemExit(f"error: {e}") from e
         like = train_like_params(model, config.seed, mesh)
         try:
             params, _ = checkpoint.restore_params(mngr, step, like)
         except checkpoint.CheckpointMismatch as e:
             raise SystemExit(f"error: the checkpoint does not match the config: {e}") from e
+        cfg.ensure_data(config)
         try:
             WindowSource(cfg.cache_dir(config), FLAGS.split)
         except Exception as e:

@@ -10,12 +10,17 @@ horizon's mean.
 - `miss_rate_{h}s` for h = 3, 5, 8: the fraction of samples whose largest L2 error within h exceeds
   6 / 8 / 16 m; `miss_rate`: any of the three.
 - `ols`: nuPlan's open_loop_boxes score. Per window and horizon h in (3, 5, 8) s, ADE, FDE, AHE and
-  FHE are computed at the comparison points (`rate="1hz"`: t = 1, 2, ..., h s as nuPlan does, the
-  default; `"10hz"`: every 0.1 s point, as the original code did). Per scenario, each error is averaged
-  over its windows and the horizons and scored max(0, 1 - err / thr) with thr 8 m (ADE, FDE) and
-  0.8 rad (AHE, FHE); the scenario scores (ADE + FDE + 2 AHE + 2 FHE) / 6, times 0 when its miss
-  ratio (windows whose max L2 error at the comparison points within h exceeds 6 / 8 / 16 m) reaches
-  0.3 at any horizon. `ols` is the mean over scenarios; `ols_per_scenario` maps id -> score.
+  FHE are computed at the comparison points. Per scenario, each error is averaged over its windows
+  and the horizons and scored max(0, 1 - err / thr) with thr 8 m (ADE, FDE) and 0.8 rad (AHE, FHE);
+  the scenario scores (ADE + FDE + 2 AHE + 2 FHE) / 6, times the miss gate. `ols` is the mean over
+  scenarios; `ols_per_scenario` maps id -> score. Two variants (`rate`):
+  - `"1hz"` (the default; nuplan-devkit's): comparison points t = 1, 2, ..., h s; a window misses at
+    h when its max L2 error at those points exceeds 6 / 8 / 16 m, and the scenario keeps its score
+    while every horizon's miss ratio is <= 0.3 (`np.all(miss_rates <= 0.3)`: exactly 0.3 passes).
+  - `"10hz"` (the original STR2 code's `compute_metrics`): every 0.1 s point; a window misses when
+    its max L2 error within any horizon exceeds that horizon's threshold, and the scenario is
+    zeroed when at least 5 of its windows miss (a count, not a ratio).
+Masked steps are left out step by step, whatever they hold (NaN included).
 """
 
 from __future__ import annotations
@@ -31,7 +36,8 @@ OLS_HORIZONS_S = (3, 5, 8)
 MISS_THRESHOLD_M = {3: 6.0, 5: 8.0, 8: 16.0}
 OLS_DISTANCE_M = 8.0
 OLS_HEADING_RAD = 0.8
-OLS_MISS_RATIO = 0.3
+OLS_MISS_RATIO = 0.3  # nuPlan: a scenario passes while every horizon's miss ratio is <= this
+OLS_MISS_COUNT_10HZ = 5  # the original code: a scenario fails from this many missed windows
 STEPS_PER_S = round(1 / DT)
 
 
@@ -47,7 +53,7 @@ def _masked_mean(x: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Per-row mean of x [N, T] over w; NaN where a row has no weight."""
     n = w.sum(-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, (x * w).sum(-1) / n, np.nan)
+        return np.where(n > 0, np.where(w, x, 0.0).sum(-1) / n, np.nan)
 
 
 def _masked_max(x: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -117,9 +123,16 @@ def ols(pred, target, valid, scenario, rate: str = "1hz") -> tuple[float, dict[A
             max(0.0, 1.0 - e / t) if np.isfinite(e) else 0.0 for e, t in zip(err, thr, strict=True)
         ]
         score = (s[0] + s[1] + 2 * s[2] + 2 * s[3]) / 6
-        miss_ratios = [_nanmean(per_h[h][4][rows]) for h in OLS_HORIZONS_S]
-        if any(r >= OLS_MISS_RATIO for r in miss_ratios if np.isfinite(r)):
-            score = 0.0
+        if rate == "1hz":
+            miss_ratios = [_nanmean(per_h[h][4][rows]) for h in OLS_HORIZONS_S]
+            if any(r > OLS_MISS_RATIO for r in miss_ratios if np.isfinite(r)):
+                score = 0.0
+        else:
+            missed = np.zeros(int(rows.sum()), bool)
+            for h in OLS_HORIZONS_S:
+                missed |= per_h[h][4][rows] == 1.0
+            if missed.sum() >= OLS_MISS_COUNT_10HZ:
+                score = 0.0
         key = sid.item() if hasattr(sid, "item") else sid
         scores[key] = float(score)
     return (float(np.mean(list(scores.values()))) if scores else float("nan")), scores

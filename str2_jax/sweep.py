@@ -117,6 +117,26 @@ def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
     ]
 
 
+def check_dropless(sweep: ml_collections.ConfigDict) -> None:
+    """Sweeps need a dropless MoE (the original's): a token-dropping router trains and reports
+    another N than the one counted. Raises SystemExit naming the size whose config drops."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_config", sweep.train_config)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"error: train_config {sweep.train_config}: not a Python config file")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    override = sweep.overrides.to_dict().get("model__moe_strategy")
+    for size in sorted({p.size for p in points(sweep)}):
+        strategy = override or module.get_config(size).model.moe_strategy
+        if strategy == "capacity":
+            raise SystemExit(
+                f"error: {size}: model.moe_strategy='capacity' drops tokens; sweeps need a "
+                "dropless MoE (leave it at 'dropless')"
+            )
+
+
 def read_results(path: Path) -> dict[str, dict]:
     """run_id -> its last line."""
     out = {}
@@ -272,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
         F = flags.FLAGS
         sweep = F.config
         backend = F.backend or sweep.backend
+        check_dropless(sweep)
         results = read_results(Path(sweep.directory) / "results.jsonl")
         every = points(sweep)
         if F.only:

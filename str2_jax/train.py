@@ -19,7 +19,6 @@ eval_<step>.json (the full evaluation reports), profile/ (when profiling was ask
 
 from __future__ import annotations
 
-import fcntl
 import json
 import signal
 import sys
@@ -133,8 +132,10 @@ class Writer:
             v = np.asarray(v)
             if v.ndim == 0:
                 flat[k] = float(v)
-            else:  # e.g. the expert load [E]
-                flat.update({f"{k}/{i}": float(x) for i, x in enumerate(v.ravel())})
+            else:  # per layer [L] (load entropy) or per layer and expert [L, E] (expert load)
+                flat.update(
+                    {f"{k}/" + "/".join(map(str, i)): float(v[i]) for i in np.ndindex(v.shape)}
+                )
         with self.path.open("a") as f:
             f.write(json.dumps({"step": step, "kind": kind, **flat}) + "\n")
         if self.tb is not None:
@@ -145,37 +146,6 @@ class Writer:
     def close(self) -> None:
         if self.tb is not None:
             self.tb.close()
-
-
-# ---------------------------------------------------------------------- data
-def ensure_data(config: ml_collections.ConfigDict) -> str:
-    """The cache folder of the config; for the synthetic source, builds it first if needed (under
-    a file lock, so concurrent runs of a sweep build it once)."""
-    directory = Path(cfg.cache_dir(config))
-    if config.data.source == "cache":
-        if not (directory / "manifest.json").exists():
-            raise SystemExit(
-                f"error: data.cache_dir {directory}: not a cache folder (build one with python -m str2_jax.data.cache)"
-            )
-        return str(directory)
-    from str2_jax.data import cache
-
-    settings = cache.Settings(
-        source="synthetic",
-        input=None,
-        num_scenarios=config.data.synthetic_scenarios,
-        seed=config.data.synthetic_seed,
-        shards=8,
-        val_fraction=0.1,
-        on_error="raise",
-    )
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    with open(directory.parent / f".{directory.name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (directory / "manifest.json").exists():
-            print(f"building the synthetic cache {directory} ...", file=sys.stderr)
-        cache.build(settings, directory, progress=False)
-    return str(directory)
 
 
 class _Stop:
@@ -199,16 +169,13 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
     workdir = Path(workdir)
     index, count = parallel.initialize()
     primary = index == 0
-    workdir.mkdir(parents=True, exist_ok=True)
     model = cfg.model_config(config)
-    mesh = parallel.make_mesh(cfg.mesh_config(config))
-    if config.batch_size % count or (config.batch_size // config.optimizer.accumulation) % (
-        mesh.size // max(mesh.shape["tensor"], 1)
-    ):
-        raise SystemExit(
-            f"error: batch_size {config.batch_size} / accumulation {config.optimizer.accumulation} "
-            f"does not split over {count} processes and {mesh.size} devices"
-        )
+    try:
+        mesh = parallel.make_mesh(cfg.mesh_config(config))
+    except ValueError as e:
+        raise cfg.ConfigError(f"config section 'mesh': {e}") from e
+    cfg.check_batch_split(config, mesh, count)
+    workdir.mkdir(parents=True, exist_ok=True)
     saved_config = workdir / "config.json"
     if saved_config.exists():
         before = json.loads(saved_config.read_text())["model"]
@@ -220,7 +187,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
                 )
     if primary:
         saved_config.write_text(config.to_json_best_effort(indent=1) + "\n")
-    ensure_data(config)
+    cfg.ensure_data(config)
     proposals = load_proposals(config, model)
 
     mngr = checkpoint.manager(

@@ -79,8 +79,33 @@ def test_ols_miss_gate_per_scenario():
     # scenario 1: mean ADE = FDE = 20 / 4 = 5 m -> 1 - 5/8; headings exact
     s1 = (2 * (1 - 5 / 8) + 4.0) / 6
     assert per[1] == pytest.approx(s1)
-    assert per[2] == 0.0  # miss ratio 1/3 reaches 0.3
+    assert per[2] == 0.0  # miss ratio 1/3 is above 0.3
     assert score == pytest.approx(s1 / 2)
+
+
+def test_ols_miss_ratio_of_exactly_0_3_passes_as_in_nuplan():
+    """3 misses in 10 windows: nuplan-devkit keeps the scenario (np.all(miss_rates <= 0.3)).
+    Mean ADE = FDE = 3 x 20 / 10 = 6 m -> sub-scores 1 - 6/8 = 0.25; headings exact."""
+    target = straight(10)
+    pred = target.copy()
+    pred[:3, :, 1] += 20.0
+    score, _ = metrics.ols(pred, target, None, np.zeros(10))
+    assert score == pytest.approx((0.25 + 0.25 + 4.0) / 6)  # 0.75, not 0
+    pred[3, :, 1] += 20.0  # 4 in 10: above 0.3
+    assert metrics.ols(pred, target, None, np.zeros(10))[0] == 0.0
+
+
+def test_ols_10hz_gate_counts_missed_windows_as_the_original_code():
+    """The original code zeroes a scenario from 5 missed windows on, whatever the ratio."""
+    target = straight(20)
+    pred = target.copy()
+    pred[:4, :, 1] += 20.0  # 4 of 20 miss (ratio 0.2): kept
+    err = 4 * 20.0 / 20  # mean ADE = FDE = 4 m
+    want = (2 * (1 - err / 8) + 4.0) / 6
+    assert metrics.ols(pred, target, None, np.zeros(20), "10hz")[0] == pytest.approx(want)
+    pred[4, :, 1] += 20.0  # 5 of 20 (ratio 0.25, which nuPlan keeps): zeroed
+    assert metrics.ols(pred, target, None, np.zeros(20), "10hz")[0] == 0.0
+    assert metrics.ols(pred, target, None, np.zeros(20), "1hz")[0] > 0.0
 
 
 def test_invalid_steps_are_left_out():
@@ -94,6 +119,24 @@ def test_invalid_steps_are_left_out():
     assert m["ade_1s"] == pytest.approx(2.0)  # both samples
     assert m["fde_8s"] == pytest.approx(1.0)  # sample 0 only
     assert m["ade_8s"] == pytest.approx(2.0)  # each sample's mean over its own valid steps
+
+
+def test_nan_at_masked_steps_drops_only_those_steps():
+    """A NaN in a masked step (the target or the prediction) is left out of that step only: the
+    window still counts in ADE / AHE / miss rates / OLS with its valid steps."""
+    target = straight(2)
+    pred = target.copy()
+    pred[:, :, 1] += 1.0
+    valid = np.ones((2, 80), bool)
+    valid[1, 70:] = False
+    target[1, 70:] = np.nan
+    pred[1, 75:] = np.nan
+    m = metrics.displacement_metrics(pred, target, valid)
+    assert m["ade_8s"] == pytest.approx(1.0) and m["ahe_8s"] == pytest.approx(0.0)
+    assert m["fde_8s"] == pytest.approx(1.0)  # sample 0's final step only
+    assert m["miss_rate"] == 0.0
+    score, _ = metrics.ols(pred, target, valid, [0, 0])
+    assert score == pytest.approx((2 * (1 - 1 / 8) + 4.0) / 6)
 
 
 def test_wrapped_yaw_error():

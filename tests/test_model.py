@@ -178,7 +178,7 @@ def test_generate_is_the_same_alone_and_in_a_batch_of_8(skewed_model):
     assert float(metrics["dropped_fraction"]) == 0.0
     assert float(metrics["load_max_over_uniform"].max()) > 1.5
     for i in (0, 5):
-        alone = generate(config, params, jax.tree.map(lambda x: x[i : i + 1], batch))
+        alone = generate(config, params, {k: v[i : i + 1] for k, v in batch.items()})
         np.testing.assert_allclose(
             alone["trajectory"][0], together["trajectory"][i], rtol=1e-5, atol=1e-4
         )
@@ -224,7 +224,7 @@ def test_masked_target_steps_never_reach_the_loss():
         return jax.jit(jax.value_and_grad(lambda p: str2.loss(config, p, b), has_aux=True))(params)
 
     (l_p, m_p), g_p = run(poisoned)
-    (l_z, m_z), g_z = run(zeroed)
+    (_, m_z), g_z = run(zeroed)
     assert np.isfinite(float(l_p))
     for k in ("trajectory_xy", "trajectory_yaw", "key_points", "ade8"):
         assert float(m_p[k]) == pytest.approx(float(m_z[k]), rel=1e-6), k

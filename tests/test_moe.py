@@ -101,7 +101,9 @@ def test_earlier_tokens_take_slots_first():
 
 def test_capacity_is_per_sample_and_causal():
     """A sample's capacity output never depends on its batch-mates, nor on its later tokens."""
-    cfg = moe.MoEConfig(embed=16, mlp=32, experts=4, top_k=2, strategy="capacity", capacity_factor=0.5)
+    cfg = moe.MoEConfig(
+        embed=16, mlp=32, experts=4, top_k=2, strategy="capacity", capacity_factor=0.5
+    )
     params = moe.init(cfg, jax.random.key(0))
     params["router"] = params["router"] * 50
     x = jax.random.normal(jax.random.key(1), (4, 32, 16))
@@ -116,7 +118,9 @@ def test_capacity_is_per_sample_and_causal():
 
 def test_index_dispatch_equals_the_mask_formulation_when_dropping():
     """`capacity`'s scatter/gather path equals GShard's one-hot dispatch/combine einsums."""
-    cfg = moe.MoEConfig(embed=16, mlp=32, experts=4, top_k=2, strategy="capacity", capacity_factor=0.6)
+    cfg = moe.MoEConfig(
+        embed=16, mlp=32, experts=4, top_k=2, strategy="capacity", capacity_factor=0.6
+    )
     params = moe.init(cfg, jax.random.key(4))
     params["router"] = params["router"] * 50
     x = jax.random.normal(jax.random.key(5), (40, 16))

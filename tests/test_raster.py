@@ -224,6 +224,53 @@ def test_overlapping_areas_fill_as_a_union():
         assert img[0, channel, row, col] == 1
 
 
+def test_lines_are_two_pixels_wide_as_the_original():
+    """A lane along +x is a vertical line in the heading-up view. It is drawn with OpenCV thickness
+    2, like the route lane and a traffic light on a connector: the original's cv2.line(..., 2),
+    which covers 3 px across (OpenCV's thickness t covers 2 floor(t / 2) + 1 px; 1 gives 1)."""
+    lane = [(MapType.LANE, "l", np.array([[-50.0, 0.0], [50.0, 0.0]]))]
+    states = np.full((T, 1), TrafficLight.RED, np.int8)
+    tl = TrafficLights(lanes=np.zeros(1, np.int32), states=states)
+    img = draw(scene(elements=lane, lights=tl))[0]
+    for channel in (ROAD_TYPES + MapType.LANE, ROUTE_LANES, LIGHTS + TrafficLight.RED):
+        widths = img[channel][20:200].sum(axis=1)  # pixels per image row along the lane
+        assert set(widths.tolist()) == {3}, (channel, set(widths.tolist()))
+    one_px = raster.rasterize(scene(elements=lane), T0, dataclasses.replace(CFG, line_px=1))
+    assert set(one_px[0, ROAD_TYPES + MapType.LANE][20:200].sum(axis=1).tolist()) == {1}
+
+
+@pytest.mark.parametrize(
+    "kind",
+    [
+        MapType.INTERSECTION,
+        MapType.STOP_LINE,
+        MapType.CROSSWALK,
+        MapType.WALKWAYS,
+        MapType.CARPARK_AREA,
+    ],
+)
+def test_polygons_are_outlines_except_the_filled_types(kind):
+    """The original fills road types 5, 17, 18, 19 only; other polygons are 2 px closed outlines.
+    `polygons="filled"` fills them all (the documented option)."""
+    square = np.array([[2.0, -5.0], [12.0, -5.0], [12.0, 5.0], [2.0, 5.0]])
+    elements = [(kind, "p", square), (MapType.ROADBLOCK, "r", square)]
+    A = raster.world_to_pixel(np.zeros(3), CFG.high_res_ppm, CFG.size)
+    col, row = (A @ np.array([7.0, 0.0, 1.0])).round().astype(int)  # the centre
+    edge_col, edge_row = (A @ np.array([12.0, 0.0, 1.0])).round().astype(int)  # the far edge
+    img = draw(scene(elements=elements, route_lanes=()))[0]
+    assert img[ROAD_TYPES + kind, row, col] == 0  # hollow
+    assert img[ROAD_TYPES + kind, edge_row - 1 : edge_row + 2, edge_col].any()  # outlined
+    ring = img[ROAD_TYPES + kind].sum()
+    assert 0.8 * 4 * 40 * 3 < ring < 1.2 * 4 * 40 * 3  # a 40 px square's perimeter x 3 px
+    assert img[ROAD_TYPES + MapType.ROADBLOCK, row, col] == 1  # filled
+    filled = raster.rasterize(
+        scene(elements=elements, route_lanes=()), T0, dataclasses.replace(CFG, polygons="filled")
+    )[0]
+    assert filled[ROAD_TYPES + kind, row, col] == 1
+    with pytest.raises(ValueError, match="polygons must be"):
+        raster.RasterConfig(polygons="hollow")
+
+
 def test_pack_unpack_identity():
     rng = np.random.default_rng(0)
     bits = rng.integers(0, 2, (3, DISTINCT, 224, 224)).astype(np.uint8)
@@ -294,7 +341,7 @@ def test_plan_round_trips_and_reuses():
     s = synthetic.generate(8)
     plan = raster.prepare_map(s)
     back = raster.PreparedMap.from_arrays(plan.to_arrays())
-    assert dataclasses.astuple(back)[-1] == plan.simplify_m
+    assert back.style == plan.style == raster.RasterConfig().plan_style
     a = raster.Rasterizer()(s, 60, prepared=back)
     assert np.array_equal(a, raster.Rasterizer()(s, 60))
     assert raster.PreparedMap.from_arrays({}) is None

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 from str2_jax import config as cfg
-from str2_jax import train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,7 +37,7 @@ def test_micro_sweep_resumes(tmp_path):
     c = cfg.base()
     c.data.cache_dir = str(tmp_path / "cache")
     c.data.synthetic_scenarios = 24
-    train.ensure_data(c)
+    cfg.ensure_data(c)
     sweep_file = tmp_path / "sweep.py"
     sweep_file.write_text(
         SWEEP.format(
@@ -118,3 +117,16 @@ def test_micro_sweep_resumes(tmp_path):
     assert pending.returncode == 0, pending.stderr
     script = (tmp_path / "sw" / "sweep.sbatch").read_text()
     assert "#SBATCH --array=0-0" in script and "ladder-0_d32_s0" in script and "--only" in script
+
+
+def test_a_sweep_of_a_capacity_moe_is_refused():
+    import pytest
+
+    from str2_jax import sweep
+
+    c = sweep.base()
+    c.train_config = str(ROOT / "configs" / "ladder.py")
+    sweep.check_dropless(c)  # the ladder is dropless
+    c.overrides.model__moe_strategy = "capacity"
+    with pytest.raises(SystemExit, match="ladder-0: model.moe_strategy='capacity' drops tokens"):
+        sweep.check_dropless(c)

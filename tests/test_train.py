@@ -31,7 +31,7 @@ def cache(tmp_path_factory) -> str:
     c = cfg.base()
     c.data.cache_dir = str(tmp_path_factory.mktemp("data") / "synthetic")
     c.data.synthetic_scenarios = 24
-    return train.ensure_data(c)
+    return cfg.ensure_data(c)
 
 
 def overrides(cache: str, **kw) -> list[str]:
@@ -141,6 +141,16 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
     assert want_msg in bad.stderr, bad.stderr
     missing = evaluate(tmp_path / "nothing", out, cache)
     assert missing.returncode != 0 and "no such checkpoint" in missing.stderr
+    # a synthetic cache the config names but nobody built is built first; a capacity-trained MoE
+    # is generated dropless, and the report says so
+    fresh = str(tmp_path / "fresh-cache")
+    built = evaluate(
+        workdir, out, fresh, "--batches", "1", "--config.model.moe_strategy=capacity"
+    )
+    assert built.returncode == 0, built.stderr
+    assert (Path(fresh) / "manifest.json").exists()
+    assert "generating with moe_strategy='dropless'" in built.stderr
+    assert json.loads(out.read_text())["generate_moe_strategy"] == "dropless"
 
 
 def evaluate(checkpoint_dir, out, cache, *extra) -> subprocess.CompletedProcess:
@@ -227,6 +237,16 @@ def test_config_errors_name_the_key(cache, tmp_path):
     c.model.heads = 3
     with pytest.raises(cfg.ConfigError, match="heads"):
         cfg.validate(c)
+    # a mesh this machine cannot make: one line, exit 2, and no workdir left behind
+    mesh = run(tmp_path / "mesh", cache, **{"mesh.expert": 2})
+    assert mesh.returncode == 2 and "config section 'mesh'" in mesh.stderr, mesh.stderr
+    assert "Traceback" not in mesh.stderr and not (tmp_path / "mesh").exists()
+    # an evaluation batch the mesh cannot split is refused before anything runs
+    c = cfg.base()
+    c.eval.batch_size = 12
+    with pytest.raises(cfg.ConfigError, match=r"'eval.batch_size': 12 rows do not split .* 8"):
+        train.train(c, tmp_path / "eval-split")
+    assert not (tmp_path / "eval-split").exists()
 
 
 @pytest.mark.parametrize(
@@ -255,7 +275,7 @@ def test_shipped_configs_validate(name):
 
 
 def _tiny_model():
-    return str2.ModelConfig(image=32, proposals=16, capacity_factor=8.0, balance_coef=0.0)
+    return str2.ModelConfig(image=32, proposals=16, balance_coef=0.0)
 
 
 def test_restore_onto_a_different_mesh(tmp_path):

@@ -97,7 +97,7 @@ class Settings:
             schema=SCHEMA_VERSION,
             window_stride=WINDOW_STRIDE,
             static_ego_m=STATIC_EGO_M,
-            raster_plan={"version": PLAN_VERSION, "simplify_m": RasterConfig().simplify_m},
+            raster_plan={"version": PLAN_VERSION, "style": list(RasterConfig().plan_style)},
         )
         return d
 

@@ -11,8 +11,8 @@ The 34 channels of one frame image (the original STR2 layout):
 | ----- | ------- |
 | 0     | route: the route's roadblocks (polygons), filled |
 | 1     | route lanes: the route's lane centerlines, 2 px lines |
-| 2-21  | road element type t = MapType in channel 2 + t: areas filled, lines 1 px |
-| 22-25 | traffic-light state at t0 on the controlled lanes: green, red, yellow, unknown (TrafficLight order) |
+| 2-21  | road element type t = MapType in channel 2 + t: the area types of `FILLED_TYPES` (drivable area, roadblocks, roadblock connectors, precedence areas) filled; every other polygon (intersections, stop lines, crosswalks, walkways, car parks, ...) as its 2 px closed outline; lines (lanes, connectors, baselines, boundaries) 2 px |
+| 22-25 | traffic-light state at t0 on the controlled lanes, 2 px lines: green, red, yellow, unknown (TrafficLight order) |
 | 26-32 | road users of that frame by AgentType: vehicle, pedestrian, bicycle, cone, barrier, construction zone, generic static; filled oriented boxes |
 | 33    | the ego's box |
 
@@ -20,6 +20,10 @@ Channels 0-25 are the same in the 4 frame images (t = -2, -1, -0.5, 0 s), so a s
 canvas as 26 map channels + 4 x 8 agent channels = 58 distinct channels (`DISTINCT`), packed with
 `np.packbits` along the width. `frame_images` rebuilds the 4 x 34 channel frame images on the device;
 training and inference both use it.
+
+The widths and the filled set are the original's (its `draw_rasters` fills road types 5, 17, 18 and
+19 and draws every other element with 2 px `cv2.line`s); `RasterConfig(polygons="filled")` fills every
+polygon type instead (this project's first rasterizer, kept as a documented option).
 
 Geometry is drawn at sub-pixel precision (OpenCV's `shift`, 1/16 px), never snapped to whole metres.
 OpenCV fills a polygon's boundary pixels too, which widens any box by about half a pixel on every
@@ -49,6 +53,10 @@ FRAME_CHANNELS = MAP_CHANNELS + AGENT_CHANNELS  # 34
 PAST_STEPS = (20, 10, 5, 0)  # frames at t0 - 2 s, -1 s, -0.5 s, 0 s
 FRAMES = len(PAST_STEPS)
 DISTINCT = MAP_CHANNELS + FRAMES * AGENT_CHANNELS  # 58
+#: road types the original fills (its `road_type in [5, 17, 18, 19]`); the rest are lines / outlines
+FILLED_TYPES = frozenset(
+    {MapType.DRIVABLE_AREA, MapType.ROADBLOCK, MapType.ROADBLOCK_CONNECTOR, MapType.PRECEDENCE_AREA}
+)
 
 CHANNEL_NAMES = (
     ["route", "route lanes"]
@@ -66,8 +74,22 @@ class RasterConfig:
     low_res_ppm: float = 224 / 291  # px per m (~0.77)
     simplify_m: float = 1.0  # Douglas-Peucker tolerance, m
     route_lane_px: int = 2
-    line_px: int = 1
+    line_px: int = 2  # road-type lines, polygon outlines and traffic lights (the original's 2 px)
+    polygons: str = "outline"  # "outline": only FILLED_TYPES filled (the original); "filled": all
     shift: int = 4  # fractional bits of OpenCV coordinates (1/16 px)
+
+    def __post_init__(self):
+        if self.polygons not in ("outline", "filled"):
+            raise ValueError(f"polygons must be 'outline' or 'filled', not {self.polygons!r}")
+
+    def fills(self, t: MapType) -> bool:
+        """Whether road type t is drawn filled (else as lines / closed outlines)."""
+        return t in FILLED_TYPES or (self.polygons == "filled" and t in POLYGON_TYPES)
+
+    @property
+    def plan_style(self) -> tuple[float, int, int, int]:
+        """What a draw plan depends on: simplification, line widths, the polygon style."""
+        return (self.simplify_m, self.line_px, self.route_lane_px, int(self.polygons == "filled"))
 
     @property
     def ppm(self) -> tuple[float, float]:
@@ -107,7 +129,7 @@ def frame_images(packed):
 
 
 # ---------------------------------------------------------------------- the draw plan
-PLAN_VERSION = 1
+PLAN_VERSION = 2  # 2: closed outlines and the plan's style (line widths, polygon style) stored
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,7 +138,8 @@ class PreparedMap:
 
     `points`/`offsets` are the simplified elements (world m). Call c draws elements
     `elements[call_offsets[c]:call_offsets[c + 1]]` into map channel `calls[c, 0]`, filled when
-    `calls[c, 1]` is 1 (else as lines `calls[c, 2]` px thick). A filled channel's polygons are split
+    `calls[c, 1]` is 1, else as lines `calls[c, 2]` px thick, closed (polygon outlines) when
+    `calls[c, 3]` is 1. `style` is the RasterConfig.plan_style it was made for. A filled channel's polygons are split
     into classes that do not overlap, one call per class, because OpenCV fills several polygons of one
     call by parity (overlaps would become holes); the nuScenes road outline, which is meant
     even-odd, is one call. Traffic-light channels depend on t0 and are drawn from the scenario.
@@ -124,23 +147,28 @@ class PreparedMap:
 
     points: np.ndarray  # [P, 2] float32, m
     offsets: np.ndarray  # [M + 1] int64
-    calls: np.ndarray  # [C, 3] int32: channel, fill, thickness
+    calls: np.ndarray  # [C, 4] int32: channel, fill, thickness, closed
     call_offsets: np.ndarray  # [C + 1] int64
     elements: np.ndarray  # [E] int32
-    simplify_m: float
+    style: tuple[float, int, int, int]
 
     def __post_init__(self):
-        # (channel, filled, thickness, elements) per call, sliced once: drawing reuses it per sample
+        # (channel, filled, thickness, closed, elements) per call, sliced once: drawing reuses it
         plan = [
             (
                 int(ch),
                 bool(f),
                 int(th),
+                bool(closed),
                 self.elements[self.call_offsets[c] : self.call_offsets[c + 1]],
             )
-            for c, (ch, f, th) in enumerate(self.calls)
+            for c, (ch, f, th, closed) in enumerate(self.calls)
         ]
         object.__setattr__(self, "call_list", plan)
+
+    @property
+    def simplify_m(self) -> float:
+        return self.style[0]
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -149,14 +177,14 @@ class PreparedMap:
             "raster_calls": self.calls,
             "raster_call_offsets": self.call_offsets,
             "raster_elements": self.elements,
-            "raster_meta": np.array([PLAN_VERSION, self.simplify_m], np.float64),
+            "raster_meta": np.array([PLAN_VERSION, *self.style], np.float64),
         }
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> PreparedMap | None:
-        """The stored plan, or None when there is none of this version."""
+        """The stored plan, or None when there is none of this version (it is then made anew)."""
         meta = arrays.get("raster_meta")
-        if meta is None or int(meta[0]) != PLAN_VERSION:
+        if meta is None or int(meta[0]) != PLAN_VERSION or len(meta) != 5:
             return None
         return cls(
             points=arrays["raster_points"],
@@ -164,7 +192,7 @@ class PreparedMap:
             calls=arrays["raster_calls"],
             call_offsets=arrays["raster_call_offsets"],
             elements=arrays["raster_elements"],
-            simplify_m=float(meta[1]),
+            style=(float(meta[1]), int(meta[2]), int(meta[3]), int(meta[4])),
         )
 
 
@@ -220,32 +248,32 @@ def prepare_map(scenario: Scenario, config: RasterConfig = RasterConfig()) -> Pr
     def fill(channel: int, elems: np.ndarray, union: bool = True):
         for cls in union_classes(boxes[elems]) if union else [np.arange(len(elems))]:
             if len(elems):
-                calls.append((channel, 1, 0))
+                calls.append((channel, 1, 0, 0))
                 groups.append(elems[cls])
 
-    def lines(channel: int, elems: np.ndarray, thickness: int):
+    def lines(channel: int, elems: np.ndarray, thickness: int, closed: bool = False):
         if len(elems):
-            calls.append((channel, 0, thickness))
+            calls.append((channel, 0, thickness, int(closed)))
             groups.append(elems)
 
     fill(ROUTE, scenario.route.roadblocks.astype(np.int64))
     lines(ROUTE_LANES, scenario.route.lanes.astype(np.int64), config.route_lane_px)
     for t in MapType:
         elems = m.of_type(t)
-        if t in POLYGON_TYPES:
+        if config.fills(t):
             even_odd = t == MapType.DRIVABLE_AREA and m.drivable_rule == DrivableRule.EVEN_ODD
             fill(ROAD_TYPES + t, elems, union=not even_odd)
         else:
-            lines(ROAD_TYPES + t, elems, config.line_px)
+            lines(ROAD_TYPES + t, elems, config.line_px, closed=t in POLYGON_TYPES)
     call_offsets = np.zeros(len(groups) + 1, np.int64)
     np.cumsum([len(g) for g in groups], out=call_offsets[1:])
     return PreparedMap(
         points=points.astype(np.float32),
         offsets=offsets,
-        calls=np.array(calls, np.int32).reshape(-1, 3),
+        calls=np.array(calls, np.int32).reshape(-1, 4),
         call_offsets=call_offsets,
         elements=np.concatenate(groups).astype(np.int32) if groups else np.zeros(0, np.int32),
-        simplify_m=float(tol),
+        style=config.plan_style,
     )
 
 
@@ -331,7 +359,7 @@ class Rasterizer:
         """The unpacked distinct channels uint8 0/1 [2, 58, size, size]: a view of the scratch image,
         valid until the next call."""
         config = self.config
-        if prepared is None or prepared.simplify_m != config.simplify_m:
+        if prepared is None or prepared.style != config.plan_style:
             prepared = prepare_map(scenario, config)
         img, rows, size = self._scratch, self._rows, config.size
         for canvas, channel in np.argwhere(
@@ -407,8 +435,8 @@ def _draw_map(
     def pieces(elems: np.ndarray) -> list[np.ndarray]:
         return [fixed[o[k] : o[k + 1]] for k in elems[visible[elems]]]
 
-    calls = prepared.call_list + [(ch, False, config.line_px, elems) for ch, elems in light_calls]
-    for channel, filled, thickness, elems in calls:
+    lights = [(ch, False, config.line_px, False, elems) for ch, elems in light_calls]
+    for channel, filled, thickness, closed, elems in prepared.call_list + lights:
         polys = pieces(elems) if elems.size else []
         if not polys:
             continue
@@ -416,7 +444,7 @@ def _draw_map(
         if filled:
             cv2.fillPoly(img[channel], polys, 1, cv2.LINE_8, config.shift)
         else:
-            cv2.polylines(img[channel], polys, False, 1, thickness, cv2.LINE_8, config.shift)
+            cv2.polylines(img[channel], polys, closed, 1, thickness, cv2.LINE_8, config.shift)
 
 
 def _draw_boxes(

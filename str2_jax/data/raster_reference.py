@@ -62,13 +62,13 @@ def rasterize_frames(
                 px = to_px(p)
                 if t == MapType.DRIVABLE_AREA and even_odd:
                     outline.append(px)
-                elif closed:
+                elif config.fills(MapType(t)):
                     cv2.fillPoly(img[ROAD_TYPES + t], [px], 1, cv2.LINE_8, config.shift)
-                else:
+                else:  # lines, and the outlines of the polygons that are not filled
                     cv2.polylines(
                         img[ROAD_TYPES + t],
                         [px],
-                        False,
+                        closed,
                         1,
                         config.line_px,
                         cv2.LINE_8,

@@ -254,7 +254,7 @@ def blocked_experts(x, w, experts, weights, *, rows: int, block: int = 128) -> j
 def ragged_experts(x, w, experts, weights) -> jax.Array:
     """Dropless grouped SwiGLU with `jax.lax.ragged_dot`: x [N, d] -> [N, d]. Assignments to
     experts outside [0, E) sort last, beyond the groups, and come back as zeros."""
-    N, d = x.shape
+    N = x.shape[0]
     k = experts.shape[1]
     E = w["w_gate"].shape[0]
     order, sorted_expert, sizes = _sorted_groups(experts, E)
@@ -324,7 +324,7 @@ def capacity_experts(x, w, experts, weights, capacity: int):
     """Per-sample capacity dispatch: x [B, T, d], choices [B, T, k] -> (y [B, T, d], kept [B, T, k]).
     Each sample's kept assignments are scattered into its [E, C, d] slots, the experts run on all
     samples' slots at once ([E, B C, d]) and the results are gathered back: O(B T k d) movement."""
-    B, T, d = x.shape
+    B, _, d = x.shape
     E = w["w_gate"].shape[0]
     buffers, flat, kept = jax.vmap(lambda xs, es: scatter_to_slots(xs, es, capacity, E))(
         x, experts
