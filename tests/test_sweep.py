@@ -128,5 +128,5 @@ def test_a_sweep_of_a_capacity_moe_is_refused():
     c.train_config = str(ROOT / "configs" / "ladder.py")
     sweep.check_dropless(c)  # the ladder is dropless
     c.overrides.model__moe_strategy = "capacity"
-    with pytest.raises(SystemExit, match="ladder-0: model.moe_strategy='capacity' drops tokens"):
+    with pytest.raises(SystemExit, match=r"ladder-0: model\.moe_strategy='capacity' drops tokens"):
         sweep.check_dropless(c)

@@ -144,9 +144,7 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
     # a synthetic cache the config names but nobody built is built first; a capacity-trained MoE
     # is generated dropless, and the report says so
     fresh = str(tmp_path / "fresh-cache")
-    built = evaluate(
-        workdir, out, fresh, "--batches", "1", "--config.model.moe_strategy=capacity"
-    )
+    built = evaluate(workdir, out, fresh, "--batches", "1", "--config.model.moe_strategy=capacity")
     assert built.returncode == 0, built.stderr
     assert (Path(fresh) / "manifest.json").exists()
     assert "generating with moe_strategy='dropless'" in built.stderr
