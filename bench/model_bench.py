@@ -24,8 +24,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from machine import describe  # noqa: E402
 
-from str2_jax.model import moe, sizes, str2  # noqa: E402
-from str2_jax.model import params as counting  # noqa: E402
+from str2_jax.model import (  # noqa: E402
+    counting,
+    layers,
+    moe,
+    sizes,
+    str2,
+)
+from str2_jax.model.config import ModelConfig  # noqa: E402
 from str2_jax.model.str2 import example_batch  # noqa: E402
 
 TORCH_SAMPLES_PER_S = {
@@ -61,8 +67,8 @@ def main() -> None:
     x = jax.random.normal(jax.random.key(0), (1, T, d))
     print(f"\n1. FFN forward + backward, {T} tokens, d {d}, expert hidden {h}, top-2 of 8 (ms)")
     # one SwiGLU of hidden 2h: the FLOPs of the two experts each token runs
-    dense_cfg = moe.MoEConfig(d, 2 * h, experts=1, top_k=1, strategy="dense")
-    dense_params = moe.init(dense_cfg, jax.random.key(1))
+    dense_cfg = ModelConfig(d_model=d, mlp=2 * h, experts=1, top_k=1, moe_strategy="dense")
+    dense_params = layers.unbox(moe.init(dense_cfg, jax.random.key(1)))
 
     def ffn_grad(cfg):
         return jax.jit(
@@ -77,8 +83,8 @@ def main() -> None:
         ("dense", "all 8 experts"),
         ("capacity", "cf 1.25, drops"),
     ):
-        cfg = moe.MoEConfig(d, h, experts=8, top_k=2, strategy=strategy, capacity_factor=1.25)
-        params = moe.init(cfg, jax.random.key(2))
+        cfg = ModelConfig(d_model=d, mlp=h, experts=8, top_k=2, moe_strategy=strategy)
+        params = layers.unbox(moe.init(cfg, jax.random.key(2)))
         t = timed(ffn_grad(cfg), params, x, steps=a.steps)
         print(
             f"   MoE {strategy:<9} ({note:<26}) {t * 1e3:9.1f}   ratio to dense SwiGLU {t / t_dense:5.2f}"

@@ -2,13 +2,18 @@
 
     python bench/parallel_bench.py [--steps 3]
 
-For each mesh, the loss forward + backward of a small expert-parallel STR2 (experts over `expert`
-when it has more than one device), jitted with the parameter and batch shardings of parallel.py.
-Collective bytes are read off the compiled per-device HLO: the result size of every all-to-all,
-all-reduce, all-gather, reduce-scatter and collective-permute, per step and per device. Beside the
-all-to-all figure, the analytic minimum of the dispatch: per MoE layer, forward and backward, out and
-back, (n_ep - 1) / n_ep of the E x C x d capacity buffer. Fake CPU devices share the host's cores,
-so step times show overheads, not scaling.
+For each mesh and MoE strategy (the dropless default and the opt-in capacity), the loss forward +
+backward of a small STR2 (experts over `expert` when it has more than one device), jitted with the
+parameter and batch shardings of parallel.py. Collective bytes are read off the compiled per-device
+HLO: the result size of every all-to-all, all-reduce, all-gather, reduce-scatter and
+collective-permute, per step and per device. Beside them, the MoE layer's own analytic result bytes
+(moe_ep.py), per step and device, with N_l = B T / (data fsdp expert) tokens per device:
+- dropless ring, per layer: all-gather (2 d + 2 k) n_ep N_l values (forward: the tokens, their expert
+  ids and weights; backward: the output gradient), reduce-scatter (2 d + k) N_l (forward: the
+  outputs; backward: the token and weight gradients);
+- capacity all_to_all, per layer: 4 buffers of E B_l C d (dispatch and return, forward and backward).
+What the HLO shows beyond these is GSPMD's own (FSDP weight gathers, gradient all-reduces). Fake
+CPU devices share the host's cores, so step times show overheads, not scaling.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ os.environ["XLA_FLAGS"] = (
 )
 
 import argparse
+import dataclasses
 import re
 import sys
 import time
@@ -64,63 +70,80 @@ def collective_bytes(hlo: str) -> dict[str, int]:
     return dict(out)
 
 
+def moe_analytic(config, B: int, mesh_shape: dict[str, int], strategy: str) -> dict[str, float]:
+    """The MoE layers' collective result bytes per step and device (see the module docstring)."""
+    n_ep = mesh_shape.get("expert", 1)
+    if n_ep == 1:
+        return {}
+    shards = mesh_shape.get("data", 1) * mesh_shape.get("fsdp", 1) * n_ep
+    B_l = B // shards
+    N_l, d, k, E, L = (
+        B_l * config.seq_len,
+        config.d_model,
+        config.top_k,
+        config.experts,
+        config.layers,
+    )
+    if strategy == "capacity":
+        C = moe.capacity_of(config.seq_len, config)
+        return {"all-to-all": L * 4 * E * B_l * C * d * 4}
+    return {
+        "all-gather": L * (2 * d + 2 * k) * n_ep * N_l * 4,
+        "reduce-scatter": L * (2 * d + k) * N_l * 4,
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--steps", type=int, default=3)
     a = p.parse_args()
     print(describe(f"jax {jax.__version__}, {jax.device_count()} fake CPU devices"))
-    config = str2.ModelConfig(
-        image=64,
-        d_model=64,
-        layers=2,
-        heads=4,
-        kv_heads=2,
-        mlp=256,
-        vit_width=32,
-        capacity_factor=1.25,
-        moe_groups=8,
+    base = str2.ModelConfig(
+        image=64, d_model=64, layers=2, heads=4, kv_heads=2, mlp=256, vit_width=32
     )
     B = 8
-    batch = str2.example_batch(config, B)
-    params = str2.init(config, jax.random.key(0))
-    tokens_per_group = config.seq_len * B // config.moe_groups
-    C = moe.capacity_of(tokens_per_group, config.backbone.moe)
+    batch = str2.example_batch(base, B)
+    params = str2.init(base, jax.random.key(0))
     print(
-        f"model: d {config.d_model}, {config.layers} layers, {config.experts} experts top-{config.top_k}, {config.seq_len} tokens x batch {B}; capacity {C} per expert per group\n"
+        f"model: d {base.d_model}, {base.layers} layers, {base.experts} experts top-{base.top_k}, "
+        f"{base.seq_len} tokens x batch {B}; capacity (cf 1.25) "
+        f"{moe.capacity_of(base.seq_len, base)} slots per expert per sample\n"
     )
+    print("collective result MB per step and device: measured in the HLO / the MoE's analytic")
     print(
-        f"{'mesh':<22} {'step ms':>9}  "
-        + "  ".join(f"{c:>18}" for c in COLLECTIVES)
-        + f"  {'all-to-all min':>15}"
+        f"{'mesh':<20} {'strategy':<9} {'step ms':>8}  "
+        + "  ".join(f"{c:>20}" for c in COLLECTIVES)
     )
     for shape in MESHES:
         mesh = parallel.make_mesh(parallel.MeshConfig(**shape))
-        ep = mesh.shape["expert"] > 1
-        p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
+        ep = mesh.shape["expert"] > 1  # the model goes expert-parallel under the mesh
+        p_sh = parallel.param_shardings(str2.logical_axes(base), params, mesh)
         b_sh = {k: parallel.batch_sharding(mesh) for k in batch}
+        for strategy in ("dropless", "capacity") if ep else ("dropless",):
+            config = dataclasses.replace(base, moe_strategy=strategy)
 
-        def step(prm, b, mesh=mesh if ep else None):
-            return jax.value_and_grad(lambda q: str2.loss(config, q, b, mesh=mesh)[0])(prm)
+            def step(prm, b, config=config):
+                return jax.value_and_grad(lambda q: str2.loss(config, q, b)[0])(prm)
 
-        fn = jax.jit(step, in_shardings=(p_sh, b_sh))
-        args = (jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
-        hlo = fn.lower(*args).compile().as_text()
-        jax.block_until_ready(fn(*args))
-        best = float("inf")
-        for _ in range(a.steps):
-            t = time.perf_counter()
+            fn = parallel.on_mesh(jax.jit(step, in_shardings=(p_sh, b_sh)), mesh)
+            args = (jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
+            with jax.set_mesh(mesh):
+                hlo = jax.jit(step, in_shardings=(p_sh, b_sh)).lower(*args).compile().as_text()
             jax.block_until_ready(fn(*args))
-            best = min(best, time.perf_counter() - t)
-        moved = collective_bytes(hlo)
-        n_ep = mesh.shape["expert"]
-        minimum = (
-            config.layers * 2 * 2 * config.experts * C * config.d_model * 4 * (n_ep - 1) / n_ep
-            if ep
-            else 0
-        )
-        name = " x ".join(f"{k}={v}" for k, v in shape.items())
-        cells = "  ".join(f"{moved.get(c, 0) / 1e6:15.2f} MB" for c in COLLECTIVES)
-        print(f"{name:<22} {best * 1e3:9.1f}  {cells}  {minimum / 1e6:12.2f} MB")
+            best = float("inf")
+            for _ in range(a.steps):
+                t = time.perf_counter()
+                jax.block_until_ready(fn(*args))
+                best = min(best, time.perf_counter() - t)
+            moved = collective_bytes(hlo)
+            analytic = moe_analytic(config, B, shape, strategy)
+            name = " x ".join(f"{k}={v}" for k, v in shape.items())
+            cells = "  ".join(
+                f"{moved.get(c, 0) / 1e6:9.2f} / "
+                + (f"{analytic[c] / 1e6:7.2f}" if c in analytic else f"{'-':>7}")
+                for c in COLLECTIVES
+            )
+            print(f"{name:<20} {strategy:<9} {best * 1e3:8.1f}  {cells}")
 
 
 if __name__ == "__main__":

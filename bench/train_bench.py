@@ -31,8 +31,11 @@ from model_bench import BATCH, TORCH_SAMPLES_PER_S, timed  # noqa: E402
 from str2_jax import config as cfg  # noqa: E402
 from str2_jax import optim, parallel, train  # noqa: E402
 from str2_jax.data import cache, pipeline  # noqa: E402
-from str2_jax.model import params as counting  # noqa: E402
-from str2_jax.model import sizes, str2  # noqa: E402
+from str2_jax.model import (  # noqa: E402
+    counting,
+    sizes,
+    str2,
+)
 
 PEAK_FLOPS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}  # dense bf16 per chip
 

@@ -26,7 +26,7 @@ import ml_collections
 import numpy as np
 from jax.experimental import multihost_utils
 
-from str2_jax import checkpoint, cli, metrics
+from str2_jax import checkpoint, cli, metrics, parallel
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
 from str2_jax.model import str2
@@ -73,11 +73,11 @@ class Evaluator:
                 f"with moe_strategy={inference.moe_strategy!r} (the same parameters, no drops)",
                 file=sys.stderr,
             )
-        self._generate = jax.jit(
-            lambda p, b, props: str2.generate(inference, p, b, proposals=props, mesh=mesh)
+        self._generate = parallel.on_mesh(
+            jax.jit(lambda p, b, props: str2.generate(inference, p, b, proposals=props)), mesh
         )
-        self._loss = jax.jit(
-            lambda p, b, props: str2.loss(model, p, b, proposals=props, mesh=mesh)[1]
+        self._loss = parallel.on_mesh(
+            jax.jit(lambda p, b, props: str2.loss(model, p, b, proposals=props)[1]), mesh
         )
 
     def __call__(
@@ -177,7 +177,6 @@ def main(argv: list[str] | None = None) -> int:
         except cfg.ConfigError as e:
             raise SystemExit(f"error: {e}") from e
         model = cfg.model_config(config)
-        from str2_jax import parallel
         from str2_jax.data.cache_source import WindowSource
 
         ckpt_dir, step = _checkpoint_dir(Path(FLAGS.checkpoint))
@@ -228,8 +227,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def train_like_params(model: str2.ModelConfig, seed: int, mesh):
     """ShapeDtypeStructs of the parameters, sharded over `mesh` by their logical axes."""
-    from str2_jax import parallel
-
     shapes = jax.eval_shape(lambda: str2.init(model, jax.random.key(seed)))
     shardings = parallel.param_shardings(str2.logical_axes(model), shapes, mesh)
     return jax.tree.map(

@@ -3,7 +3,8 @@
 Mesh axes: `data` (batch), `fsdp` (batch, and the weights' embed dimension: ZeRO-3-style sharding that
 XLA all-gathers under jit), `expert` (MoE experts, and the batch: each expert-axis device brings its
 own tokens to the all_to_all), `tensor` (MLP width and attention heads).
-Parameters get their shardings from `str2.logical_axes(config)` through `RULES`; a dimension that
+Parameters get their shardings from the logical axes they were made with (`str2.logical_axes`)
+through `RULES`; activations stay split over BATCH_AXES between blocks. A dimension that
 the mesh axis does not divide stays replicated (tiny models on big meshes), so every config runs on
 every mesh.
 """
@@ -11,7 +12,9 @@ every mesh.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+from collections.abc import Callable
 
 import jax
 from jax.sharding import Mesh, NamedSharding
@@ -22,7 +25,6 @@ BATCH_AXES = ("data", "fsdp", "expert")  # expert parallelism shards tokens over
 
 #: logical axis -> mesh axes (tried in order; each mesh axis is used once per array)
 RULES: dict[str, tuple[str, ...]] = {
-    "batch": BATCH_AXES,
     "expert": ("expert",),
     "embed": ("fsdp",),
     "mlp": ("tensor",),
@@ -113,6 +115,19 @@ def param_shardings(axes_tree, shapes_tree, mesh: Mesh, rules: dict = RULES):
         shapes_tree,
         is_leaf=is_axes,
     )
+
+
+def on_mesh(fn: Callable, mesh: Mesh) -> Callable:
+    """`fn` (typically jitted) always called under `jax.set_mesh(mesh)`: the model reads the mesh
+    from the context (`jax.sharding.get_abstract_mesh()`), and jit caches per context mesh, so a
+    call outside it would trace an unsharded function."""
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with jax.set_mesh(mesh):
+            return fn(*args, **kwargs)
+
+    return run
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:

@@ -39,7 +39,7 @@ from typing import Any
 import ml_collections
 
 from str2_jax import cli
-from str2_jax.model import params as counting
+from str2_jax.model import counting
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,8 +36,7 @@ from str2_jax import checkpoint, cli, optim, parallel
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
 from str2_jax.evaluate import Evaluator, load_proposals, model_inputs, summary, train_like_params
-from str2_jax.model import params as counting
-from str2_jax.model import str2
+from str2_jax.model import counting, str2
 
 EXIT_NOT_FINITE = 3
 
@@ -59,7 +58,8 @@ def init_state(model: str2.ModelConfig, tx, seed: int, mesh) -> dict[str, Any]:
 
 
 def make_train_step(model: str2.ModelConfig, tx, lr_schedule, mesh, accumulation: int = 1):
-    """train_step(state, batch, proposals) -> (state, scalars), jitted, donating `state`.
+    """train_step(state, batch, proposals) -> (state, scalars), jitted, donating `state`, run
+    under `jax.set_mesh(mesh)` (the experts go expert-parallel when its `expert` axis is > 1).
 
     With `accumulation` k > 1 the global batch is cut into k micro-batches (row j of each device's
     block goes to micro-batch j mod k, so every micro-batch stays spread over all devices) and the
@@ -67,7 +67,7 @@ def make_train_step(model: str2.ModelConfig, tx, lr_schedule, mesh, accumulation
     """
 
     def loss_fn(params, batch, proposals):
-        return str2.loss(model, params, batch, proposals=proposals, mesh=mesh)
+        return str2.loss(model, params, batch, proposals=proposals)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
@@ -91,7 +91,9 @@ def make_train_step(model: str2.ModelConfig, tx, lr_schedule, mesh, accumulation
             aux = jax.tree.map(lambda a: a.mean(0), auxs)
         updates, opt_state = tx.update(grads, state["opt_state"], params)
         new = {
-            "params": optax.apply_updates(params, updates),
+            "params": str2.update_router_bias(
+                model, optax.apply_updates(params, updates), aux["expert_load"]
+            ),
             "opt_state": opt_state,
             "step": state["step"] + 1,
             "rng": state["rng"],
@@ -99,7 +101,7 @@ def make_train_step(model: str2.ModelConfig, tx, lr_schedule, mesh, accumulation
         scalars = {**aux, "grad_norm": optax.global_norm(grads), "lr": lr_schedule(state["step"])}
         return new, scalars
 
-    return jax.jit(step, donate_argnums=0)
+    return parallel.on_mesh(jax.jit(step, donate_argnums=0), mesh)
 
 
 # ---------------------------------------------------------------------- logging

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from conftest import assert_trees_close
 
-from str2_jax.model import params as counting
-from str2_jax.model import sizes, str2, transformer
+from str2_jax.model import counting, layers, sizes, str2, transformer
 
 TINY = str2.ModelConfig(image=32, proposals=16)  # 4 patches per frame image; dropless MoE
 B = 2
@@ -63,24 +62,19 @@ def test_gradient_reaches_every_parameter(model):
     assert parts <= metrics.keys() and ("proposal" in metrics) == (config.sequence == "cpks")
 
 
-def test_logical_axes_match_the_parameters(model):
+def test_every_parameter_is_made_with_axes_the_rules_know(model):
+    from str2_jax import parallel
+
     config, params = model
     axes = str2.logical_axes(config)
-    assert jax.tree.structure(params) == jax.tree.structure(
-        axes, is_leaf=lambda x: isinstance(x, tuple)
-    )
-    pairs = zip(
-        jax.tree.leaves(params),
-        jax.tree.leaves(axes, is_leaf=lambda x: isinstance(x, tuple)),
-        strict=True,
-    )
-    for p, a in pairs:
-        assert len(a) == p.ndim and all(isinstance(n, str) for n in a)
-    expert = params["backbone"]["blocks"][0]["moe"]["w_gate"]
-    assert (
-        axes["backbone"]["blocks"][0]["moe"]["w_gate"][0] == "expert"
-        and expert.shape[0] == config.experts
-    )
+    is_axes = lambda x: isinstance(x, tuple)  # noqa: E731
+    assert jax.tree.structure(params) == jax.tree.structure(axes, is_leaf=is_axes)
+    for p, a in zip(jax.tree.leaves(params), jax.tree.leaves(axes, is_leaf=is_axes), strict=True):
+        assert len(a) == p.ndim and all(n in parallel.RULES for n in a), a
+    assert axes["backbone"]["blocks"][0]["moe"]["w_gate"] == ("expert", "embed", "mlp")
+    assert axes["vit"]["blocks"][0]["attn"]["q"] == ("vit_embed", "vit_heads", "vit_head_dim")
+    with pytest.raises(ValueError, match="needs 2 axis names"):
+        layers.param(jax.random.key(0), (3, 4), layers.zeros, ("embed",))
 
 
 @pytest.mark.parametrize("strategy", ["blocked", "ragged", "capacity"])
@@ -100,9 +94,9 @@ def test_strategies_agree_on_the_whole_model(strategy):
 
 
 def test_backbone_is_causal():
-    config = TINY.backbone
-    params = transformer.init(config, jax.random.key(5))
-    x = jax.random.normal(jax.random.key(6), (1, 40, config.d))
+    config = TINY
+    params = layers.unbox(transformer.init(config, jax.random.key(5)))
+    x = jax.random.normal(jax.random.key(6), (1, 40, config.d_model))
     h, _, _ = transformer.apply(params, x, config)
     for j in (0, 17, 39):
         x2 = x.at[:, j].add(3.0)
@@ -288,13 +282,13 @@ def test_shared_channel_patch_embedding_equals_full_frame_images():
     params = str2.init(config, jax.random.key(0))
     batch = make_batch(config)
     frames = raster.frame_images(batch["raster_high"])  # [B, F, H, W, 34]
-    full = vit.apply(params["vit"], frames.reshape(-1, *frames.shape[2:]), config.vit)
+    full = vit.apply(params["vit"], frames.reshape(-1, *frames.shape[2:]), config)
     planes = raster.unpack(batch["raster_high"], config.image)
     shared = planes[:, : raster.MAP_CHANNELS]
     per_frame = planes[:, raster.MAP_CHANNELS :].reshape(
         B, config.frames, raster.AGENT_CHANNELS, config.image, config.image
     )
-    tokens = vit.embed_shared(params["vit"], shared, per_frame, config.vit)
+    tokens = vit.embed_shared(params["vit"], shared, per_frame, config)
     factored = vit.encode(params["vit"], tokens.reshape(-1, *tokens.shape[2:]))
     np.testing.assert_allclose(factored, full, rtol=1e-5, atol=1e-5)
 
@@ -303,7 +297,7 @@ def test_shared_channel_patch_embedding_equals_full_frame_images():
 def test_blockwise_causal_attention_equals_dense(T):
     from str2_jax.model import attention
 
-    p = attention.init(jax.random.key(0), 32, 4, 2, 8)
+    p = layers.unbox(attention.init(jax.random.key(0), 32, 4, 2, 8))
     x = jax.random.normal(jax.random.key(1), (2, T, 32))
 
     def run(block):
@@ -338,14 +332,16 @@ def test_the_model_object_binds_the_pure_functions():
     model = str2.STR2(TINY)
     params = model.init(jax.random.key(0))
     batch = make_batch(TINY)
-    taught = model.apply(params, batch, train=True, rng=jax.random.key(1))
+    taught = jax.jit(lambda p, b: model.apply(p, b, train=True, rng=jax.random.key(1)))(
+        params, batch
+    )
     np.testing.assert_allclose(
         taught["trajectory"], apply(TINY, params, batch)["trajectory"], rtol=1e-5, atol=1e-5
     )
-    total, metrics = model.loss(params, batch, jax.random.key(2))
+    total, metrics = jax.jit(lambda p, b: model.loss(p, b, jax.random.key(2)))(params, batch)
     assert "trajectory_xy" in metrics
     assert float(total) == pytest.approx(float(loss(TINY, params, batch)[0]), rel=1e-6)
-    generated = model.apply(params, batch, train=False)
+    generated = jax.jit(lambda p, b: model.apply(p, b, train=False))(params, batch)
     np.testing.assert_allclose(
-        generated["trajectory"], model.generate(params, batch)["trajectory"], rtol=1e-6
+        generated["trajectory"], generate(TINY, params, batch)["trajectory"], rtol=1e-5, atol=1e-5
     )

@@ -8,9 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from str2_jax.model import moe
+from str2_jax.model import layers, moe
+from str2_jax.model.config import ModelConfig
 
-CFG = moe.MoEConfig(embed=16, mlp=32, experts=8, top_k=2, block=8)
+CFG = ModelConfig(d_model=16, mlp=32, experts=8, top_k=2, moe_block=8)
+
+
+def init(cfg, rng):
+    return layers.unbox(moe.init(cfg, rng))
 
 
 def one_layer(stats: dict) -> dict:
@@ -19,10 +24,10 @@ def one_layer(stats: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def setup():
-    params = moe.init(CFG, jax.random.key(0))
+    params = init(CFG, jax.random.key(0))
     # a skewed router: most tokens pick the same two experts, so groups are very unequal
     params["router"] = params["router"].at[:, :2].add(0.5) * 20
-    x = jax.random.normal(jax.random.key(1), (3, 24, CFG.embed)) + 0.5
+    x = jax.random.normal(jax.random.key(1), (3, 24, CFG.d_model)) + 0.5
     return params, x
 
 
@@ -32,7 +37,9 @@ def test_strategies_match_dense_outputs_and_gradients(setup, strategy):
     params, x = setup
 
     def loss(p, x, strategy):
-        cfg = dataclasses.replace(CFG, strategy=strategy, capacity_factor=CFG.experts / CFG.top_k)
+        cfg = dataclasses.replace(
+            CFG, moe_strategy=strategy, capacity_factor=CFG.experts / CFG.top_k
+        )
         y, stats = moe.apply(p, x, cfg)
         m = one_layer(stats)
         return jnp.sum(y**2) + m["balance_loss"], (y, m)
@@ -54,7 +61,7 @@ def test_blocked_skips_foreign_experts_and_handles_empty_groups():
     experts nobody picks leave no trace; the row bound may be below N k."""
     w = {
         k: v
-        for k, v in moe.init(moe.MoEConfig(embed=8, mlp=16, experts=4), jax.random.key(3)).items()
+        for k, v in init(ModelConfig(d_model=8, mlp=16, experts=4), jax.random.key(3)).items()
         if k != "router"
     }
     x = jax.random.normal(jax.random.key(4), (10, 8))
@@ -75,7 +82,7 @@ def test_block_size_follows_the_call():
 def test_dropped_fraction_matches_a_hand_count():
     """8 tokens, 4 experts, top-1, capacity factor 1 -> C = 2 slots per expert. Tokens 0-4 pick
     expert 0, 5-6 expert 1, 7 expert 2: expert 0 keeps tokens 0, 1 and drops 2, 3, 4 (3 of 8)."""
-    cfg = moe.MoEConfig(embed=4, mlp=8, experts=4, top_k=1, capacity_factor=1.0)
+    cfg = ModelConfig(d_model=4, mlp=8, experts=4, top_k=1, capacity_factor=1.0)
     choice = jnp.array([0, 0, 0, 0, 0, 1, 1, 2])
     experts, weights = moe.route(jax.nn.one_hot(choice, 4) * 10.0, 1)
     C = moe.capacity_of(8, cfg)
@@ -90,7 +97,7 @@ def test_dropped_fraction_matches_a_hand_count():
 def test_earlier_tokens_take_slots_first():
     """2 tokens, 2 experts, top-2, C = 1: token 0 fills both experts' only slot, token 1 is dropped
     from both, whatever its preferences: a later token never displaces an earlier one."""
-    cfg = moe.MoEConfig(embed=4, mlp=8, experts=2, top_k=2, capacity_factor=0.5)
+    cfg = ModelConfig(d_model=4, mlp=8, experts=2, top_k=2, capacity_factor=0.5)
     experts, weights = moe.route(jnp.array([[2.0, 1.0], [1.0, 2.0]]), 2)
     C = moe.capacity_of(2, cfg)
     dispatch, _, kept = moe.dispatch_masks(experts, weights, C, 2)
@@ -101,10 +108,10 @@ def test_earlier_tokens_take_slots_first():
 
 def test_capacity_is_per_sample_and_causal():
     """A sample's capacity output never depends on its batch-mates, nor on its later tokens."""
-    cfg = moe.MoEConfig(
-        embed=16, mlp=32, experts=4, top_k=2, strategy="capacity", capacity_factor=0.5
+    cfg = ModelConfig(
+        d_model=16, mlp=32, experts=4, top_k=2, moe_strategy="capacity", capacity_factor=0.5
     )
-    params = moe.init(cfg, jax.random.key(0))
+    params = init(cfg, jax.random.key(0))
     params["router"] = params["router"] * 50
     x = jax.random.normal(jax.random.key(1), (4, 32, 16))
     y, stats = moe.apply(params, x, cfg)
@@ -118,10 +125,10 @@ def test_capacity_is_per_sample_and_causal():
 
 def test_index_dispatch_equals_the_mask_formulation_when_dropping():
     """`capacity`'s scatter/gather path equals GShard's one-hot dispatch/combine einsums."""
-    cfg = moe.MoEConfig(
-        embed=16, mlp=32, experts=4, top_k=2, strategy="capacity", capacity_factor=0.6
+    cfg = ModelConfig(
+        d_model=16, mlp=32, experts=4, top_k=2, moe_strategy="capacity", capacity_factor=0.6
     )
-    params = moe.init(cfg, jax.random.key(4))
+    params = init(cfg, jax.random.key(4))
     params["router"] = params["router"] * 50
     x = jax.random.normal(jax.random.key(5), (40, 16))
     y, stats = moe.apply(params, x[None], cfg)
@@ -193,18 +200,47 @@ def test_balance_loss_by_hand():
 
 
 def test_router_init_is_hugging_face_normal_002():
-    router = moe.init(moe.MoEConfig(embed=256, mlp=8, experts=8), jax.random.key(0))["router"]
+    router = init(ModelConfig(d_model=256, mlp=8, experts=8), jax.random.key(0))["router"]
     assert float(jnp.std(router)) == pytest.approx(0.02, rel=0.05)
 
 
 def test_unknown_strategy_is_named():
     with pytest.raises(ValueError, match="unknown MoE strategy 'sparse'"):
-        moe.MoEConfig(embed=4, mlp=4, strategy="sparse")
+        ModelConfig(moe_strategy="sparse")
 
 
-def test_logical_axes_cover_every_parameter():
-    params = moe.init(CFG, jax.random.key(0))
-    axes = moe.logical_axes(CFG)
-    assert axes.keys() == params.keys()
-    for k, v in params.items():
-        assert len(axes[k]) == v.ndim, k
+def test_parameters_carry_their_axes():
+    axes = layers.axes_of(
+        moe.init(dataclasses.replace(CFG, balance_bias_rate=0.01), jax.random.key(0))
+    )
+    assert axes == {
+        "router": ("embed", "expert"),
+        "w_gate": ("expert", "embed", "mlp"),
+        "w_up": ("expert", "embed", "mlp"),
+        "w_down": ("expert", "mlp", "embed"),
+        "router_bias": ("expert",),
+    }
+
+
+def test_loss_free_bias_balances_a_skewed_router_without_changing_the_weights():
+    """DeepSeek-V3's bias: the choice of experts follows logits + bias, the weights stay the softmax
+    of the chosen unbiased logits, and repeated sign updates flatten a skewed load."""
+    rng = np.random.default_rng(0)
+    logits = jnp.asarray(rng.normal(size=(512, 8)) + np.linspace(2, 0, 8), jnp.float32)
+    bias = jnp.zeros(8)
+
+    def max_over_uniform(bias):
+        experts, _ = moe.route(logits, 2, bias)
+        load = np.bincount(np.asarray(experts).ravel(), minlength=8) / experts.size
+        return float(load.max() * 8), load
+
+    before, _ = max_over_uniform(bias)
+    for _ in range(300):
+        bias = moe.update_bias(bias, jnp.asarray(max_over_uniform(bias)[1]), 0.01)
+    after, _ = max_over_uniform(bias)
+    assert before > 2.0 and after < 1.3, (before, after)
+    experts, weights = moe.route(logits, 2, bias)
+    chosen = jnp.take_along_axis(logits, experts, axis=-1)
+    np.testing.assert_allclose(weights, jax.nn.softmax(chosen, -1), rtol=1e-6)
+    g = jax.grad(lambda b: jnp.sum(moe.route(logits, 2, b)[1] ** 2))(bias)
+    assert float(jnp.abs(g).max()) == 0.0  # the bias never receives a gradient

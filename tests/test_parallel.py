@@ -62,19 +62,19 @@ def test_sharded_model_equals_one_device(shape, sequence):
     # moves by 2 lr; with 1e-5 the step is still AdamW's and rounding moves it by < lr / 10
     tx = optax.adamw(1e-3, weight_decay=0.01, eps=1e-5)
 
-    def step(p, b, mesh=None):
+    def step(p, b):
         (loss, _), grads = jax.value_and_grad(
-            lambda p: str2.loss(config, p, b, proposals=PROPOSALS, mesh=mesh), has_aux=True
+            lambda p: str2.loss(config, p, b, proposals=PROPOSALS), has_aux=True
         )(p)
         updates, _ = tx.update(grads, tx.init(p), p)
-        out = str2.apply(config, p, b, proposals=PROPOSALS, mesh=mesh)
+        out = str2.apply(config, p, b, proposals=PROPOSALS)
         return loss, grads, optax.apply_updates(p, updates), out["trajectory"]
 
     ref = jax.jit(step)(params, batch)
     mesh = parallel.make_mesh(parallel.MeshConfig(**shape))
     p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
     b_sh = {k: parallel.batch_sharding(mesh) for k in batch}
-    sharded = jax.jit(lambda p, b: step(p, b, mesh), in_shardings=(p_sh, b_sh))
+    sharded = parallel.on_mesh(jax.jit(step, in_shardings=(p_sh, b_sh)), mesh)
     got = sharded(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
     np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
     np.testing.assert_allclose(got[3], ref[3], rtol=1e-4, atol=1e-5)
@@ -118,14 +118,15 @@ def test_expert_parallel_model_equals_one_device(mesh_shape, strategy):
     batch = str2.example_batch(config, 8, seed=2)
     mesh = parallel.make_mesh(parallel.MeshConfig(**mesh_shape))
 
-    def grad_fn(p, b, mesh=None):
-        return jax.value_and_grad(lambda p: str2.loss(config, p, b, mesh=mesh), has_aux=True)(p)
+    def grad_fn(p, b):
+        return jax.value_and_grad(lambda p: str2.loss(config, p, b), has_aux=True)(p)
 
     (loss_ref, m_ref), grads_ref = jax.jit(grad_fn)(params, batch)
     p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
     b_sh = jax.tree.map(lambda _: parallel.batch_sharding(mesh), batch)
-    ep = jax.jit(lambda p, b: grad_fn(p, b, mesh), in_shardings=(p_sh, b_sh))
-    (loss, m), grads = ep(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
+    ep = jax.jit(grad_fn, in_shardings=(p_sh, b_sh))
+    with jax.set_mesh(mesh):
+        (loss, m), grads = ep(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
     np.testing.assert_allclose(loss, loss_ref, rtol=1e-5)
     np.testing.assert_allclose(m["dropped_fraction"], m_ref["dropped_fraction"], atol=1e-7)
     np.testing.assert_allclose(m["balance_loss"], m_ref["balance_loss"], rtol=1e-5)
@@ -134,6 +135,8 @@ def test_expert_parallel_model_equals_one_device(mesh_shape, strategy):
     else:
         assert float(m["dropped_fraction"]) == 0.0
     assert_trees_close(grads, grads_ref)
-    hlo = ep.lower(jax.device_put(params, p_sh), jax.device_put(batch, b_sh)).compile().as_text()
+    with jax.set_mesh(mesh):
+        lowered = ep.lower(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
+    hlo = lowered.compile().as_text()
     # the MoE's own collectives (GSPMD may add all-to-alls of its own to reshard FSDP weights)
     assert ("all-to-all" if strategy == "capacity" else "reduce-scatter") in hlo

@@ -26,22 +26,18 @@ _normal_out = jax.nn.initializers.variance_scaling(
 )
 
 
-def init(rng: jax.Array, d: int, heads: int, kv_heads: int, head_dim: int) -> dict[str, jax.Array]:
+def init(
+    rng: jax.Array, d: int, heads: int, kv_heads: int, head_dim: int, prefix: str = ""
+) -> dict:
+    """Boxed q [d, heads, hd], k / v [d, kv_heads, hd], o [heads, hd, d]; axis names get `prefix`
+    ("vit_" in the ViT, whose widths shard by their own rules)."""
     kq, kk, kv, ko = jax.random.split(rng, 4)
+    embed, h, kvh, hd = (prefix + n for n in ("embed", "heads", "kv_heads", "head_dim"))
     return {
-        "q": _normal(kq, (d, heads, head_dim), jnp.float32),
-        "k": _normal(kk, (d, kv_heads, head_dim), jnp.float32),
-        "v": _normal(kv, (d, kv_heads, head_dim), jnp.float32),
-        "o": _normal_out(ko, (heads, head_dim, d), jnp.float32),
-    }
-
-
-def axes() -> dict[str, tuple[str, ...]]:
-    return {
-        "q": ("embed", "heads", "head_dim"),
-        "k": ("embed", "kv_heads", "head_dim"),
-        "v": ("embed", "kv_heads", "head_dim"),
-        "o": ("heads", "head_dim", "embed"),
+        "q": layers.param(kq, (d, heads, head_dim), _normal, (embed, h, hd)),
+        "k": layers.param(kk, (d, kv_heads, head_dim), _normal, (embed, kvh, hd)),
+        "v": layers.param(kv, (d, kv_heads, head_dim), _normal, (embed, kvh, hd)),
+        "o": layers.param(ko, (heads, head_dim, d), _normal_out, (h, hd, embed)),
     }
 
 

@@ -1,32 +1,66 @@
 """Small pure-function layers shared by the ViT, the backbone and the heads.
 
-Parameters are plain dicts of f32 arrays; every `init_*` has a matching `*_axes` giving the logical
-axis names of each parameter. Compute happens in the dtype of the input; normalisation statistics
-and softmax in f32.
+Every parameter is made by `param`, with its logical axis names beside it (MaxText's boxed leaf:
+flax's `LogicallyPartitioned`), so the axes are declared once, where the parameter is made: the
+`init_*` functions return boxed trees, `unbox` turns them into the plain dicts of f32 arrays the
+model computes with, and `axes_of` reads the names back (parallel.py maps them to mesh axes).
+Compute happens in the dtype of the input; normalisation statistics and softmax in f32.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+from flax.core import meta
+from flax.linen import LogicallyPartitioned
 
 _normal = jax.nn.initializers.variance_scaling(1.0, "fan_in", "truncated_normal")
 
 
-def init_dense(rng: jax.Array, d_in: int, d_out: int, bias: bool = True) -> dict[str, jax.Array]:
-    p = {"kernel": _normal(rng, (d_in, d_out), jnp.float32)}
+def param(
+    rng: jax.Array | None, shape: tuple[int, ...], init: Callable, axes: tuple[str, ...]
+) -> LogicallyPartitioned:
+    """An f32 parameter `init(rng, shape, float32)` with its logical axes, one name per dimension."""
+    if len(axes) != len(shape):
+        raise ValueError(f"a parameter of shape {shape} needs {len(shape)} axis names, got {axes}")
+    return LogicallyPartitioned(init(rng, shape, jnp.float32), names=tuple(axes))
+
+
+def zeros(rng, shape, dtype):
+    del rng
+    return jnp.zeros(shape, dtype)
+
+
+def ones(rng, shape, dtype):
+    del rng
+    return jnp.ones(shape, dtype)
+
+
+def normal(std: float) -> Callable:
+    return lambda rng, shape, dtype: std * jax.random.normal(rng, shape, dtype)
+
+
+def unbox(tree):
+    """A boxed parameter tree -> the same tree of plain arrays."""
+    return meta.unbox(tree)
+
+
+def axes_of(tree) -> dict:
+    """A boxed tree (of arrays or ShapeDtypeStructs) -> the same structure of axis-name tuples."""
+    return jax.tree.map(lambda p: p.names, tree, is_leaf=lambda x: isinstance(x, meta.Partitioned))
+
+
+def init_dense(
+    rng: jax.Array, d_in: int, d_out: int, axes: tuple[str, str], bias: bool = True
+) -> dict[str, LogicallyPartitioned]:
+    """kernel [d_in, d_out] (fan-in scaled truncated normal) and bias [d_out] (zeros)."""
+    p = {"kernel": param(rng, (d_in, d_out), _normal, axes)}
     if bias:
-        p["bias"] = jnp.zeros((d_out,), jnp.float32)
+        p["bias"] = param(None, (d_out,), zeros, axes[1:])
     return p
-
-
-def dense_axes(in_axis: str, out_axis: str, bias: bool = True) -> dict[str, tuple[str, ...]]:
-    a = {"kernel": (in_axis, out_axis)}
-    if bias:
-        a["bias"] = (out_axis,)
-    return a
 
 
 def dense(p: dict[str, jax.Array], x: jax.Array) -> jax.Array:
@@ -35,15 +69,12 @@ def dense(p: dict[str, jax.Array], x: jax.Array) -> jax.Array:
     return y + p["bias"].astype(x.dtype) if "bias" in p else y
 
 
-def init_norm(d: int, bias: bool) -> dict[str, jax.Array]:
-    p = {"scale": jnp.ones((d,), jnp.float32)}
+def init_norm(d: int, axis: str, bias: bool) -> dict[str, LogicallyPartitioned]:
+    """RMSNorm (scale) or LayerNorm (scale, bias) parameters [d]."""
+    p = {"scale": param(None, (d,), ones, (axis,))}
     if bias:
-        p["bias"] = jnp.zeros((d,), jnp.float32)
+        p["bias"] = param(None, (d,), zeros, (axis,))
     return p
-
-
-def norm_axes(axis: str, bias: bool) -> dict[str, tuple[str, ...]]:
-    return {"scale": (axis,), **({"bias": (axis,)} if bias else {})}
 
 
 def rms_norm(p: dict[str, jax.Array], x: jax.Array, eps: float = 1e-6) -> jax.Array:
@@ -71,20 +102,13 @@ def rope(x: jax.Array, positions: jax.Array, theta: float = 10_000.0) -> jax.Arr
 
 # ---------------------------------------------------------------------- residual MLP head
 def init_head(rng: jax.Array, d_in: int, d_hidden: int, d_out: int) -> dict:
-    """The original's residual MLP: Linear -> LayerNorm -> ReLU, concat the input, Linear."""
+    """The original's residual MLP (`DecoderResCat`): Linear -> LayerNorm -> ReLU, concat the
+    input, Linear."""
     k1, k2 = jax.random.split(rng)
     return {
-        "hidden": init_dense(k1, d_in, d_hidden),
-        "norm": init_norm(d_hidden, bias=True),
-        "out": init_dense(k2, d_hidden + d_in, d_out),
-    }
-
-
-def head_axes() -> dict:
-    return {
-        "hidden": dense_axes("embed", "mlp"),
-        "norm": norm_axes("mlp", True),
-        "out": dense_axes("mlp", "out"),
+        "hidden": init_dense(k1, d_in, d_hidden, ("embed", "mlp")),
+        "norm": init_norm(d_hidden, "mlp", bias=True),
+        "out": init_dense(k2, d_hidden + d_in, d_out, ("mlp", "out")),
     }
 
 

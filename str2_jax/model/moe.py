@@ -2,7 +2,10 @@
 
 Routing, dispatch and the routing statistics are kept apart (MaxText style):
 - `route`: router logits (f32) -> top-k experts per token and their weights (softmax over the
-  chosen k, which is Hugging Face Mixtral's renormalised top-k of the full softmax).
+  chosen k, which is Hugging Face Mixtral's renormalised top-k of the full softmax). With
+  auxiliary-loss-free balancing (DeepSeek-V3; `balance_bias_rate` > 0) a per-expert bias, kept out
+  of the gradient, is added to the logits for the choice of experts only; `update_bias` moves it by
+  `balance_bias_rate` x sign(mean load - load) after every optimizer step.
 - `routing_stats` / `summarize`: per-layer sums (assignments per expert, router probability per
   expert, squared logsumexp, tokens) from which the losses are computed *pooled over layers*, as
   HF's `load_balancing_loss_func` does over the concatenated router logits of all layers:
@@ -12,7 +15,7 @@ Routing, dispatch and the routing statistics are kept apart (MaxText style):
   with n_e the top-k assignments to expert e and P_e the summed router probability of e over all N
   tokens of all layers. Uniform routing gives top_k (2 for Mixtral's top-2), a collapsed router up
   to E. The router z-loss is mean(logsumexp(logits)^2) over the same tokens.
-- dispatch, chosen by `MoEConfig.strategy`; all but `capacity` are dropless (HF Mixtral's
+- dispatch, chosen by `ModelConfig.moe_strategy`; all but `capacity` are dropless (HF Mixtral's
   semantics: every token reaches its k experts, and a sample's output never depends on the other
   samples of its batch):
   `dropless`  the default: `ragged` on GPU / TPU, `blocked` on CPU (chosen when traced);
@@ -30,63 +33,40 @@ Routing, dispatch and the routing statistics are kept apart (MaxText style):
               computes another function in `generate` (str2.generate refuses it).
 Experts are SwiGLU: (silu(x Wg) * (x Wu)) Wd. Shapes: B samples, T tokens, d = embed, h = mlp,
 E = experts, k = top_k, A = assignments (tokens x k).
-Parameters are a plain dict; `logical_axes` names their axes for the sharding rules.
+Parameters are a plain dict, made with their logical axes (layers.param).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
 
-STRATEGIES = ("dropless", "blocked", "ragged", "dense", "capacity")
+from str2_jax.model import layers
+from str2_jax.model.config import ModelConfig
+
 DROPLESS = ("dropless", "blocked", "ragged", "dense")
 ROUTER_INIT_STD = 0.02  # HF Mixtral's initializer_range, for the router
 
 
-@dataclasses.dataclass(frozen=True)
-class MoEConfig:
-    embed: int
-    mlp: int
-    experts: int = 8
-    top_k: int = 2
-    strategy: str = "dropless"  # see STRATEGIES and the module docstring
-    capacity_factor: float = 1.25  # `capacity` only
-    block: int = 128  # `blocked`: rows per block (fewer when a call has few assignments)
-    dtype: str = "float32"  # compute dtype of the experts; routing is always f32
-
-    def __post_init__(self):
-        if self.strategy not in STRATEGIES:
-            raise ValueError(
-                f"unknown MoE strategy {self.strategy!r}: one of {', '.join(STRATEGIES)}"
-            )
-
-
-def init(config: MoEConfig, rng: jax.Array) -> dict[str, jax.Array]:
-    """Parameters (f32): router [d, E] ~ normal(0.02) as HF Mixtral; w_gate / w_up [E, d, h] and
-    w_down [E, h, d] fan-in scaled."""
-    d, h, E = config.embed, config.mlp, config.experts
+def init(config: ModelConfig, rng: jax.Array) -> dict:
+    """Boxed parameters (f32): router [d, E] ~ normal(0.02) as HF Mixtral; w_gate / w_up [E, d, h]
+    and w_down [E, h, d] fan-in scaled; with bias balancing, router_bias [E] (zeros)."""
+    d, h, E = config.d_model, config.mlp, config.experts
     k_r, k_g, k_u, k_d = jax.random.split(rng, 4)
     normal = jax.nn.initializers.variance_scaling(
         1.0, "fan_in", "truncated_normal", in_axis=-2, out_axis=-1
     )
-    return {
-        "router": ROUTER_INIT_STD * jax.random.normal(k_r, (d, E), jnp.float32),
-        "w_gate": normal(k_g, (E, d, h), jnp.float32),
-        "w_up": normal(k_u, (E, d, h), jnp.float32),
-        "w_down": normal(k_d, (E, h, d), jnp.float32),
+    p = {
+        "router": layers.param(k_r, (d, E), layers.normal(ROUTER_INIT_STD), ("embed", "expert")),
+        "w_gate": layers.param(k_g, (E, d, h), normal, ("expert", "embed", "mlp")),
+        "w_up": layers.param(k_u, (E, d, h), normal, ("expert", "embed", "mlp")),
+        "w_down": layers.param(k_d, (E, h, d), normal, ("expert", "mlp", "embed")),
     }
-
-
-def logical_axes(config: MoEConfig) -> dict[str, tuple[str, ...]]:
-    return {
-        "router": ("embed", "expert"),
-        "w_gate": ("expert", "embed", "mlp"),
-        "w_up": ("expert", "embed", "mlp"),
-        "w_down": ("expert", "mlp", "embed"),
-    }
+    if config.balance_bias_rate > 0:  # moved by `update_bias`, not by the optimizer
+        p["router_bias"] = layers.param(None, (E,), layers.zeros, ("expert",))
+    return p
 
 
 def resolve(strategy: str) -> str:
@@ -97,10 +77,24 @@ def resolve(strategy: str) -> str:
 
 
 # ---------------------------------------------------------------------- routing
-def route(logits: jax.Array, top_k: int) -> tuple[jax.Array, jax.Array]:
-    """Router logits [N, E] -> (experts [N, k] int32, weights [N, k] f32 summing to 1 per token)."""
-    top_logits, experts = jax.lax.top_k(logits.astype(jnp.float32), top_k)
+def route(
+    logits: jax.Array, top_k: int, bias: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """Router logits [N, E] -> (experts [N, k] int32, weights [N, k] f32 summing to 1 per token).
+    `bias` [E] shifts the choice only; the weights are the softmax of the chosen unbiased logits."""
+    logits = logits.astype(jnp.float32)
+    if bias is None:
+        top_logits, experts = jax.lax.top_k(logits, top_k)
+    else:
+        _, experts = jax.lax.top_k(logits + jax.lax.stop_gradient(bias), top_k)
+        top_logits = jnp.take_along_axis(logits, experts, axis=-1)
     return experts.astype(jnp.int32), jax.nn.softmax(top_logits, axis=-1)
+
+
+def update_bias(bias: jax.Array, load: jax.Array, rate: float) -> jax.Array:
+    """DeepSeek-V3's auxiliary-loss-free update of one layer's selection bias [E] from its load
+    [E] (shares of the step's assignments): raise under-loaded experts, lower over-loaded ones."""
+    return bias + rate * jnp.sign(1.0 / load.shape[-1] - load)
 
 
 def routing_stats(logits: jax.Array, experts: jax.Array, kept: jax.Array | None = None) -> dict:
@@ -149,22 +143,24 @@ def summarize(stats: dict, top_k: int) -> dict[str, jax.Array]:
 
 # ---------------------------------------------------------------------- the layer
 def apply(
-    params: dict[str, jax.Array], x: jax.Array, config: MoEConfig
+    params: dict[str, jax.Array], x: jax.Array, config: ModelConfig
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """x [B, T, d] -> (y [B, T, d], this layer's routing sums, see `routing_stats`)."""
     B, T, d = x.shape
     dtype = jnp.dtype(config.dtype)
     flat = x.reshape(B * T, d)
     logits = flat.astype(jnp.float32) @ params["router"]
-    experts, weights = route(logits, config.top_k)
+    experts, weights = route(logits, config.top_k, params.get("router_bias"))
     w = {k: params[k].astype(dtype) for k in ("w_gate", "w_up", "w_down")}
     xc = flat.astype(dtype)
     kept = None
-    strategy = resolve(config.strategy)
+    strategy = resolve(config.moe_strategy)
     if strategy == "dense":
         y = dense_experts(xc, w, experts, weights)
     elif strategy == "blocked":
-        y = blocked_experts(xc, w, experts, weights, rows=B * T * config.top_k, block=config.block)
+        y = blocked_experts(
+            xc, w, experts, weights, rows=B * T * config.top_k, block=config.moe_block
+        )
     elif strategy == "ragged":
         y = ragged_experts(xc, w, experts, weights)
     else:  # capacity, per sample
@@ -270,7 +266,7 @@ def ragged_experts(x, w, experts, weights) -> jax.Array:
 
 
 # ---------------------------------------------------------------------- capacity (opt-in)
-def capacity_of(tokens: int, config: MoEConfig) -> int:
+def capacity_of(tokens: int, config: ModelConfig) -> int:
     """Slots per expert for a sample of `tokens` tokens."""
     return max(1, math.ceil(config.capacity_factor * tokens * config.top_k / config.experts))
 

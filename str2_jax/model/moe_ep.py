@@ -33,22 +33,25 @@ import math
 
 import jax
 import jax.numpy as jnp
-from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from str2_jax.model import moe
+from str2_jax.model.config import ModelConfig
 
 
 def apply(
     params: dict[str, jax.Array],
     x: jax.Array,
-    config: moe.MoEConfig,
-    mesh: Mesh,
+    config: ModelConfig,
     *,
     token_axes: tuple[str, ...] = ("data", "fsdp", "expert"),
     expert_axis: str = "expert",
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """x [B, T, d] (samples split over `token_axes`) -> (y [B, T, d], routing sums as moe.apply)."""
+    """x [B, T, d] (samples split over `token_axes`) -> (y [B, T, d], routing sums as moe.apply),
+    over the ambient mesh (`jax.set_mesh`)."""
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty:
+        raise ValueError("expert parallelism needs a mesh: call it under jax.set_mesh(mesh)")
     n_ep = mesh.shape[expert_axis]
     E, k = config.experts, config.top_k
     if E % n_ep:
@@ -62,7 +65,7 @@ def apply(
         )
     E_local = E // n_ep
     dtype = jnp.dtype(config.dtype)
-    strategy = moe.resolve(config.strategy)
+    strategy = moe.resolve(config.moe_strategy)
 
     def ring(x_local, experts, weights, w):
         """Dropless: [B_l T, d] local tokens -> [B_l T, d], through all_gather / psum_scatter."""
@@ -77,7 +80,7 @@ def apply(
             y = moe.ragged_experts(xs, w, mine, ws)
         else:
             rows = n_ep * N_l * min(k, E_local)
-            y = moe.blocked_experts(xs, w, mine, ws, rows=rows, block=config.block)
+            y = moe.blocked_experts(xs, w, mine, ws, rows=rows, block=config.moe_block)
         return jax.lax.psum_scatter(y, expert_axis, scatter_dimension=0, tiled=True)
 
     def all_to_all(x_local, experts, weights, w, B_l, T):
@@ -98,11 +101,11 @@ def apply(
         y = jax.vmap(moe.gather_from_slots)(mine, flat, gate)
         return y.reshape(B_l * T, d), kept.reshape(B_l * T, k)
 
-    def body(router, w_gate, w_up, w_down, x_local):
+    def body(router, bias, w_gate, w_up, w_down, x_local):
         B_l, T, d = x_local.shape
         flat = x_local.reshape(B_l * T, d)
         logits = flat.astype(jnp.float32) @ router  # [B_l T, E]
-        experts, weights = moe.route(logits, k)
+        experts, weights = moe.route(logits, k, bias)
         w = {"w_gate": w_gate.astype(dtype), "w_up": w_up.astype(dtype)}
         w["w_down"] = w_down.astype(dtype)
         kept = None
@@ -116,8 +119,8 @@ def apply(
     stats_spec = {k: P() for k in ("counts", "prob_sum", "z_sum", "tokens", "dropped")}
     mapped = jax.shard_map(
         body,
-        mesh=mesh,
-        in_specs=(P(), P(expert_axis), P(expert_axis), P(expert_axis), P(token_axes)),
+        in_specs=(P(), P(), P(expert_axis), P(expert_axis), P(expert_axis), P(token_axes)),
         out_specs=(P(token_axes), stats_spec),
     )
-    return mapped(params["router"], params["w_gate"], params["w_up"], params["w_down"], x)
+    bias = params.get("router_bias")
+    return mapped(params["router"], bias, params["w_gate"], params["w_up"], params["w_down"], x)

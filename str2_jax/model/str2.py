@@ -34,156 +34,48 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from einops import rearrange
 
 from str2_jax.data import raster
 from str2_jax.data.scenario import wrap_angle
 from str2_jax.model import layers, moe, transformer, vit
+from str2_jax.model.config import EGO_FEATURES, FUTURE, KEY_POINT_STEPS, ModelConfig
 
-KEY_POINT_STEPS = (79, 39, 19, 9, 4)  # 8, 4, 2, 1, 0.5 s, generated in this order
-FUTURE = 80
-EGO_FEATURES = 7
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    d_model: int = 64
-    layers: int = 2
-    heads: int = 4
-    kv_heads: int = 2
-    mlp: int = 256  # expert hidden width
-    experts: int = 8
-    top_k: int = 2
-    moe_strategy: str = "dropless"  # dropless | blocked | ragged | dense | capacity (moe.py)
-    capacity_factor: float = 1.25  # moe_strategy="capacity" only (per sample)
-    moe_block: int = 128  # rows per block of the `blocked` dropless dispatch
-    vit_width: int = 32
-    vit_depth: int = 2
-    vit_heads: int = 4
-    vit_mlp: int | None = None  # default 4 x vit_width; the original's vit_intermediate_size is 768
-    head_mlp: int | None = None  # hidden width of the output heads; default 4 x d_model (n_inner)
-    image: int = 224
-    patch: int = 16
-    frames: int = raster.FRAMES
-    sequence: str = "cks"  # cks | cpks
-    proposals: int = 512
-    proposal_mask_m: float = 30.0  # proposals farther than this (ADE, m) get no target mass
-    balance_coef: float = 0.001
-    z_coef: float = 0.0
-    dtype: str = "float32"  # compute dtype; parameters stay f32
-    attention_impl: str | None = None
-    attention_block: int | None = 128  # blockwise causal attention (None: one dense pass)
-    rope_theta: float = 10_000.0
-    position_scale_m: float = 10.0  # metre quantities enter divided by this and leave multiplied
-
-    def __post_init__(self):
-        if self.sequence not in ("cks", "cpks"):
-            raise ValueError(f"sequence must be 'cks' or 'cpks', not {self.sequence!r}")
-        if self.d_model % self.heads or self.heads % self.kv_heads:
-            raise ValueError(
-                f"d_model {self.d_model}, heads {self.heads}, kv_heads {self.kv_heads}: heads must divide d_model and kv_heads divide heads"
-            )
-        if self.image % self.patch or self.vit_width % self.vit_heads:
-            raise ValueError("the patch size must divide the image, and vit_heads the ViT width")
-
-    @property
-    def vit(self) -> vit.ViTConfig:
-        return vit.ViTConfig(
-            self.vit_width,
-            self.vit_depth,
-            self.vit_heads,
-            self.vit_mlp or 4 * self.vit_width,
-            self.patch,
-            self.image,
-            raster.FRAME_CHANNELS,
-        )
-
-    @property
-    def backbone(self) -> transformer.BackboneConfig:
-        m = moe.MoEConfig(
-            embed=self.d_model,
-            mlp=self.mlp,
-            experts=self.experts,
-            top_k=self.top_k,
-            strategy=self.moe_strategy,
-            capacity_factor=self.capacity_factor,
-            block=self.moe_block,
-            dtype=self.dtype,
-        )
-        return transformer.BackboneConfig(
-            self.d_model,
-            self.layers,
-            self.heads,
-            self.kv_heads,
-            m,
-            self.rope_theta,
-            self.attention_impl,
-            self.attention_block,
-        )
-
-    @property
-    def head_width(self) -> int:
-        return self.head_mlp or 4 * self.d_model
-
-    @property
-    def context_len(self) -> int:
-        return self.frames * (self.vit.patches + 1)
-
-    @property
-    def key_point_start(self) -> int:
-        return self.context_len + (self.proposals + FUTURE if self.sequence == "cpks" else 0)
-
-    @property
-    def state_start(self) -> int:
-        return self.key_point_start + len(KEY_POINT_STEPS)
-
-    @property
-    def seq_len(self) -> int:
-        return self.state_start + FUTURE
+__all__ = ["EGO_FEATURES", "FUTURE", "KEY_POINT_STEPS", "ModelConfig"]
 
 
 # ---------------------------------------------------------------------- parameters
-def init(config: ModelConfig, rng: jax.Array) -> dict:
-    """All parameters (f32), a nested dict; see `logical_axes` for their axis names."""
+def init_boxed(config: ModelConfig, rng: jax.Array) -> dict:
+    """All parameters (f32), each boxed with its logical axes (layers.param)."""
     ks = jax.random.split(rng, 10)
-    d = config.d_model
+    d, n = config.d_model, config.head_width
     p = {
-        "vit": vit.init(config.vit, ks[0]),
-        "ego_embed": layers.init_dense(ks[1], EGO_FEATURES, d),
-        "key_point_embed": layers.init_dense(ks[2], 2, d),
-        "state_query": 0.02 * jax.random.normal(ks[3], (d,), jnp.float32),
-        "backbone": transformer.init(config.backbone, ks[4]),
-        "key_point_head": layers.init_head(ks[5], d, config.head_width, 2),
-        "trajectory_head": layers.init_head(ks[6], d, config.head_width, 3),
+        "vit": vit.init(config, ks[0]),
+        "ego_embed": layers.init_dense(ks[1], EGO_FEATURES, d, ("ego_state", "embed")),
+        "key_point_embed": layers.init_dense(ks[2], 2, d, ("point", "embed")),
+        "state_query": layers.param(ks[3], (d,), layers.normal(0.02), ("embed",)),
+        "backbone": transformer.init(config, ks[4]),
+        "key_point_head": layers.init_head(ks[5], d, n, 2),
+        "trajectory_head": layers.init_head(ks[6], d, n, 3),
     }
     if 2 * config.vit_width != d:
-        p["patch_proj"] = layers.init_dense(ks[7], 2 * config.vit_width, d)
+        p["patch_proj"] = layers.init_dense(ks[7], 2 * config.vit_width, d, ("vit_embed", "embed"))
     if config.sequence == "cpks":
-        p["candidate_embed"] = layers.init_dense(ks[8], FUTURE * 3, d)
-        p["proposal_point_embed"] = layers.init_dense(ks[9], 3, d)
-        p["proposal_head"] = layers.init_head(
-            jax.random.fold_in(ks[9], 1), d, config.head_width, config.proposals
-        )
+        p["candidate_embed"] = layers.init_dense(ks[8], FUTURE * 3, d, ("trajectory", "embed"))
+        p["proposal_point_embed"] = layers.init_dense(ks[9], 3, d, ("point", "embed"))
+        p["proposal_head"] = layers.init_head(jax.random.fold_in(ks[9], 1), d, n, config.proposals)
     return p
 
 
+def init(config: ModelConfig, rng: jax.Array) -> dict:
+    """All parameters (f32), a nested dict of arrays; `logical_axes` names their axes."""
+    return layers.unbox(init_boxed(config, rng))
+
+
 def logical_axes(config: ModelConfig) -> dict:
-    """Same structure as `init`'s output, with a tuple of logical axis names per parameter."""
-    a = {
-        "vit": vit.axes(config.vit),
-        "ego_embed": layers.dense_axes("ego_state", "embed"),
-        "key_point_embed": layers.dense_axes("point", "embed"),
-        "state_query": ("embed",),
-        "backbone": transformer.axes(config.backbone),
-        "key_point_head": layers.head_axes(),
-        "trajectory_head": layers.head_axes(),
-    }
-    if 2 * config.vit_width != config.d_model:
-        a["patch_proj"] = layers.dense_axes("vit_embed", "embed")
-    if config.sequence == "cpks":
-        a["candidate_embed"] = layers.dense_axes("trajectory", "embed")
-        a["proposal_point_embed"] = layers.dense_axes("point", "embed")
-        a["proposal_head"] = layers.head_axes()
-    return a
+    """Same structure as `init`'s output, with a tuple of logical axis names per parameter: the
+    names each parameter was made with (read off `jax.eval_shape`, nothing allocated)."""
+    return layers.axes_of(jax.eval_shape(lambda: init_boxed(config, jax.random.key(0))))
 
 
 # ---------------------------------------------------------------------- sequence pieces
@@ -195,27 +87,24 @@ def _context(params: dict, batch: dict, config: ModelConfig, dtype) -> jax.Array
     planes = [
         raster.unpack(batch[k], batch[k].shape[-1] * 8) for k in ("raster_high", "raster_low")
     ]
-    planes = jnp.stack(planes, axis=1)  # [B, 2, 58, H, W] bool
-    B, _, _, H, W = planes.shape
-    F = config.frames
-    planes = planes.reshape(B * 2, raster.DISTINCT, H, W)
+    planes = rearrange(jnp.stack(planes, axis=1), "b canvas c h w -> (b canvas) c h w")
+    B, F = batch["ego_past"].shape[0], config.frames
     shared = planes[:, : raster.MAP_CHANNELS]
-    per_frame = planes[:, raster.MAP_CHANNELS :].reshape(B * 2, F, raster.AGENT_CHANNELS, H, W)
-    tokens = vit.embed_shared(params["vit"], shared, per_frame, config.vit, dtype)  # [B 2, F, P, w]
-    P = tokens.shape[2]
-    feats = vit.encode(params["vit"], tokens.reshape(B * 2 * F, P, -1))
-    feats = (
-        feats.reshape(B, 2, F, P, -1).transpose(0, 2, 3, 1, 4).reshape(B, F, P, -1)
-    )  # [high | low]
+    per_frame = rearrange(
+        planes[:, raster.MAP_CHANNELS :], "n (f c) h w -> n f c h w", f=F, c=raster.AGENT_CHANNELS
+    )
+    tokens = vit.embed_shared(params["vit"], shared, per_frame, config, dtype)  # [B 2, F, P, w]
+    feats = vit.encode(params["vit"], rearrange(tokens, "n f p w -> (n f) p w"))
+    # a patch's token is [high-res | low-res] features
+    feats = rearrange(feats, "(b canvas f) p w -> b f p (canvas w)", b=B, canvas=2, f=F)
     if "patch_proj" in params:
         feats = layers.dense(params["patch_proj"], feats)
     s = config.position_scale_m
-    ego_scale = jnp.array(
-        [s, s, 1.0, 1.0, s, 1.0, 1.0], dtype
-    )  # x, y, z, yaw, speed, accel, yaw rate
+    # x, y, z, yaw, speed, accel, yaw rate
+    ego_scale = jnp.array([s, s, 1.0, 1.0, s, 1.0, 1.0], dtype)
     ego = jnp.tanh(layers.dense(params["ego_embed"], batch["ego_past"].astype(dtype) / ego_scale))
     ego = ego[:, :, None]
-    return jnp.concatenate([feats, ego], axis=2).reshape(B, F * (P + 1), -1)
+    return rearrange(jnp.concatenate([feats, ego], axis=2), "b f t d -> b (f t) d")
 
 
 def _embed_points(p: dict, points: jax.Array, dtype, scale: jax.Array) -> jax.Array:
@@ -267,7 +156,6 @@ def apply(
     proposals: jax.Array | None = None,
     key_points: jax.Array | None = None,
     proposal_choice: jax.Array | None = None,
-    mesh=None,
 ) -> dict[str, jax.Array]:
     """One pass over the whole sequence.
 
@@ -305,19 +193,17 @@ def apply(
         _states(params, B, dtype),
     ]
     hidden, metrics, _ = transformer.apply(
-        params["backbone"], jnp.concatenate(pieces, axis=1), config.backbone, mesh=mesh
+        params["backbone"], jnp.concatenate(pieces, axis=1), config
     )
-    kp0 = config.key_point_start
     if config.sequence == "cpks":
         out["proposal_logits"] = layers.head(
-            params["proposal_head"], hidden[:, config.context_len + config.proposals - 1]
+            params["proposal_head"], hidden[:, config.proposal_readout]
         ).astype(jnp.float32)
     out["key_points"] = _trajectory_out(
-        config,
-        layers.head(params["key_point_head"], hidden[:, kp0 - 1 : kp0 - 1 + len(KEY_POINT_STEPS)]),
+        config, layers.head(params["key_point_head"], hidden[:, config.key_point_readouts])
     )
     out["trajectory"] = _trajectory_out(
-        config, layers.head(params["trajectory_head"], hidden[:, config.state_start :])
+        config, layers.head(params["trajectory_head"], hidden[:, config.state_positions])
     )
     out["moe"] = metrics
     return out
@@ -325,7 +211,7 @@ def apply(
 
 # ---------------------------------------------------------------------- loss
 def loss(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None, mesh=None
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
 ) -> tuple[jax.Array, dict]:
     """Total loss and its parts (each weight 1, as the original):
     trajectory = MSE of x, y (per coordinate) + mean squared wrapped yaw error, over valid steps;
@@ -333,7 +219,7 @@ def loss(
     cross-entropy against softmax(-ADE) with proposals farther than `proposal_mask_m` masked;
     + balance_coef x load-balancing loss (HF Mixtral's, pooled over layers) + z_coef x router z-loss.
     A masked target step never enters a term, whatever it holds (NaN included)."""
-    out = apply(config, params, batch, proposals=proposals, mesh=mesh)
+    out = apply(config, params, batch, proposals=proposals)
     target, valid = _masked_target(batch)
     w = valid.astype(jnp.float32)
     n = jnp.maximum(w.sum(), 1.0)
@@ -370,6 +256,20 @@ def loss(
     return total, metrics
 
 
+def update_router_bias(config: ModelConfig, params: dict, expert_load: jax.Array) -> dict:
+    """After an optimizer step: every layer's selection bias moved by `balance_bias_rate` against
+    its load [L, E] in that step (no-op unless the config balances by bias)."""
+    if config.balance_bias_rate <= 0:
+        return params
+    blocks = [
+        {**blk, "moe": {**blk["moe"], "router_bias": moe.update_bias(
+            blk["moe"]["router_bias"], expert_load[i], config.balance_bias_rate
+        )}}
+        for i, blk in enumerate(params["backbone"]["blocks"])
+    ]  # fmt: skip
+    return {**params, "backbone": {**params["backbone"], "blocks": blocks}}
+
+
 # the MoE statistics `loss` reports: pooled losses and drops, and per layer [L] / [L, E] the load
 MOE_METRICS = (
     "balance_loss",
@@ -390,7 +290,7 @@ def _masked_target(batch: dict) -> tuple[jax.Array, jax.Array]:
 
 # ---------------------------------------------------------------------- generate (KV cache)
 def generate(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None, mesh=None
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
 ) -> dict[str, jax.Array]:
     """Inference: one prefill over the context (and candidates), then the chosen proposal and the 5
     key points decoded with a KV cache, then the trajectory head over the 80 state positions.
@@ -398,15 +298,14 @@ def generate(
     proposal_logits [B, K]. Refuses `moe_strategy="capacity"` (see `check_generates`)."""
     check_generates(config)
     dtype = jnp.dtype(config.dtype)
-    bb = config.backbone
     ctx = _context(params, batch, config, dtype)
     B = ctx.shape[0]
-    cache = transformer.init_cache(bb, B, config.seq_len, dtype)
+    cache = transformer.init_cache(config, B, config.seq_len, dtype)
     out: dict[str, Any] = {}
     if config.sequence == "cpks":
         cands = _embed_candidates(params, proposals, config, dtype)
         ctx = jnp.concatenate([ctx, jnp.broadcast_to(cands, (B, *cands.shape))], axis=1)
-    h, _, cache = transformer.apply(params["backbone"], ctx, bb, cache=cache, index=0, mesh=mesh)
+    h, _, cache = transformer.apply(params["backbone"], ctx, config, cache=cache, index=0)
     index = ctx.shape[1]
     last = h[:, -1]
     if config.sequence == "cpks":
@@ -415,9 +314,7 @@ def generate(
         chunk = _embed_points(
             params["proposal_point_embed"], proposals[choice], dtype, _point_scale(config, 3)
         )
-        h, _, cache = transformer.apply(
-            params["backbone"], chunk, bb, cache=cache, index=index, mesh=mesh
-        )
+        h, _, cache = transformer.apply(params["backbone"], chunk, config, cache=cache, index=index)
         index += FUTURE
         last = h[:, -1]
         out.update(proposal_logits=logits, proposal_choice=choice)
@@ -426,13 +323,11 @@ def generate(
         kp = _trajectory_out(config, layers.head(params["key_point_head"], last))  # [B, 2]
         points.append(kp)
         tok = _embed_points(params["key_point_embed"], kp[:, None], dtype, _point_scale(config, 2))
-        h, _, cache = transformer.apply(
-            params["backbone"], tok, bb, cache=cache, index=index, mesh=mesh
-        )
+        h, _, cache = transformer.apply(params["backbone"], tok, config, cache=cache, index=index)
         index += 1
         last = h[:, -1]
     h, _, _ = transformer.apply(
-        params["backbone"], _states(params, B, dtype), bb, cache=cache, index=index, mesh=mesh
+        params["backbone"], _states(params, B, dtype), config, cache=cache, index=index
     )
     out["key_points"] = jnp.stack(points, axis=1)
     out["trajectory"] = _trajectory_out(config, layers.head(params["trajectory_head"], h))
@@ -459,7 +354,7 @@ def dropless_for_inference(config: ModelConfig) -> ModelConfig:
 
 
 def generate_uncached(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None, mesh=None
+    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
 ) -> dict[str, jax.Array]:
     """The reference for `generate`: the same decisions, each made by re-running the whole prefix
     without a cache (what the original does: 6-7 full passes)."""
@@ -507,8 +402,10 @@ def example_batch(config: ModelConfig, batch_size: int, seed: int = 0) -> dict[s
 
 @dataclasses.dataclass(frozen=True)
 class STR2:
-    """The model as an object of pure methods bound to a config (what Flax's Module.init/apply are).
-    `mesh` (optional) runs the experts expert-parallel over its `expert` axis."""
+    """The model as an object of pure methods bound to a config (what Flax's Module.init/apply are),
+    with the signatures of the model issue: `apply(params, batch, *, train, rng)`,
+    `loss(params, batch, rng)`, `generate(params, batch)`. Under `jax.set_mesh` they shard as the
+    functions do."""
 
     config: ModelConfig
 
@@ -523,19 +420,16 @@ class STR2:
         train: bool = True,
         rng: jax.Array | None = None,
         proposals=None,
-        mesh=None,
     ) -> dict:
         """Teacher-forced outputs when `train`, else `generate`'s. No dropout: `rng` is unused."""
         del rng
         if train:
-            return apply(self.config, params, batch, proposals=proposals, mesh=mesh)
-        return generate(self.config, params, batch, proposals=proposals, mesh=mesh)
+            return apply(self.config, params, batch, proposals=proposals)
+        return generate(self.config, params, batch, proposals=proposals)
 
-    def loss(
-        self, params: dict, batch: dict, rng: jax.Array | None = None, *, proposals=None, mesh=None
-    ):
+    def loss(self, params: dict, batch: dict, rng: jax.Array | None = None, *, proposals=None):
         del rng
-        return loss(self.config, params, batch, proposals=proposals, mesh=mesh)
+        return loss(self.config, params, batch, proposals=proposals)
 
-    def generate(self, params: dict, batch: dict, *, proposals=None, mesh=None) -> dict:
-        return generate(self.config, params, batch, proposals=proposals, mesh=mesh)
+    def generate(self, params: dict, batch: dict, *, proposals=None) -> dict:
+        return generate(self.config, params, batch, proposals=proposals)

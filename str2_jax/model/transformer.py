@@ -8,61 +8,33 @@ whole cached prefix: prefill and step-by-step decoding are the same call.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
-from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from str2_jax.model import attention, layers, moe, moe_ep
+from str2_jax.model.config import ModelConfig
 from str2_jax.parallel import BATCH_AXES
 
 
-@dataclasses.dataclass(frozen=True)
-class BackboneConfig:
-    d: int
-    layers: int
-    heads: int
-    kv_heads: int
-    moe: moe.MoEConfig
-    rope_theta: float = 10_000.0
-    attention_impl: str | None = None  # jax.nn.dot_product_attention implementation
-    attention_block: int | None = 128  # query block of the blockwise causal path (None: dense)
-
-    @property
-    def head_dim(self) -> int:
-        return self.d // self.heads
-
-
-def init(config: BackboneConfig, rng: jax.Array) -> dict:
+def init(config: ModelConfig, rng: jax.Array) -> dict:
+    """Boxed parameters: `layers` blocks of (attn_norm, attn, ffn_norm, moe), then final_norm."""
+    d = config.d_model
     blocks = []
     for k in jax.random.split(rng, config.layers):
         ka, km = jax.random.split(k)
         blocks.append(
             {
-                "attn_norm": layers.init_norm(config.d, bias=False),
-                "attn": attention.init(
-                    ka, config.d, config.heads, config.kv_heads, config.head_dim
-                ),
-                "ffn_norm": layers.init_norm(config.d, bias=False),
-                "moe": moe.init(config.moe, km),
+                "attn_norm": layers.init_norm(d, "embed", bias=False),
+                "attn": attention.init(ka, d, config.heads, config.kv_heads, config.head_dim),
+                "ffn_norm": layers.init_norm(d, "embed", bias=False),
+                "moe": moe.init(config, km),
             }
         )
-    return {"blocks": blocks, "final_norm": layers.init_norm(config.d, bias=False)}
+    return {"blocks": blocks, "final_norm": layers.init_norm(d, "embed", bias=False)}
 
 
-def axes(config: BackboneConfig) -> dict:
-    block = {
-        "attn_norm": layers.norm_axes("embed", False),
-        "attn": attention.axes(),
-        "ffn_norm": layers.norm_axes("embed", False),
-        "moe": moe.logical_axes(config.moe),
-    }
-    return {"blocks": [block] * config.layers, "final_norm": layers.norm_axes("embed", False)}
-
-
-def init_cache(config: BackboneConfig, batch: int, length: int, dtype=jnp.float32) -> list:
+def init_cache(config: ModelConfig, batch: int, length: int, dtype=jnp.float32) -> list:
     shape = (batch, length, config.kv_heads, config.head_dim)
     return [(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype)) for _ in range(config.layers)]
 
@@ -70,20 +42,20 @@ def init_cache(config: BackboneConfig, batch: int, length: int, dtype=jnp.float3
 def apply(
     params: dict,
     x: jax.Array,
-    config: BackboneConfig,
+    config: ModelConfig,
     *,
     cache: list | None = None,
     index: jax.Array | int = 0,
-    mesh=None,
 ) -> tuple[jax.Array, dict[str, jax.Array], list | None]:
     """x [B, T, d] -> (hidden [B, T, d], MoE metrics pooled over layers (`moe.summarize`),
-    updated cache).
-    `mesh`: run the experts expert-parallel over its `expert` axis (see `_moe`)."""
+    updated cache). Under a mesh (`jax.set_mesh`) activations stay batch-sharded between blocks
+    and, when its `expert` axis has more than one device, the experts run expert-parallel."""
     positions = jnp.arange(x.shape[1]) + index
+    mesh = jax.sharding.get_abstract_mesh()
     # keep activations batch-sharded between blocks (FSDP shards the weights, not them)
-    if mesh is not None:
-        batch_spec = NamedSharding(mesh, P(BATCH_AXES))
-        x = jax.lax.with_sharding_constraint(x, batch_spec)
+    sharded = not mesh.empty
+    if sharded:
+        x = jax.lax.with_sharding_constraint(x, P(BATCH_AXES))
     new_cache, stats = [], []
     for i, blk in enumerate(params["blocks"]):
         h, c = attention.apply(
@@ -100,10 +72,10 @@ def apply(
         x = x + h
         y, s = _moe(blk["moe"], layers.rms_norm(blk["ffn_norm"], x), config, mesh)
         x = x + y
-        if mesh is not None:
-            x = jax.lax.with_sharding_constraint(x, batch_spec)
+        if sharded:
+            x = jax.lax.with_sharding_constraint(x, P(BATCH_AXES))
         stats.append(s)
-    merged = moe.summarize(jax.tree.map(lambda *s: jnp.stack(s), *stats), config.moe.top_k)
+    merged = moe.summarize(jax.tree.map(lambda *s: jnp.stack(s), *stats), config.top_k)
     return (
         layers.rms_norm(params["final_norm"], x),
         merged,
@@ -111,9 +83,9 @@ def apply(
     )
 
 
-def _moe(params: dict, h: jax.Array, config: BackboneConfig, mesh) -> tuple[jax.Array, dict]:
+def _moe(params: dict, h: jax.Array, config: ModelConfig, mesh) -> tuple[jax.Array, dict]:
     """The MoE FFN over h [B, T, d] -> (y [B, T, d], routing sums). With a mesh whose expert axis
     has more than one device, the experts run expert-parallel with the same strategy."""
-    if mesh is not None and mesh.shape.get("expert", 1) > 1:
-        return moe_ep.apply(params, h, config.moe, mesh)
-    return moe.apply(params, h, config.moe)
+    if not mesh.empty and mesh.shape.get("expert", 1) > 1:
+        return moe_ep.apply(params, h, config)
+    return moe.apply(params, h, config)

@@ -7,65 +7,38 @@ LayerNorm -> [N, P, width]. No CLS token: STR2 uses the patch tokens only.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
 from str2_jax.model import attention, layers
+from str2_jax.model.config import ModelConfig
 
 
-@dataclasses.dataclass(frozen=True)
-class ViTConfig:
-    width: int
-    depth: int
-    heads: int
-    mlp: int
-    patch: int = 16
-    image: int = 224
-    channels: int = 34
-
-    @property
-    def patches(self) -> int:
-        return (self.image // self.patch) ** 2
-
-
-def init(config: ViTConfig, rng: jax.Array) -> dict:
-    w = config.width
-    keys = jax.random.split(rng, 2 + config.depth)
+def init(config: ModelConfig, rng: jax.Array) -> dict:
+    """Boxed parameters: patch_embed [p p C, w], pos_embed [P, w], `vit_depth` blocks, norm."""
+    w, m = config.vit_width, config.vit_mlp_width
+    keys = jax.random.split(rng, 2 + config.vit_depth)
     blocks = []
     for k in keys[2:]:
         ka, k1, k2 = jax.random.split(k, 3)
+        heads = config.vit_heads
         blocks.append(
             {
-                "norm1": layers.init_norm(w, bias=True),
-                "attn": attention.init(ka, w, config.heads, config.heads, w // config.heads),
-                "norm2": layers.init_norm(w, bias=True),
-                "mlp_in": layers.init_dense(k1, w, config.mlp),
-                "mlp_out": layers.init_dense(k2, config.mlp, w),
+                "norm1": layers.init_norm(w, "vit_embed", bias=True),
+                "attn": attention.init(ka, w, heads, heads, w // heads, prefix="vit_"),
+                "norm2": layers.init_norm(w, "vit_embed", bias=True),
+                "mlp_in": layers.init_dense(k1, w, m, ("vit_embed", "vit_mlp")),
+                "mlp_out": layers.init_dense(k2, m, w, ("vit_mlp", "vit_embed")),
             }
         )
+    patch_dim = config.patch * config.patch * config.vit_channels
     return {
-        "patch_embed": layers.init_dense(keys[0], config.patch * config.patch * config.channels, w),
-        "pos_embed": 0.02 * jax.random.normal(keys[1], (config.patches, w), jnp.float32),
+        "patch_embed": layers.init_dense(keys[0], patch_dim, w, ("patch", "vit_embed")),
+        "pos_embed": layers.param(
+            keys[1], (config.patches, w), layers.normal(0.02), ("vit_patches", "vit_embed")
+        ),
         "blocks": blocks,
-        "norm": layers.init_norm(w, bias=True),
-    }
-
-
-def axes(config: ViTConfig) -> dict:
-    block = {
-        "norm1": layers.norm_axes("vit_embed", True),
-        "attn": {k: tuple("vit_" + a for a in v) for k, v in attention.axes().items()},
-        "norm2": layers.norm_axes("vit_embed", True),
-        "mlp_in": layers.dense_axes("vit_embed", "vit_mlp"),
-        "mlp_out": layers.dense_axes("vit_mlp", "vit_embed"),
-    }
-    return {
-        "patch_embed": layers.dense_axes("patch", "vit_embed"),
-        "pos_embed": ("vit_patches", "vit_embed"),
-        "blocks": [block] * config.depth,
-        "norm": layers.norm_axes("vit_embed", True),
+        "norm": layers.init_norm(w, "vit_embed", bias=True),
     }
 
 
@@ -76,7 +49,7 @@ def patchify(images: jax.Array, patch: int) -> jax.Array:
     return x.reshape(N, (H // patch) * (W // patch), patch * patch * C)
 
 
-def apply(params: dict, images: jax.Array, config: ViTConfig, dtype=jnp.float32) -> jax.Array:
+def apply(params: dict, images: jax.Array, config: ModelConfig, dtype=jnp.float32) -> jax.Array:
     """Frame images [N, H, W, C] (bool or float) -> patch features [N, P, width]."""
     return encode(
         params, layers.dense(params["patch_embed"], patchify(images.astype(dtype), config.patch))
@@ -84,7 +57,7 @@ def apply(params: dict, images: jax.Array, config: ViTConfig, dtype=jnp.float32)
 
 
 def embed_shared(
-    params: dict, shared: jax.Array, per_frame: jax.Array, config: ViTConfig, dtype=jnp.float32
+    params: dict, shared: jax.Array, per_frame: jax.Array, config: ModelConfig, dtype=jnp.float32
 ) -> jax.Array:
     """Patch embeddings [N, F, P, width] of F frame images whose first Cs channels are the same in
     every frame: `shared` [N, Cs, H, W] and `per_frame` [N, F, Cf, H, W], Cs + Cf = C (channels first).

@@ -20,6 +20,8 @@ a = p.parse_args()
 os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={a.devices}"
 os.environ["JAX_PLATFORMS"] = "cpu"
 
+import functools  # noqa: E402
+
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
@@ -43,11 +45,12 @@ tx = optax.adamw(1e-3, weight_decay=0.01)
 opt_state = jax.jit(tx.init)(params)
 
 
+@functools.partial(parallel.on_mesh, mesh=mesh)
 @jax.jit
 def step(params, opt_state, batch):
-    (loss, _), grads = jax.value_and_grad(
-        lambda p: str2.loss(config, p, batch, mesh=mesh), has_aux=True
-    )(params)
+    (loss, _), grads = jax.value_and_grad(lambda p: str2.loss(config, p, batch), has_aux=True)(
+        params
+    )
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, loss
 

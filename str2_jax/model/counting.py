@@ -7,7 +7,8 @@
         patch embedding p^2 C w + w;  position table P w;
         per block 4 w^2 (attention) + 2 w m + m + w (MLP) + 4 w (two LayerNorms);  final LayerNorm 2 w
     backbone (d, layers L, heads H, kv heads Kv, head dim hd = d / H, expert hidden h, E experts):
-        per layer d (H + 2 Kv) hd + H hd d (attention) + d E (router) + 3 E d h (SwiGLU experts) + 2 d (RMSNorms);
+        per layer d (H + 2 Kv) hd + H hd d (attention) + d E (router) + 3 E d h (SwiGLU experts) + 2 d (RMSNorms)
+        (+ E for the selection bias of auxiliary-loss-free balancing);
         final RMSNorm d
     input embeddings: ego state 8 d, key point 3 d, state query d, patch projection (2 w + 1) d when 2 w != d;
         CPKS: candidates 241 d, proposal points 4 d
@@ -49,7 +50,7 @@ def counts(config: ModelConfig) -> dict[str, int]:
     )
     heads = sum(layers.count(shapes[k]) for k in _HEADS if k in shapes)
     experts = sum(
-        layers.count({k: v for k, v in b["moe"].items() if k != "router"})
+        layers.count({k: v for k, v in b["moe"].items() if k not in ("router", "router_bias")})
         for b in shapes["backbone"]["blocks"]
     )
     inactive = experts - experts * config.top_k // config.experts
@@ -71,15 +72,14 @@ def counts(config: ModelConfig) -> dict[str, int]:
 
 def formula(config: ModelConfig) -> dict[str, int]:
     """total, active and nonembed from the closed forms in the module docstring."""
-    v = config.vit
-    w, m = v.width, v.mlp
-    vit_embed = v.patch**2 * v.channels * w + w + v.patches * w
-    vit_total = vit_embed + v.depth * (4 * w * w + 2 * w * m + m + w + 4 * w) + 2 * w
-    d, b = config.d_model, config.backbone
-    hd = b.head_dim
+    c = config
+    w, m = c.vit_width, c.vit_mlp_width
+    vit_embed = c.patch**2 * c.vit_channels * w + w + c.patches * w
+    vit_total = vit_embed + c.vit_depth * (4 * w * w + 2 * w * m + m + w + 4 * w) + 2 * w
+    d, hd = c.d_model, c.head_dim
     per_layer_shared = (
-        d * (b.heads + 2 * b.kv_heads) * hd + b.heads * hd * d + d * config.experts + 2 * d
-    )
+        d * (c.heads + 2 * c.kv_heads) * hd + c.heads * hd * d + d * c.experts + 2 * d
+    ) + (c.experts if c.balance_bias_rate > 0 else 0)  # the selection bias
     per_layer_experts = 3 * config.experts * d * config.mlp
     backbone_core = config.layers * (per_layer_shared + per_layer_experts) + d
     embeds = 8 * d + 3 * d + d + (241 * d + 4 * d if config.sequence == "cpks" else 0)
@@ -103,15 +103,17 @@ def flops_per_sample(config: ModelConfig) -> dict[str, float]:
     T x T products per layer (2 x 2 x T^2 x heads x head_dim, the full square: dense attention does
     the masked half too), for the ViT over F x 2 images of P patches and for the backbone over T tokens.
     """
-    v, b = config.vit, config.backbone
-    P, w = v.patches, v.width
-    images = config.frames * 2
-    vit_matmul = v.patch**2 * v.channels * w + v.depth * (4 * w * w + 2 * w * v.mlp)
-    vit_fwd = images * (2 * P * vit_matmul + v.depth * 4 * P * P * w)
-    T, d = config.seq_len, config.d_model
-    attn = d * (b.heads + 2 * b.kv_heads) * b.head_dim + b.heads * b.head_dim * d
-    token_matmul = config.layers * (attn + d * config.experts + 3 * config.top_k * d * config.mlp)
-    backbone_fwd = 2 * T * token_matmul + config.layers * 4 * T * T * b.heads * b.head_dim
+    c = config
+    P, w = c.patches, c.vit_width
+    images = c.frames * 2
+    vit_matmul = c.patch**2 * c.vit_channels * w + c.vit_depth * (
+        4 * w * w + 2 * w * c.vit_mlp_width
+    )
+    vit_fwd = images * (2 * P * vit_matmul + c.vit_depth * 4 * P * P * w)
+    T, d = c.seq_len, c.d_model
+    attn = d * (c.heads + 2 * c.kv_heads) * c.head_dim + c.heads * c.head_dim * d
+    token_matmul = c.layers * (attn + d * c.experts + 3 * c.top_k * d * c.mlp)
+    backbone_fwd = 2 * T * token_matmul + c.layers * 4 * T * T * c.heads * c.head_dim
     head_positions = {2: len(KEY_POINT_STEPS), 3: FUTURE, config.proposals: 1}
     hw = config.head_width
     heads_fwd = sum(
