@@ -33,6 +33,7 @@ from str2_jax.model import (  # noqa: E402
 )
 from str2_jax.model.config import ModelConfig  # noqa: E402
 from str2_jax.model.str2 import example_batch  # noqa: E402
+from str2_jax.reference import model as ref_model  # noqa: E402
 
 TORCH_SAMPLES_PER_S = {
     "torch-ref-d64": 10.7,
@@ -95,7 +96,7 @@ def main() -> None:
     params = str2.init(cfg, jax.random.key(0))
     b1 = example_batch(cfg, 1)
     cached = jax.jit(str2.generate, static_argnums=0)
-    uncached = jax.jit(str2.generate_uncached, static_argnums=0)
+    uncached = jax.jit(ref_model.generate_uncached, static_argnums=0)
     t_c = timed(cached, cfg, params, b1, steps=a.steps)
     t_u = timed(uncached, cfg, params, b1, steps=a.steps)
     print(f"\n2. generate, ladder-2 (d 64, 2 layers), CKS, {cfg.seq_len} tokens, 1 sample (ms)")

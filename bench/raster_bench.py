@@ -33,9 +33,9 @@ import cv2  # noqa: E402
 from machine import describe  # noqa: E402
 
 from str2_jax.data import cache, pipeline, raster  # noqa: E402
-from str2_jax.data.raster_reference import rasterize_frames  # noqa: E402
 from str2_jax.data.sample import make_sample  # noqa: E402
 from str2_jax.data.sources import av2, scenarionet, synthetic  # noqa: E402
+from str2_jax.reference.raster import rasterize_frames  # noqa: E402
 
 REAL = ROOT / "tests/fixtures/real"
 

@@ -1,8 +1,8 @@
 """Model sizes as a big_vision-style config: `get_config("moe-800m")` -> ml_collections.ConfigDict.
 
 The named sizes live in str2_jax/model/sizes.py: the paper's moe-100m / moe-800m / moe-1b, the
-torch-ref-* sizes the original code was timed at, and the CPU ladder ladder-0 ... ladder-6. Training
-configs (a later issue) build on these.
+torch-ref-* sizes the original code was timed at, and the CPU ladder ladder-0 ... ladder-6. The
+training configs (configs/tiny.py, ladder.py, paper.py, torch_ref.py) build on these.
 """
 
 import dataclasses

@@ -22,7 +22,7 @@ spec:
               containers:
                 - name: str2
                   image: YOUR_REGISTRY/str2_jax:latest
-                  command: ["bash", "-c", "python -m str2_jax.train --config configs/str2_cks_100m.py --workdir /runs/str2"]
+                  command: ["bash", "-c", "python -m str2_jax.train --config configs/paper.py:moe-100m --workdir /runs/str2"]
                   env:
                     - name: STR2_NUM_PROCESSES
                       value: "4"

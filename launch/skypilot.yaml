@@ -11,4 +11,4 @@ run: |
   export STR2_COORDINATOR="$(echo "$SKYPILOT_NODE_IPS" | head -n1):12355"
   export STR2_NUM_PROCESSES="$SKYPILOT_NUM_NODES"
   export STR2_PROCESS_ID="$SKYPILOT_NODE_RANK"
-  python -m str2_jax.train --config configs/str2_cks_100m.py --workdir runs/str2
+  python -m str2_jax.train --config configs/paper.py:moe-100m --workdir runs/str2

@@ -5,6 +5,6 @@
 # (e.g. `gcloud compute tpus tpu-vm scp --recurse . $TPU_NAME:~/str2_jax --worker=all --zone $ZONE`).
 set -euo pipefail
 : "${TPU_NAME:?set TPU_NAME}" "${ZONE:?set ZONE}"
-: "${STR2_COMMAND:=python -m str2_jax.train --config configs/str2_cks_800m.py --workdir gs://YOUR_BUCKET/runs/str2}"
+: "${STR2_COMMAND:=python -m str2_jax.train --config configs/paper.py:moe-800m --workdir gs://YOUR_BUCKET/runs/str2}"
 gcloud compute tpus tpu-vm ssh "$TPU_NAME" --zone "$ZONE" --worker=all \
   --command "cd ~/str2_jax && pip install -q -e . && $STR2_COMMAND"

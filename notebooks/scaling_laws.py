@@ -14,7 +14,7 @@
 # %% [markdown]
 # # Scaling laws of a sweep
 #
-# Loads a sweep's `results.jsonl` (`python -m str2_jax.sweep`), fits L(N) = (Nc/N)^alpha_N at the
+# Loads a sweep's `results.jsonl` (`python -m str2_jax.scaling.sweep`), fits L(N) = (Nc/N)^alpha_N at the
 # largest D of each N, L(D) = (Dc/D)^alpha_D at the largest N, and Kaplan's joint
 # L(N, D) = [(Nc/N)^(alpha_N/alpha_D) + Dc/D]^alpha_D, with 95% bootstrap intervals over runs
 # (str2_jax/scaling), and plots them like the paper's scaling figure. Set `STR2_RESULTS` to read

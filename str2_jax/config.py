@@ -47,9 +47,8 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
     c = ml_collections.ConfigDict()
     c.model_name = size
     c.model = model_section(size, **model_overrides)
-    c.proposals_path = (
-        ""  # CPKS: the K-means proposals .npy [K, 80, 3] (python -m str2_jax.proposals)
-    )
+    # CPKS: the K-means proposals .npy [K, 80, 3] (python -m str2_jax.proposals)
+    c.proposals_path = ""
     c.seed = 0  # parameter init and the data order
     c.steps = 200
     c.batch_size = 8  # global, over all processes and devices
@@ -101,15 +100,15 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
 
 
 def paper(size: str, sequence: str) -> ml_collections.ConfigDict:
-    """The paper-sized configs (configs/str2_*.py): the original's recipe (ANCHOR_NOTES.md): AdamW lr
-    5e-5, weight decay 0.01, 50 warm-up steps, cosine with hard restarts, global batch 128, bf16
-    compute (parameters and optimizer state stay f32).
+    """The paper-sized configs (configs/paper.py) with the original's recipe (its paper and public
+    code): AdamW lr 5e-5, weight decay 0.01, 50 warm-up steps, cosine with hard restarts, global
+    batch 128, bf16 compute (parameters and optimizer state stay f32).
 
     Data: synthetic by default, so the config runs anywhere; for real logs build a cache and point
     the run at it:
 
         python -m str2_jax.data.cache --source av2 --input /data/av2/train --output /data/cache/av2
-        python -m str2_jax.train --config configs/str2_cks_100m.py --workdir runs/cks100m \\
+        python -m str2_jax.train --config configs/paper.py:moe-100m --workdir runs/cks100m \\
             --config.data.source=cache --config.data.cache_dir=/data/cache/av2
     """
     c = base(size, sequence=sequence, dtype="bfloat16")
@@ -127,10 +126,27 @@ def paper(size: str, sequence: str) -> ml_collections.ConfigDict:
     c.eval.batch_size = 64
     c.log.every = 50
     if sequence == "cpks":
-        c.proposals_path = (
-            "cache/proposals-k512.npy"  # python -m str2_jax.proposals --cache ... --out
-        )
+        # python -m str2_jax.proposals --cache ... --out
+        c.proposals_path = "cache/proposals-k512.npy"
     return c
+
+
+def parse_arg(arg: str | None, **defaults: str) -> ml_collections.ConfigDict:
+    """A config file's argument (`--config file.py:ARG`), big_vision style: "key=value,key=value"
+    over `defaults`; a bare first item sets the first key ("moe-800m" -> size=moe-800m). Unknown
+    keys are an error naming the known ones."""
+    out = ml_collections.ConfigDict(dict(defaults))
+    keys = list(defaults)
+    for i, item in enumerate(x for x in (arg or "").split(",") if x):
+        key, sep, value = item.partition("=")
+        if not sep:
+            if i != 0:
+                raise ConfigError(f"config argument {item!r}: write key=value (keys: {keys})")
+            key, value = keys[0], item
+        if key not in defaults:
+            raise ConfigError(f"config argument {key!r} is not one of {keys}")
+        out[key] = value
+    return out
 
 
 def _walk(d: ml_collections.ConfigDict, prefix: str = ""):
@@ -141,9 +157,41 @@ def _walk(d: ml_collections.ConfigDict, prefix: str = ""):
             yield f"{prefix}{k}", v
 
 
+CUSTOM_MODEL = "custom"  # model_name of a model section that is no named size
+SIZE_FIELDS = (
+    "d_model", "layers", "heads", "kv_heads", "mlp", "experts", "top_k",
+    "vit_width", "vit_depth", "vit_heads", "vit_mlp",
+)  # fmt: skip
+
+
+def _check_model_name(config: ml_collections.ConfigDict) -> None:
+    """model_name must be a named size that the model section's size fields agree with (or
+    "custom"): renaming a run must not pass for changing its model, nor the reverse."""
+    name = config.get("model_name", CUSTOM_MODEL)
+    if name == CUSTOM_MODEL:
+        return
+    try:
+        size = sizes.get(name)
+    except KeyError as e:
+        raise ConfigError(f"config key 'model_name': {e.args[0]}") from None
+    differ = [
+        f"{f} {config.model.get(f)!r}, not {getattr(size, f)!r}"
+        for f in SIZE_FIELDS
+        if config.model.get(f) != getattr(size, f)
+    ]
+    if differ:
+        raise ConfigError(
+            f"config key 'model_name': {name!r} does not describe the model section "
+            f"({'; '.join(differ)}); pick a size with the config file's argument "
+            f"(e.g. configs/ladder.py:ladder-3), or set --config.model_name={CUSTOM_MODEL}"
+        )
+
+
 def validate(config: ml_collections.ConfigDict) -> None:
     """Raises ConfigError naming the first unknown key, wrong type or impossible combination."""
-    schema = dict(_walk(base(config.get("model_name", "ladder-0"))))
+    name = config.get("model_name", CUSTOM_MODEL)
+    _check_model_name(config)
+    schema = dict(_walk(base("ladder-0" if name == CUSTOM_MODEL else name)))
     for key, value in _walk(config):
         if key not in schema:
             close = difflib.get_close_matches(key, schema, n=1)

@@ -59,9 +59,8 @@ def test_growing_error_horizons_and_ols_rates():
 def test_miss_thresholds_are_strict_per_horizon():
     target = straight(1)
     pred = target.copy()
-    pred[..., 1] += (
-        2.0 * T
-    )  # 6.0 m at 3 s (not above 6), 10 m at 5 s (above 8), 16 m at 8 s (not above 16)
+    # 6.0 m at 3 s (not above 6), 10 m at 5 s (above 8), 16 m at 8 s (not above 16)
+    pred[..., 1] += 2.0 * T
     m = metrics.displacement_metrics(pred, target)
     assert m["miss_rate_3s"] == 0.0
     assert m["miss_rate_5s"] == 1.0

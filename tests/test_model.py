@@ -9,6 +9,7 @@ import pytest
 from conftest import assert_trees_close
 
 from str2_jax.model import counting, layers, sizes, str2, transformer
+from str2_jax.reference import model as ref_model
 
 TINY = str2.ModelConfig(image=32, proposals=16)  # 4 patches per frame image; dropless MoE
 B = 2
@@ -106,9 +107,10 @@ def test_backbone_is_causal():
 
 
 def test_teacher_forced_inputs_never_change_earlier_outputs():
+    # a capacity that drops
     config = dataclasses.replace(
         TINY, sequence="cpks", moe_strategy="capacity", capacity_factor=0.5
-    )  # a capacity that drops
+    )
     params = str2.init(config, jax.random.key(0))
     batch = make_batch(config)
     a = apply(config, params, batch, proposals=PROPOSALS)
@@ -134,7 +136,7 @@ def test_kv_cached_generate_equals_the_uncached_reference(model):
     config, params = model
     batch = make_batch(config, seed=7)
     cached = generate(config, params, batch, proposals=PROPOSALS)
-    reference = jax.jit(str2.generate_uncached, static_argnums=0)(
+    reference = jax.jit(ref_model.generate_uncached, static_argnums=0)(
         config, params, batch, proposals=PROPOSALS
     )
     np.testing.assert_allclose(cached["key_points"], reference["key_points"], rtol=1e-5, atol=1e-5)
@@ -184,7 +186,7 @@ def test_generate_is_the_same_alone_and_in_a_batch_of_8(skewed_model):
 def test_generate_equals_uncached_under_a_skewed_router(skewed_model):
     config, params, batch = skewed_model
     cached = generate(config, params, batch)
-    reference = jax.jit(str2.generate_uncached, static_argnums=0)(config, params, batch)
+    reference = jax.jit(ref_model.generate_uncached, static_argnums=0)(config, params, batch)
     np.testing.assert_allclose(cached["key_points"], reference["key_points"], rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(cached["trajectory"], reference["trajectory"], rtol=1e-5, atol=1e-4)
 

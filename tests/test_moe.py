@@ -10,6 +10,7 @@ import pytest
 
 from str2_jax.model import layers, moe
 from str2_jax.model.config import ModelConfig
+from str2_jax.reference import model as reference
 
 CFG = ModelConfig(d_model=16, mlp=32, experts=8, top_k=2, moe_block=8)
 
@@ -86,7 +87,7 @@ def test_dropped_fraction_matches_a_hand_count():
     choice = jnp.array([0, 0, 0, 0, 0, 1, 1, 2])
     experts, weights = moe.route(jax.nn.one_hot(choice, 4) * 10.0, 1)
     C = moe.capacity_of(8, cfg)
-    dispatch, combine, kept = moe.dispatch_masks(experts, weights, C, 4)
+    dispatch, combine, kept = reference.dispatch_masks(experts, weights, C, 4)
     assert C == 2
     assert float(1 - kept.mean()) == pytest.approx(3 / 8)
     kept_tokens = np.asarray(dispatch.sum(axis=(1, 2)))
@@ -100,7 +101,7 @@ def test_earlier_tokens_take_slots_first():
     cfg = ModelConfig(d_model=4, mlp=8, experts=2, top_k=2, capacity_factor=0.5)
     experts, weights = moe.route(jnp.array([[2.0, 1.0], [1.0, 2.0]]), 2)
     C = moe.capacity_of(2, cfg)
-    dispatch, _, kept = moe.dispatch_masks(experts, weights, C, 2)
+    dispatch, _, kept = reference.dispatch_masks(experts, weights, C, 2)
     assert C == 1
     assert np.asarray(dispatch[:, :, 0]).tolist() == [[1, 1], [0, 0]]
     assert float(1 - kept.mean()) == pytest.approx(0.5)
@@ -133,7 +134,9 @@ def test_index_dispatch_equals_the_mask_formulation_when_dropping():
     x = jax.random.normal(jax.random.key(5), (40, 16))
     y, stats = moe.apply(params, x[None], cfg)
     experts, weights = moe.route(x @ params["router"], 2)
-    dispatch, combine, kept = moe.dispatch_masks(experts, weights, moe.capacity_of(40, cfg), 4)
+    dispatch, combine, kept = reference.dispatch_masks(
+        experts, weights, moe.capacity_of(40, cfg), 4
+    )
     expert_in = jnp.einsum("tec,td->ecd", dispatch, x)
     expert_out = jax.vmap(moe.swiglu)(expert_in, params["w_gate"], params["w_up"], params["w_down"])
     np.testing.assert_allclose(

@@ -33,9 +33,8 @@ def test_expert_weights_are_sharded_over_the_expert_axis():
     placed = jax.device_put(params, shardings)
     w = placed["backbone"]["blocks"][0]["moe"]["w_gate"]  # [E, d, h]
     assert w.sharding.spec[0] == "expert"
-    assert {s.data.shape[0] for s in w.addressable_shards} == {
-        TINY.experts // 4
-    }  # 1/4 of the experts each
+    # 1/4 of the experts each
+    assert {s.data.shape[0] for s in w.addressable_shards} == {TINY.experts // 4}
     router = placed["backbone"]["blocks"][0]["moe"]["router"]  # [d, E]
     assert router.sharding.spec == jax.sharding.PartitionSpec(None, "expert")
 

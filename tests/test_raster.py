@@ -9,7 +9,6 @@ from matplotlib.path import Path as MplPath
 
 from str2_jax.data import raster
 from str2_jax.data.raster import DISTINCT, LIGHTS, MAP_CHANNELS, ROAD_TYPES, ROUTE, ROUTE_LANES
-from str2_jax.data.raster_reference import rasterize_frames
 from str2_jax.data.scenario import (
     DT,
     Agents,
@@ -23,6 +22,7 @@ from str2_jax.data.scenario import (
     build_map,
 )
 from str2_jax.data.sources import av2, scenarionet, synthetic
+from str2_jax.reference.raster import rasterize_frames
 
 T = 101
 T0 = 20
@@ -73,9 +73,8 @@ def test_agent_ten_metres_ahead_is_forty_pixels_up():
     assert rows.mean() == pytest.approx(112 - 40, abs=0.5) and cols.mean() == pytest.approx(
         112, abs=0.5
     )
-    rows, cols = np.nonzero(
-        img[1, agent_channel(3, AgentType.PEDESTRIAN)]
-    )  # low-res: 10 m = 7.7 px
+    # low-res: 10 m = 7.7 px
+    rows, cols = np.nonzero(img[1, agent_channel(3, AgentType.PEDESTRIAN)])
     assert rows.mean() == pytest.approx(112 - 10 * CFG.low_res_ppm, abs=0.6)
 
 

@@ -14,7 +14,7 @@ from str2_jax import config as cfg
 ROOT = Path(__file__).resolve().parents[1]
 
 SWEEP = """
-from str2_jax.sweep import base
+from str2_jax.scaling.sweep import base
 
 def get_config():
     c = base()
@@ -49,7 +49,7 @@ def test_micro_sweep_resumes(tmp_path):
     env = dict(
         os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu"
     )
-    cmd = [sys.executable, "-m", "str2_jax.sweep", "--config", str(sweep_file)]
+    cmd = [sys.executable, "-m", "str2_jax.scaling.sweep", "--config", str(sweep_file)]
     printed = subprocess.run(
         [*cmd, "--backend", "print"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120
     )

@@ -10,7 +10,7 @@ SEEDS = [synthetic.scenario_seed(11, k) for k in range(48)]
 
 @pytest.fixture(scope="module")
 def world():
-    return synthetic._generate(SEEDS, synthetic.SyntheticConfig())
+    return synthetic.simulate_batch(SEEDS, synthetic.SyntheticConfig())
 
 
 def test_deterministic_per_seed_and_different_across_seeds():
@@ -105,7 +105,7 @@ def test_ego_stops_for_a_red_light_ahead():
     """Scenario-level: among signalised scenarios, the ego sits still at some point with its
     light red, near its stop line (and never rolls through it on red, see the test above)."""
     seeds = [synthetic.scenario_seed(21, k) for k in range(64)]
-    scenarios, ego_lanes, layouts = synthetic._generate(seeds, synthetic.SyntheticConfig())
+    scenarios, ego_lanes, layouts = synthetic.simulate_batch(seeds, synthetic.SyntheticConfig())
     waits = 0
     for s, lanes, lay in zip(scenarios, ego_lanes, layouts, strict=True):
         if not lay.signalised:

@@ -134,7 +134,7 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
     assert report["model"]["samples"] == min(16, len(WindowSource(cache, "val")))
     assert report["log_replay"]["ade_8s"] == 0.0
     assert report["constant_velocity"]["ade_8s"] > 0
-    bad = evaluate(workdir, out, cache, "--config.model.mlp=128")
+    bad = evaluate(workdir, out, cache, "--config.model.mlp=128", "--config.model_name=custom")
     assert bad.returncode != 0
     assert "does not match the config" in bad.stderr, bad.stderr
     want_msg = "['backbone']['blocks'][0]['moe']['w_down'] has shape (8, 64, 32)"
@@ -248,28 +248,44 @@ def test_config_errors_name_the_key(cache, tmp_path):
 
 
 @pytest.mark.parametrize(
-    "name",
+    "name,arg",
     [
-        "tiny",
-        "ladder",
-        "str2_cks_100m",
-        "str2_cpks_100m",
-        "str2_cks_800m",
-        "str2_cpks_800m",
-        "str2_cks_1b",
-        "torch_ref",
+        ("tiny", None),
+        ("ladder", None),
+        ("ladder", "ladder-6"),
+        ("paper", None),
+        ("paper", "size=moe-100m,sequence=cpks"),
+        ("paper", "moe-800m"),
+        ("paper", "size=moe-800m,sequence=cpks"),
+        ("paper", "size=moe-1b"),
+        ("torch_ref", None),
     ],
 )
-def test_shipped_configs_validate(name):
+def test_shipped_configs_validate(name, arg):
     from ml_collections import config_flags
 
-    c = config_flags.config_flags._LoadConfigModule(
-        name, str(ROOT / "configs" / f"{name}.py")
-    ).get_config()
+    module = config_flags.config_flags._LoadConfigModule(name, str(ROOT / "configs" / f"{name}.py"))
+    c = module.get_config() if arg is None else module.get_config(arg)
     cfg.validate(c)
-    if name.startswith("str2_"):
+    if name == "paper":
         assert c.model.dtype == "bfloat16" and c.optimizer.weight_decay == 0.01
-        assert c.model.sequence == name.split("_")[1]
+        assert c.model.sequence == ("cpks" if "cpks" in (arg or "") else "cks")
+        assert c.model_name == cfg.parse_arg(arg, size="moe-100m", sequence="cks").size
+
+
+def test_config_arguments_and_model_names_are_checked():
+    assert cfg.parse_arg("moe-1b", size="a", sequence="cks").to_dict() == {
+        "size": "moe-1b",
+        "sequence": "cks",
+    }
+    with pytest.raises(cfg.ConfigError, match="'depth' is not one of"):
+        cfg.parse_arg("depth=3", size="a")
+    c = cfg.base("ladder-2")
+    c.model_name = "moe-1b"  # a name that does not describe the model section
+    with pytest.raises(cfg.ConfigError, match="model_name 'moe-1b' does not describe"):
+        cfg.validate(c)
+    c.model_name = "custom"
+    cfg.validate(c)
 
 
 def _tiny_model():

@@ -3,7 +3,7 @@
 1.5 decades) on 1000 synthetic scenarios (9.7k training windows; each D is a fixed subset of the next),
 one seed, two points at a time on one core each.
 
-    python -m str2_jax.sweep --config configs/sweeps/cpu_small.py
+    python -m str2_jax.scaling.sweep --config configs/sweeps/cpu_small.py
     python -m str2_jax.scaling.fit --results sweeps/cpu_small/results.jsonl --law L_N --out fit_N.json
 
 The compute is what one CPU-hour allows, not what convergence needs: each run trains
@@ -11,7 +11,7 @@ clip(2 epochs of D, 60, 120) steps of batch 8 (so the large-D points see under o
 evaluates twice on 64 validation windows; the reported loss is the lower of the two.
 """
 
-from str2_jax.sweep import base
+from str2_jax.scaling.sweep import base
 
 
 def get_config():

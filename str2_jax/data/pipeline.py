@@ -39,12 +39,10 @@ class PipelineConfig:
     num_epochs: int | None = None  # None: repeat forever
     workers: int = 0  # grain worker processes (0: read in this process)
     worker_buffer: int = 2  # batches prefetched per worker process
-    read_threads: int | None = (
-        None  # threads per process reading elements; None: 2, or 1 per worker
-    )
-    read_buffer: int = (
-        2  # batches prefetched by those threads (grain's default, 500, is 2.9 GB here)
-    )
+    # threads per process reading elements; None: 2, or 1 per worker
+    read_threads: int | None = None
+    # batches prefetched by those threads (grain's default, 500, is 2.9 GB here)
+    read_buffer: int = 2
     on_error: str = "raise"  # or "skip" (see WindowSource)
     drop_remainder: bool = True  # False: the last batch of a finite pass may be short
     limit: int = 0  # keep only the first `limit` windows of one fixed permutation (0: all)

@@ -18,8 +18,9 @@ The 34 channels of one frame image (the original STR2 layout):
 
 Channels 0-25 are the same in the 4 frame images (t = -2, -1, -0.5, 0 s), so a sample stores each
 canvas as 26 map channels + 4 x 8 agent channels = 58 distinct channels (`DISTINCT`), packed with
-`np.packbits` along the width. `frame_images` rebuilds the 4 x 34 channel frame images on the device;
-training and inference both use it.
+`np.packbits` along the width. The model unpacks them on the device and patch-embeds the shared map
+channels once per canvas (str2._context); `frame_images` rebuilds the 4 x 34 channel frame images,
+for inspection and as the reference the model's factored embedding is checked against.
 
 The widths and the filled set are the original's (its `draw_rasters` fills road types 5, 17, 18 and
 19 and draws every other element with 2 px `cv2.line`s); `RasterConfig(polygons="filled")` fills every

@@ -1,6 +1,6 @@
 """The one model config every model module reads (grug style: no per-module copies, no renames).
 
-Sequence constants of STR2 (ANCHOR_NOTES.md): the 5 key points at future steps 79, 39, 19, 9, 4
+Sequence constants of the original STR2 (its paper and code): the 5 key points at future steps 79, 39, 19, 9, 4
 (8, 4, 2, 1, 0.5 s, generated in this order), 80 future states at 10 Hz, 7 ego-state features.
 """
 

@@ -227,9 +227,8 @@ def blocked_experts(x, w, experts, weights, *, rows: int, block: int = 128) -> j
     R = nb * block
     e = jnp.minimum(sorted_expert, E - 1)
     A = N * k
-    dest_sorted = jnp.where(
-        sorted_expert < E, padded_start[e] + jnp.arange(A) - start[e], R
-    )  # row of each sorted assignment; R: skipped
+    # row of each sorted assignment; R: skipped
+    dest_sorted = jnp.where(sorted_expert < E, padded_start[e] + jnp.arange(A) - start[e], R)
     dest = jnp.zeros(A, jnp.int32).at[order].set(dest_sorted.astype(jnp.int32))  # [A], unsorted
     source = jnp.full(R + 1, A, jnp.int32).at[dest].set(jnp.arange(A, dtype=jnp.int32))[:R]
     x_pad = jnp.concatenate([x, jnp.zeros((1, d), x.dtype)])
@@ -280,19 +279,6 @@ def slots_of(experts: jax.Array, capacity: int, num_experts: int) -> tuple[jax.A
     return position, position < capacity
 
 
-def dispatch_masks(
-    experts: jax.Array, weights: jax.Array, capacity: int, num_experts: int
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """One sample's dispatch as dense masks (the GShard formulation; `capacity_experts` computes
-    the same with indices): dispatch [T, E, C] (0/1), combine [T, E, C] (routing weights), kept [T, k]."""
-    position, kept = slots_of(experts, capacity, num_experts)
-    onehot = jax.nn.one_hot(experts, num_experts, dtype=jnp.float32)  # [T, k, E]
-    slot = jax.nn.one_hot(jnp.where(kept, position, capacity), capacity, dtype=jnp.float32)
-    dispatch = jnp.einsum("tke,tkc->tec", onehot, slot)
-    combine = jnp.einsum("tke,tkc,tk->tec", onehot, slot, weights)
-    return dispatch, combine, kept
-
-
 def scatter_to_slots(x: jax.Array, experts: jax.Array, capacity: int, num_experts: int):
     """One sample's tokens x [T, d] with choices [T, k] -> (buffer [E, C, d], flat slot [T, k]
     (E C for dropped), kept [T, k])."""
@@ -322,9 +308,8 @@ def capacity_experts(x, w, experts, weights, capacity: int):
     samples' slots at once ([E, B C, d]) and the results are gathered back: O(B T k d) movement."""
     B, _, d = x.shape
     E = w["w_gate"].shape[0]
-    buffers, flat, kept = jax.vmap(lambda xs, es: scatter_to_slots(xs, es, capacity, E))(
-        x, experts
-    )  # [B, E, C, d]
+    # [B, E, C, d]
+    buffers, flat, kept = jax.vmap(lambda xs, es: scatter_to_slots(xs, es, capacity, E))(x, experts)
     expert_in = buffers.transpose(1, 0, 2, 3).reshape(E, B * capacity, d)
     expert_out = jax.vmap(swiglu)(expert_in, w["w_gate"], w["w_up"], w["w_down"])
     expert_out = expert_out.reshape(E, B, capacity, d).transpose(1, 0, 2, 3)

@@ -87,9 +87,10 @@ def apply(
         """Capacity: per-sample slots, all_to_all there and back. -> ([B_l T, d], kept [B_l T, k])."""
         d = x_local.shape[-1]
         C = moe.capacity_of(T, config)
+        # [B_l, E, C, d]
         buffers, flat, kept = jax.vmap(lambda xs, es: moe.scatter_to_slots(xs, es, C, E))(
             x_local.reshape(B_l, T, d), experts.reshape(B_l, T, k)
-        )  # [B_l, E, C, d]
+        )
         send = buffers.transpose(1, 0, 2, 3).reshape(n_ep, E_local, B_l * C, d)
         recv = jax.lax.all_to_all(send, expert_axis, split_axis=0, concat_axis=0, tiled=True)
         h = recv.transpose(1, 0, 2, 3).reshape(E_local, n_ep * B_l * C, d)

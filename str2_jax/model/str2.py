@@ -353,35 +353,6 @@ def dropless_for_inference(config: ModelConfig) -> ModelConfig:
     return config
 
 
-def generate_uncached(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
-) -> dict[str, jax.Array]:
-    """The reference for `generate`: the same decisions, each made by re-running the whole prefix
-    without a cache (what the original does: 6-7 full passes)."""
-    B = batch["ego_past"].shape[0]
-    choice = None
-    if config.sequence == "cpks":
-        # the candidates' hidden state does not depend on anything fed after it (causality)
-        out = apply(
-            config,
-            params,
-            batch,
-            proposals=proposals,
-            key_points=jnp.zeros((B, 5, 2)),
-            proposal_choice=jnp.zeros(B, jnp.int32),
-        )
-        choice = jnp.argmax(out["proposal_logits"], axis=-1)
-    points = jnp.zeros((B, len(KEY_POINT_STEPS), 2))
-    for i in range(len(KEY_POINT_STEPS)):
-        out = apply(
-            config, params, batch, proposals=proposals, key_points=points, proposal_choice=choice
-        )
-        points = points.at[:, i].set(out["key_points"][:, i])
-    return apply(
-        config, params, batch, proposals=proposals, key_points=points, proposal_choice=choice
-    )
-
-
 def example_batch(config: ModelConfig, batch_size: int, seed: int = 0) -> dict[str, jax.Array]:
     """A random batch in the pipeline's format (random raster bits, a random-walk target), for
     tests and benchmarks: rasters [B, 58, image, image / 8] uint8, ego_past [B, 4, 7], target [B, 80, 3]."""

@@ -28,9 +28,8 @@ HUBER_DELTA = 1e-3
 class Law:
     name: str
     params: tuple[str, ...]  # the fitted parameters, in the order of `theta`
-    log_pred: Callable[
-        [np.ndarray, np.ndarray, np.ndarray], np.ndarray
-    ]  # (theta, logN, logD) -> log L
+    # (theta, logN, logD) -> log L
+    log_pred: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
     natural: Callable[[np.ndarray], dict[str, float]]  # theta -> reported parameter values
     inits: Callable[[np.ndarray, np.ndarray, np.ndarray], list[np.ndarray]]  # grid of starts
     bounds: tuple[tuple[float | None, float | None], ...]

@@ -57,9 +57,8 @@ def step(params, opt_state, batch):
 
 rows = parallel.local_rows(b_sh, 8)
 for k in range(3):
-    full = str2.example_batch(
-        config, 8, seed=k
-    )  # the same global batch everywhere; each feeds its rows
+    # the same global batch everywhere; each feeds its rows
+    full = str2.example_batch(config, 8, seed=k)
     local = {name: np.asarray(v)[rows] for name, v in full.items()}
     params, opt_state, loss = step(params, opt_state, parallel.global_batch(local, b_sh, 8))
 final = multihost_utils.process_allgather(params, tiled=True)

@@ -1,5 +1,5 @@
 """Scaling sweeps over model size N and data size D:
-`python -m str2_jax.sweep --config configs/sweeps/X.py [--backend local|slurm|print] [--config.key=value]`.
+`python -m str2_jax.scaling.sweep --config configs/sweeps/X.py [--backend local|slurm|print] [--config.key=value]`.
 
 A sweep config names a training config whose `get_config(size)` takes a model size, the sizes, the
 data sizes D (training windows = samples; tokens = D x sequence length), the seeds, a step rule and
@@ -263,11 +263,11 @@ def write_slurm(sweep, todo: list[Point], config_path: str) -> Path:
 #SBATCH --cpus-per-task={sweep.slurm_cpus}
 #SBATCH --time={sweep.slurm_time}
 #SBATCH --output={directory.absolute()}/slurm-%A_%a.out
-# written by python -m str2_jax.sweep --backend slurm (see launch/slurm.sbatch for multi-node runs)
+# written by python -m str2_jax.scaling.sweep --backend slurm (see launch/slurm.sbatch for multi-node runs)
 set -euo pipefail
 cd {shlex.quote(str(Path.cwd()))}
 IDS=({ids})
-exec {shlex.quote(sys.executable)} -m str2_jax.sweep --config {shlex.quote(config_path)} --backend local --only "${{IDS[$SLURM_ARRAY_TASK_ID]}}"
+exec {shlex.quote(sys.executable)} -m str2_jax.scaling.sweep --config {shlex.quote(config_path)} --backend local --only "${{IDS[$SLURM_ARRAY_TASK_ID]}}"
 """
     path = directory / "sweep.sbatch"
     path.write_text(script)
