@@ -31,7 +31,7 @@ Routing, dispatch and the routing statistics are kept apart (MaxText style):
               token order, so in a causal decoder a token's drop never depends on later tokens.
               Which tokens drop still depends on the call's length T, so a model trained this way
               computes another function in `generate` (str2.generate refuses it).
-Experts are SwiGLU: (silu(x Wg) * (x Wu)) Wd. Shapes: B samples, T tokens, d = embed, h = mlp,
+Experts are SwiGLU: (silu(x Wg) * (x Wu)) Wd. Shapes: B samples, T tokens, d = d_model, h = mlp,
 E = experts, k = top_k, A = assignments (tokens x k).
 Parameters are a plain dict, made with their logical axes (layers.param).
 """
@@ -46,7 +46,6 @@ import jax.numpy as jnp
 from str2_jax.model import layers
 from str2_jax.model.config import ModelConfig
 
-DROPLESS = ("dropless", "blocked", "ragged", "dense")
 ROUTER_INIT_STD = 0.02  # HF Mixtral's initializer_range, for the router
 
 
