@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from collections.abc import Callable
 
@@ -13,11 +14,39 @@ def quiet_logs() -> None:
     logging.set_verbosity(logging.WARNING)
 
 
+EXIT_BAD_INPUT = 2
+
+
+def flag_error(e: BaseException) -> str:
+    """One line for an error raised while the flags (and the config file they name) are parsed:
+    ml_collections raises a KeyError / AttributeError whose text is a quoted repr with its
+    "Did you mean" on a second line, and a missing file as a multi-line "Attempted ..." list."""
+    text = str(e.args[0]) if e.args else str(e)
+    missing = re.search(r"No such file or directory: '([^']+)'", text)
+    if missing:
+        return f"{missing.group(1)}: no such config file"
+    text = text.strip()
+    if len(text) > 1 and text[0] == text[-1] and text[0] in "'\"":  # a repr of the message
+        text = text[1:-1].replace("\\'", "'").replace("\\n", "\n")
+    return "; ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
 def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
     """Parses the absl flags the caller defined, runs `body()` and returns its exit code (None: 0).
+    A flag or config-file error is one `error:` line and exit code 2, before anything runs.
     absl's `app.run` ends in `sys.exit`; a clean exit is caught so the code gets out."""
-    from absl import app
+    from absl import app, flags
 
+    argv = argv or sys.argv
+    try:
+        flags.FLAGS(argv)  # parse once here, where its errors can be said in one line
+        for name in list(flags.FLAGS):
+            value = getattr(flags.FLAGS, name)
+            if type(value).__module__.startswith("ml_collections"):
+                value.get("model_name")  # a config file's load error surfaces on first use
+    except (flags.Error, KeyError, AttributeError, ValueError, TypeError, OSError) as e:
+        print(f"error: {flag_error(e)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     result = {"code": 0}
 
     def main(_):
@@ -25,7 +54,7 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
         result["code"] = body() or 0
 
     try:
-        app.run(main, argv=argv or sys.argv)
+        app.run(main, argv=argv)
     except SystemExit as e:
         if e.code not in (None, 0):
             raise

@@ -214,8 +214,24 @@ def test_not_finite_loss_stops_and_keeps_the_last_good_checkpoint(cache, tmp_pat
 
 def test_config_errors_name_the_key(cache, tmp_path):
     typo = run(tmp_path / "typo", cache, **{"optimizer.lrr": 1.0})
-    assert typo.returncode != 0
-    assert "lrr" in typo.stderr and 'Did you mean "lr"' in typo.stderr
+    assert typo.returncode == 2 and "Traceback" not in typo.stderr
+    assert (
+        typo.stderr.strip().splitlines()[-1]
+        == 'error: \'lrr\'; Did you mean "lr" instead of "lrr"?'
+    )
+    for config, said in (
+        (str(ROOT / "configs" / "ladder.py") + ":ladder-9", "unknown model size 'ladder-9'"),
+        (str(tmp_path / "nope.py"), "nope.py: no such config file"),
+    ):
+        r = subprocess.run(
+            cli("str2_jax.train", "--config", config, "--workdir", str(tmp_path / "w")),
+            env=env(),
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert r.returncode == 2 and "Traceback" not in r.stderr and said in r.stderr, r.stderr
     bad = run(tmp_path / "acc", cache, **{"optimizer.accumulation": 3})
     assert bad.returncode == 2 and "optimizer.accumulation" in bad.stderr
 
