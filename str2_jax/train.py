@@ -150,6 +150,24 @@ class Writer:
             self.tb.close()
 
 
+def check_splits(config: ml_collections.ConfigDict) -> None:
+    """Raises ConfigError unless the cache has training windows, and validation windows when the
+    run evaluates: found before the first step, not at the final evaluation."""
+    from str2_jax.data.cache_source import CacheError, WindowSource
+
+    for split in ("train", "val") if config.eval.every != -1 else ("train",):
+        try:
+            WindowSource(cfg.cache_dir(config), split)
+        except CacheError as e:
+            hint = (
+                "; the run evaluates on it: rebuild the cache with a larger --val-fraction, "
+                "or set --config.eval.every=-1"
+                if split == "val"
+                else ""
+            )
+            raise cfg.ConfigError(f"{e}{hint}") from None
+
+
 class _Stop:
     """Set by SIGTERM / SIGINT; the loop checks it after each step."""
 
@@ -177,6 +195,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
     except ValueError as e:
         raise cfg.ConfigError(f"config section 'mesh': {e}") from e
     cfg.check_batch_split(config, mesh, count)
+    cfg.ensure_data(config)
+    check_splits(config)
     workdir.mkdir(parents=True, exist_ok=True)
     saved_config = workdir / "config.json"
     if saved_config.exists():
@@ -189,7 +209,6 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
                 )
     if primary:
         saved_config.write_text(config.to_json_best_effort(indent=1) + "\n")
-    cfg.ensure_data(config)
     proposals = load_proposals(config, model)
 
     mngr = checkpoint.manager(

@@ -255,6 +255,18 @@ def test_config_errors_name_the_key(cache, tmp_path):
     mesh = run(tmp_path / "mesh", cache, **{"mesh.expert": 2})
     assert mesh.returncode == 2 and "config section 'mesh'" in mesh.stderr, mesh.stderr
     assert "Traceback" not in mesh.stderr and not (tmp_path / "mesh").exists()
+    # a cache without validation windows is refused before the first step, when the run evaluates
+    from str2_jax.data import cache as cache_lib
+
+    no_val = tmp_path / "no-val"
+    cache_lib.build(
+        cache_lib.Settings("synthetic", None, 4, 0, 2, 0.0, "raise"), no_val, progress=False
+    )
+    c = cfg.base()
+    c.data.source, c.data.cache_dir = "cache", str(no_val)
+    with pytest.raises(cfg.ConfigError, match="'val' split has no windows.*eval.every=-1"):
+        train.train(c, tmp_path / "no-val-run")
+    assert not (tmp_path / "no-val-run").exists()
     # an evaluation batch the mesh cannot split is refused before anything runs
     c = cfg.base()
     c.eval.batch_size = 12

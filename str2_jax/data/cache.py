@@ -356,6 +356,14 @@ def main(argv: list[str] | None = None) -> int:
         f"{c['windows_train']} train / {c['windows_val']} val windows, "
         f"{c['static_windows_dropped']} static windows dropped, {manifest['bytes'] / 1e6:.1f} MB"
     )
+    for split in ("train", "val"):
+        if c[f"windows_{split}"] == 0 and (split == "train" or a.val_fraction > 0):
+            print(
+                f"warning: the {split} split has no windows (the split hashes each scenario id, "
+                f"val fraction {a.val_fraction}); training on this cache needs --config.eval.every=-1 "
+                "or a larger --val-fraction; evaluate every window with --split all",
+                file=sys.stderr,
+            )
     return 0
 
 
