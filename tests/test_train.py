@@ -264,7 +264,7 @@ def test_config_errors_name_the_key(cache, tmp_path):
     )
     c = cfg.base()
     c.data.source, c.data.cache_dir = "cache", str(no_val)
-    with pytest.raises(cfg.ConfigError, match="'val' split has no windows.*eval.every=-1"):
+    with pytest.raises(cfg.ConfigError, match=r"'val' split has no windows.*eval\.every=-1"):
         train.train(c, tmp_path / "no-val-run")
     assert not (tmp_path / "no-val-run").exists()
     # an evaluation batch the mesh cannot split is refused before anything runs
