@@ -279,6 +279,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
     code = 0
     step = start
     window_t, window_n = time.perf_counter(), 0
+    skipped = 0  # windows replaced because their record was bad (data.on_error=skip), this run
     last_saved = latest
     profiling = False
     try:
@@ -289,6 +290,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
             t0 = time.perf_counter()
             host = next(it)
             t_data = time.perf_counter() - t0
+            skipped += int(np.sum(host.get("skipped", 0)))
             state, scalars = step_fn(state, model_inputs(host, b_sh), proposals)
             step += 1
             loss, gnorm = float(scalars["total"]), float(scalars["grad_norm"])
@@ -317,6 +319,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
                         "step_time_s": dt,
                         "data_time_s": t_data,
                         "model_flops_per_s": rate * flops,
+                        "data_skipped_windows": skipped,
                     },
                 )
                 window_t, window_n = time.perf_counter(), 0

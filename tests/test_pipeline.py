@@ -223,17 +223,23 @@ def test_bad_record_is_named_or_skipped_and_counted(cache_dir, tmp_path, capsys)
     with pytest.raises(ScenarioError) as info:
         WindowSource(bad, "train")[0]
     assert ".array_record[" in info.value.file and "undecodable" in str(info.value)
+    assert "data.on_error=skip" in str(info.value) and "np.str_" not in str(info.value)
     skipping = WindowSource(bad, "train", on_error="skip")
     item = skipping[0]
-    assert item["record"] != bad_record and skipping.skipped == 1
-    assert "skipping window 0" in capsys.readouterr().err
+    assert item["record"] != bad_record and skipping.skipped == 1 and item["skipped"] == 1
+    assert skipping[1]["skipped"] == 1  # window 1 is the bad record's too ...
+    err = capsys.readouterr().err
+    assert err.count(f"skipping record {bad_record}") == 1  # ... but the record is logged once
     cfg = pipeline.PipelineConfig(
         str(bad), batch_size=2, seed=1, on_error="skip", num_epochs=1, shuffle=False
     )
     it = iter(pipeline.make_dataset(cfg, 0, 1))
-    records = [int(r) for b in it for r in b["record"]]
+    batches_ = list(it)
     it.close()
+    records = [int(r) for b in batches_ for r in b["record"]]
     assert bad_record not in records and len(records) == 2 * (len(src) // 2)
+    bad_windows = int(np.sum(src.records == bad_record))
+    assert sum(int(b["skipped"].sum()) for b in batches_) == bad_windows  # what train logs
 
 
 def test_device_put_onto_the_batch_sharding(cache_dir):

@@ -119,8 +119,9 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
     for k in want:
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
     # the metrics log holds each step once, in order
-    steps = [json.loads(x)["step"] for x in (workdir / "metrics.jsonl").read_text().splitlines()]
-    assert steps == list(range(1, 7))
+    records = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == list(range(1, 7))
+    assert all(r["data_skipped_windows"] == 0 for r in records)  # a clean cache skips nothing
     assert list((workdir / "tensorboard").iterdir())
     assert json.loads((workdir / "config.json").read_text())["steps"] == 6
 

@@ -86,7 +86,7 @@ class ScenarioCache:
             data = self.raw(record)
         except Exception as e:  # array_record raises plain RuntimeErrors on corrupt chunks
             raise ScenarioError(
-                where, self.scenario_ids[record], "<record>", f"unreadable: {e}"
+                where, str(self.scenario_ids[record]), "<record>", f"unreadable: {e}"
             ) from e
         scenario, extra = Scenario.split_bytes(data, where=where)
         return scenario.validate(), PreparedMap.from_arrays(extra)
@@ -112,8 +112,10 @@ class WindowSource:
     Deterministic (a fixed table, in build order) and thread-safe (no mutable state but the lazily
     opened, thread-safe ArrayRecord source and a skip counter). `on_error="skip"` replaces a window
     whose record cannot be decoded or validated by the next window of another record (so batches
-    keep their shape and the order stays deterministic), logs the record with its shard and index,
-    and counts it in `skipped` (per worker process); "raise" (the default) raises the ScenarioError.
+    keep their shape and the order stays deterministic), logs each bad record once (per process)
+    with its shard and index, counts the replaced windows in `skipped` (per worker process) and in
+    each item's "skipped" (which travels with the batch to the training loop); "raise" (the
+    default) raises the ScenarioError, naming the record and the `data.on_error=skip` way out.
     """
 
     def __init__(self, directory: str | Path, split: str = "train", on_error: str = "raise"):
@@ -123,6 +125,7 @@ class WindowSource:
             raise CacheError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
         self.on_error = on_error
         self.skipped = 0
+        self._logged: set[int] = set()
         self.cache = ScenarioCache(directory)
         win = pq.read_table(self.cache.directory / "windows.parquet")
         split_col = win.column("split").to_numpy()
@@ -142,19 +145,34 @@ class WindowSource:
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         k = int(i) % len(self)
+        passed = 0
         for _ in range(len(self)):
             record = int(self.records[k])
             try:
                 scenario, plan = self.cache.scenario_and_plan(record)
             except ScenarioError as e:
                 if self.on_error == "raise":
-                    raise
+                    raise ScenarioError(
+                        e.file,
+                        e.record,
+                        e.field,
+                        f"{e.problem} (data.on_error=skip leaves out bad records and counts them)",
+                    ) from e
                 self.skipped += 1
-                print(f"skipping window {k}, record {record} (bad record): {e}", file=sys.stderr)
+                passed += 1
+                if record not in self._logged:
+                    self._logged.add(record)
+                    print(f"skipping record {record} (bad record): {e}", file=sys.stderr)
                 while int(self.records[k]) == record:  # past every window of the bad record
                     k = (k + 1) % len(self)
                 continue
-            return {"scenario": scenario, "t0": int(self.t0[k]), "record": record, "plan": plan}
+            return {
+                "scenario": scenario,
+                "t0": int(self.t0[k]),
+                "record": record,
+                "plan": plan,
+                "skipped": passed,
+            }
         raise CacheError(
             f"{self.cache.directory}: no window of the {self.split!r} split could be read"
         )

@@ -65,7 +65,7 @@ class WindowToSample(grain.transforms.RandomMap):
         rasterizer = getattr(self._local, "rasterizer", None)
         if rasterizer is None:
             rasterizer = self._local.rasterizer = Rasterizer(self.config.raster)
-        return make_sample(
+        sample = make_sample(
             element["scenario"],
             element["t0"],
             element["record"],
@@ -74,6 +74,8 @@ class WindowToSample(grain.transforms.RandomMap):
             prepared=element["plan"],
             rasterizer=rasterizer,
         )
+        sample["skipped"] = np.int32(element.get("skipped", 0))  # bad-record windows passed over
+        return sample
 
     def __getstate__(self) -> dict[str, Any]:
         return {"config": self.config}

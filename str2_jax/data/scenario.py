@@ -113,6 +113,7 @@ class ScenarioError(ValueError):
     """A record that cannot be used, naming the source file, the record and the offending field."""
 
     def __init__(self, file: str, record: str, field: str, problem: str):
+        record = str(record)  # numpy strings would print as np.str_('...')
         self.file, self.record, self.field, self.problem = file, record, field, problem
         super().__init__(f"{file}: record {record!r}: field {field!r}: {problem}")
 
