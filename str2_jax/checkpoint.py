@@ -31,6 +31,46 @@ class CheckpointMismatch(ValueError):
     """A checkpoint whose parameters do not fit the config: names the parameter."""
 
 
+class CheckpointUnreadable(RuntimeError):
+    """A checkpoint that cannot be read (corrupt or truncated files): names the step, the reason
+    and the other steps in the folder."""
+
+
+def steps_on_disk(directory: str | Path) -> list[int]:
+    """The finished checkpoint steps in a checkpoints folder (orbax's numbered folders)."""
+    d = Path(directory)
+    return (
+        sorted(int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit())
+        if d.is_dir()
+        else []
+    )
+
+
+def _unreadable(mngr: ocp.CheckpointManager, step: int, e: Exception) -> CheckpointUnreadable:
+    reason = next((line.strip() for line in str(e).splitlines() if line.strip()), type(e).__name__)
+    others = [s for s in steps_on_disk(mngr.directory) if s != step]
+    return CheckpointUnreadable(
+        f"{mngr.directory}/{step}: cannot be read ({type(e).__name__}: {reason[:200]}); "
+        f"other checkpoints here: {', '.join(map(str, others)) or 'none'}"
+    )
+
+
+def set_aside_after(directory: str | Path, step: int) -> list[Path]:
+    """Renames the checkpoints newer than `step` to `<step>.set-aside` (nothing is deleted), so
+    that a run resumes from `step`; returns the new paths."""
+    moved = []
+    for s in steps_on_disk(directory):
+        if s > step:
+            src = Path(directory) / str(s)
+            dst = src.with_name(f"{s}.set-aside")
+            k = 1
+            while dst.exists():
+                dst, k = src.with_name(f"{s}.set-aside-{k}"), k + 1
+            src.rename(dst)
+            moved.append(dst)
+    return moved
+
+
 class IteratorState:
     """A frozen copy of a grain iterator's state, in the shape grain's CheckpointHandler expects
     (`get_state`/`set_state` of bytes), so an async save writes the state of the moment of `save`."""
@@ -137,19 +177,24 @@ def restore(
 ) -> tuple[dict[str, Any], dict, dict]:
     """(state, iterator state, meta) of checkpoint `step`, with the arrays laid out like
     `like_state` (shapes, dtypes and shardings: the current mesh's)."""
-    check_params(mngr, step, like_state["params"])
-    r = mngr.restore(
-        step,
-        args=ocp.args.Composite(
-            params=ocp.args.StandardRestore(_abstract(like_state["params"])),
-            opt_state=ocp.args.StandardRestore(_abstract(like_state["opt_state"])),
-            train=ocp.args.StandardRestore(
-                _abstract({"step": like_state["step"], "rng": like_state["rng"]})
+    try:
+        check_params(mngr, step, like_state["params"])
+        r = mngr.restore(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(_abstract(like_state["params"])),
+                opt_state=ocp.args.StandardRestore(_abstract(like_state["opt_state"])),
+                train=ocp.args.StandardRestore(
+                    _abstract({"step": like_state["step"], "rng": like_state["rng"]})
+                ),
+                data=grain.checkpoint.CheckpointRestore(IteratorState()),
+                meta=ocp.args.JsonRestore(),
             ),
-            data=grain.checkpoint.CheckpointRestore(IteratorState()),
-            meta=ocp.args.JsonRestore(),
-        ),
-    )
+        )
+    except CheckpointMismatch:
+        raise
+    except Exception as e:  # tensorstore / json / grain errors of a damaged checkpoint
+        raise _unreadable(mngr, step, e) from e
     state = {
         "params": r["params"],
         "opt_state": r["opt_state"],
@@ -161,11 +206,17 @@ def restore(
 
 def restore_params(mngr: ocp.CheckpointManager, step: int, like_params) -> tuple[Any, dict]:
     """Only the parameters (and meta) of checkpoint `step`, laid out like `like_params`."""
-    check_params(mngr, step, like_params)
-    r = mngr.restore(
-        step,
-        args=ocp.args.Composite(
-            params=ocp.args.StandardRestore(_abstract(like_params)), meta=ocp.args.JsonRestore()
-        ),
-    )
+    try:
+        check_params(mngr, step, like_params)
+        r = mngr.restore(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(_abstract(like_params)),
+                meta=ocp.args.JsonRestore(),
+            ),
+        )
+    except CheckpointMismatch:
+        raise
+    except Exception as e:
+        raise _unreadable(mngr, step, e) from e
     return r["params"], r["meta"]

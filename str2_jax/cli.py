@@ -56,6 +56,9 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
     try:
         app.run(main, argv=argv)
     except SystemExit as e:
+        if isinstance(e.code, str):  # SystemExit("error: ..."): bad input, said in one line
+            print(e.code, file=sys.stderr)
+            return EXIT_BAD_INPUT
         if e.code not in (None, 0):
             raise
     return result["code"]

@@ -81,6 +81,8 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
     c.checkpoint.every = 100  # steps (and always at the end)
     c.checkpoint.keep = 3
     c.checkpoint.async_save = True
+    # resume from this step (-1: the latest); newer checkpoints are renamed <step>.set-aside
+    c.checkpoint.restore_step = -1
 
     c.eval = ml_collections.ConfigDict()
     c.eval.every = 0  # steps (0: only at the end; -1: never)

@@ -196,6 +196,10 @@ def main(argv: list[str] | None = None) -> int:
             params, _ = checkpoint.restore_params(mngr, step, like)
         except checkpoint.CheckpointMismatch as e:
             raise SystemExit(f"error: the checkpoint does not match the config: {e}") from e
+        except checkpoint.CheckpointUnreadable as e:
+            raise SystemExit(
+                f"error: {e}; evaluate another with --checkpoint {ckpt_dir}/<step>"
+            ) from None
         cfg.ensure_data(config)
         try:
             WindowSource(cfg.cache_dir(config), FLAGS.split)

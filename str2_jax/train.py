@@ -47,8 +47,17 @@ def init_state(model: str2.ModelConfig, tx, seed: int, mesh) -> dict[str, Any]:
     logical axes; the optimizer moments follow their parameters)."""
     p_sh = jax.tree.map(lambda s: s.sharding, train_like_params(model, seed, mesh))
     params = jax.jit(lambda: str2.init(model, jax.random.key(seed)), out_shardings=p_sh)()
-    opt_state = jax.jit(tx.init)(params)
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    # the moments follow their parameters; optax's scalars (step counts) would land on one device,
+    # which a resumed run (restored onto these shardings) cannot mix with the mesh: replicate them
+    opt_state = jax.tree.map(
+        lambda x: (
+            x
+            if isinstance(x.sharding, jax.sharding.NamedSharding)
+            else jax.device_put(x, replicated)
+        ),
+        jax.jit(tx.init)(params),
+    )
     return {
         "params": params,
         "opt_state": opt_state,
@@ -211,6 +220,16 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
         saved_config.write_text(config.to_json_best_effort(indent=1) + "\n")
     proposals = load_proposals(config, model)
 
+    restore_step = config.checkpoint.restore_step
+    if restore_step >= 0:
+        if restore_step not in checkpoint.steps_on_disk(workdir / "checkpoints"):
+            raise cfg.ConfigError(
+                f"config key 'checkpoint.restore_step': no checkpoint {restore_step} in "
+                f"{workdir / 'checkpoints'} (there: "
+                f"{', '.join(map(str, checkpoint.steps_on_disk(workdir / 'checkpoints'))) or 'none'})"
+            )
+        for moved in checkpoint.set_aside_after(workdir / "checkpoints", restore_step):
+            print(f"set aside {moved} (newer than restore_step {restore_step})", file=sys.stderr)
     mngr = checkpoint.manager(
         workdir / "checkpoints",
         keep=config.checkpoint.keep,
@@ -230,7 +249,19 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
     it = iter(train_ds)
     start = 0
     if latest is not None:
-        state, data_state, _ = checkpoint.restore(mngr, latest, state)
+        try:
+            state, data_state, _ = checkpoint.restore(mngr, latest, state)
+        except checkpoint.CheckpointUnreadable as e:
+            mngr.close()
+            it.close()
+            older = [s for s in checkpoint.steps_on_disk(workdir / "checkpoints") if s < latest]
+            hint = (
+                f"; resume from step {older[-1]} with --config.checkpoint.restore_step={older[-1]}"
+                " (newer checkpoints are kept, renamed <step>.set-aside)"
+                if older
+                else ""
+            )
+            raise cfg.ConfigError(f"{e}{hint}") from None
         it.set_state(data_state)
         start = int(latest)
         print(f"resumed from {workdir}/checkpoints/{latest}", file=sys.stderr)

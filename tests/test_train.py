@@ -393,3 +393,38 @@ def test_schedule_warmup_and_restarts():
     upd, _ = tx.update(zero, state, params)
     assert np.all(np.asarray(upd["bias"]) == 0) and np.all(np.asarray(upd["kernel"]) < 0)
     assert isinstance(tx, optax.GradientTransformation)
+
+
+def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(cache, tmp_path):
+    import ml_collections as mlc
+
+    def config(**kw) -> mlc.ConfigDict:
+        from ml_collections import config_flags
+
+        c = config_flags.config_flags._LoadConfigModule("tiny", TINY).get_config()
+        c.unlock() if hasattr(c, "unlock") else None
+        for k, v in {
+            "data.cache_dir": cache,
+            "data.synthetic_scenarios": 24,
+            "steps": 4,
+            "checkpoint.every": 2,
+            "checkpoint.async_save": False,
+            "eval.every": -1,
+            "log.progress": False,
+            **kw,
+        }.items():
+            section, _, key = k.rpartition(".")
+            (c[section] if section else c)[key] = v
+        return c
+
+    workdir = tmp_path / "damaged"
+    assert train.train(config(), workdir) == 0
+    # damage every array file of step 4's parameters
+    for f in (workdir / "checkpoints" / "4" / "params").rglob("*"):
+        if f.is_file() and f.stat().st_size > 64 and "metadata" not in f.name:
+            f.write_bytes(b"\0" * 16)
+    with pytest.raises(cfg.ConfigError, match=r"/4: cannot be read .*restore_step=2"):
+        train.train(config(steps=6), workdir)
+    assert train.train(config(steps=6, **{"checkpoint.restore_step": 2}), workdir) == 0
+    assert (workdir / "checkpoints" / "4.set-aside").is_dir()  # kept, not deleted
+    assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 6
