@@ -183,3 +183,16 @@ def test_non_positive_loss_and_too_few_points(tmp_path):
         timeout=120,
     )
     assert r.returncode == 2 and "2 points cannot fit the 3 parameters" in r.stderr
+
+
+def test_an_exact_fit_has_no_interval_and_says_so():
+    """2 points, 2 parameters: the fit passes through both; a bootstrap of them would give a
+    zero-width interval, so none is reported, and the reason is."""
+    logN, logL = np.log([1e5, 1e6]), np.log([2.0, 1.0])
+    out = fit.fit_with_intervals(laws.law("L_N"), logN, logN, logL, bootstrap=50)
+    assert "alpha_ci" not in out and out["bootstrap"] == 0
+    assert out["intervals"].startswith("undefined: 2 points for 2 parameters")
+    assert out["alpha"] == pytest.approx(np.log(2) / np.log(10), rel=1e-4)
+    assert fit._with_ci({"alpha": 0.0479123, "alpha_ci": [0.0121, 0.35678]}, "alpha") == (
+        "alpha 0.0479 [0.0121, 0.357]"
+    )

@@ -94,15 +94,36 @@ def _arrays(points, n_count):
 
 
 def fit_with_intervals(
-    lw: laws.Law, logN, logD, logL, bootstrap: int, seed: int = 0, keep_samples: bool = False
+    lw: laws.Law,
+    logN,
+    logD,
+    logL,
+    bootstrap: int,
+    seed: int = 0,
+    keep_samples: bool = False,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Best fit, bootstrap percentile intervals, residual RMS (in log L); `keep_samples` adds the
-    bootstrap fits' raw parameters (`theta_samples`, for prediction bands)."""
+    bootstrap fits' raw parameters (`theta_samples`, for prediction bands).
+
+    With no more points than the law has parameters the fit is exact and a bootstrap of its
+    points cannot measure its uncertainty: the intervals are left out (`intervals` says why)."""
     best = laws.fit(lw, logN, logD, logL)
     samples, thetas = [], []
     rng = np.random.default_rng(seed)
     n = len(logL)
-    for _ in range(bootstrap):
+    identifiable = n > len(lw.params)
+    if not identifiable:
+        bootstrap = 0
+    from tqdm import tqdm
+
+    bar = tqdm(
+        range(bootstrap),
+        desc=f"bootstrap {lw.name}",
+        disable=not progress or not bootstrap,
+        leave=False,
+    )
+    for _ in bar:
         idx = rng.integers(0, n, n)
         if len(np.unique(idx)) < len(lw.params):
             continue  # a resample with too few distinct points cannot identify the law
@@ -118,6 +139,11 @@ def fit_with_intervals(
     resid = lw.log_pred(best.theta, logN, logD) - logL
     out["residual_rms"] = float(np.sqrt(np.mean(resid**2)))
     out["bootstrap"] = len(samples)
+    if not identifiable:
+        out["intervals"] = (
+            f"undefined: {n} points for {len(lw.params)} parameters (an exact fit); "
+            "the law needs more points than parameters"
+        )
     if keep_samples:
         out["theta_samples"] = thetas
     return out
@@ -162,7 +188,9 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
             )
     for name in names:
         lw = laws.law(name, a.with_offset)
-        result = fit_with_intervals(lw, logN, logD, logL, a.bootstrap, a.seed)
+        result = fit_with_intervals(
+            lw, logN, logD, logL, a.bootstrap, a.seed, progress=not getattr(a, "quiet", False)
+        )
         if a.holdout_largest:
             x = logN if a.law != "L_D" else logD
             if a.law == "L_ND":
@@ -249,6 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--at-d", type=float, help="L_N: the runs of this D (default: each N's largest)")
     p.add_argument("--at-n", type=float, help="L_D: the runs of this N (default: the largest)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     try:
         out = run(a)
@@ -259,13 +288,23 @@ def main(argv: list[str] | None = None) -> int:
     Path(a.out).write_text(json.dumps(_finite(out), indent=1, allow_nan=False))
     if a.plot:
         plot(out, a.plot)
-    keys = [k for k in ("alpha", "log10_Nc", "log10_Dc", "E") if k in out]
-    print(
-        f"{a.law}: {out['n_points']} points; "
-        + ", ".join(f"{k} {out[k]:.4g} {out.get(k + '_ci')}" for k in keys)
-        + f" -> {a.out}"
-    )
+    for name, res in (
+        ((a.law, out),) if a.law != "L_ND" else ((n, out[n]) for n in ("kaplan", "chinchilla"))
+    ):
+        shown = ("alpha", "alpha_N", "alpha_D", "beta", "log10_Nc", "log10_Dc", "E", "A", "B")
+        keys = [k for k in shown if k in res]
+        print(f"{name}: {out['n_points']} points; " + ", ".join(_with_ci(res, k) for k in keys))
+        if "intervals" in res:
+            print(f"warning: {name}: 95 % intervals {res['intervals']}", file=sys.stderr)
+    print(f"-> {a.out}")
     return 0
+
+
+def _with_ci(res: dict[str, Any], key: str) -> str:
+    """`alpha 0.0481 [0.00812, 0.391]`: 3 significant digits."""
+    ci = res.get(f"{key}_ci")
+    text = f"{key} {res[key]:.3g}"
+    return text + (f" [{ci[0]:.3g}, {ci[1]:.3g}]" if ci else "")
 
 
 if __name__ == "__main__":
