@@ -159,14 +159,16 @@ class Writer:
             self.tb.close()
 
 
-def check_splits(config: ml_collections.ConfigDict) -> None:
-    """Raises ConfigError unless the cache has training windows, and validation windows when the
-    run evaluates: found before the first step, not at the final evaluation."""
+def check_splits(config: ml_collections.ConfigDict) -> dict[str, int]:
+    """The windows of each split the run needs {split: count}; raises ConfigError unless the
+    cache has training windows, and validation windows when the run evaluates: found before the
+    first step, not at the final evaluation."""
     from str2_jax.data.cache_source import CacheError, WindowSource
 
+    windows = {}
     for split in ("train", "val") if config.eval.every != -1 else ("train",):
         try:
-            WindowSource(cfg.cache_dir(config), split)
+            windows[split] = len(WindowSource(cfg.cache_dir(config), split))
         except CacheError as e:
             hint = (
                 "; the run evaluates on it: rebuild the cache with a larger --val-fraction, "
@@ -175,6 +177,7 @@ def check_splits(config: ml_collections.ConfigDict) -> None:
                 else ""
             )
             raise cfg.ConfigError(f"{e}{hint}") from None
+    return windows
 
 
 class _Stop:
@@ -205,7 +208,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
         raise cfg.ConfigError(f"config section 'mesh': {e}") from e
     cfg.check_batch_split(config, mesh, count)
     cfg.ensure_data(config)
-    check_splits(config)
+    windows = check_splits(config)
     workdir.mkdir(parents=True, exist_ok=True)
     saved_config = workdir / "config.json"
     if saved_config.exists():
@@ -296,7 +299,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
             (workdir / f"eval_{step}.json").write_text(json.dumps(report, indent=1, default=str))
             m, cv = report["model"], report["constant_velocity"]
             line = (
-                f"step {step} val ({m['samples']} samples): loss {report['loss']['total']:.2f}, "
+                f"step {step} val ({m['samples']} of {windows['val']} windows): "
+                f"loss {report['loss']['total']:.2f}, "
                 f"ADE8 {m['ade_8s']:.2f} m, FDE8 {m['fde_8s']:.2f} m, OLS {m['ols']:.3f} "
                 f"(constant velocity: ADE8 {cv['ade_8s']:.2f} m, OLS {cv['ols']:.3f})"
             )
@@ -307,6 +311,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
         from tqdm import tqdm
 
         bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
+        bar.set_postfix_str("compiling")
     code = 0
     step = start
     window_t, window_n = time.perf_counter(), 0
@@ -358,20 +363,28 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
                     bar.set_postfix(loss=f"{loss:.4f}", samples_s=f"{rate:.1f}")
             if bar is not None:
                 bar.update(1)
+                if step == start + 1:  # the first step compiled: restart the rate and the ETA
+                    bar.reset(total=config.steps)
+                    bar.update(step)
             if step % config.checkpoint.every == 0 or step == config.steps or stop.signal:
                 checkpoint.save(mngr, step, state, it.get_state(), meta)
                 last_saved = step
             if stop.signal:
-                print(
-                    f"\nsignal {signal.Signals(stop.signal).name}: saved step {step}, exiting",
-                    file=sys.stderr,
-                )
                 break
             if config.eval.every != -1 and (
                 (config.eval.every > 0 and step % config.eval.every == 0) or step == config.steps
             ):
                 run_eval(step)
-        if primary and code == 0:
+        if bar is not None:
+            bar.close()
+            bar = None
+        if primary and stop.signal:
+            print(
+                f"stopped at step {step} ({signal.Signals(stop.signal).name}), saved; "
+                "rerun the same command to resume",
+                file=sys.stderr,
+            )
+        elif primary and code == 0:
             print(
                 f"done: step {step}, checkpoints in {workdir / 'checkpoints'}, scalars in "
                 f"{workdir / 'metrics.jsonl'} and {workdir / 'tensorboard'}"

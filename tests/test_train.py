@@ -189,10 +189,11 @@ def test_sigterm_saves_and_exits_cleanly(cache, tmp_path):
     log = workdir / "metrics.jsonl"
     wait_for(lambda: log.exists() and len(log.read_text().splitlines()) >= 3, proc)
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=300)
+    out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
-    assert "SIGTERM" in err
     last = json.loads(log.read_text().splitlines()[-1])["step"]
+    assert f"stopped at step {last} (SIGTERM), saved; rerun the same command to resume" in err
+    assert "done:" not in out
     mngr = checkpoint.manager(workdir / "checkpoints", read_only=True)
     assert mngr.latest_step() == last  # saved at the step it stopped on, not at a periodic one
     assert 3 <= last < 500
