@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+import logging as logging_std
 import re
 import sys
 from collections.abc import Callable
+
+
+class _DropNotes(logging_std.Filter):
+    """Drops log records that are notes, not warnings: orbax warns that a manager opened
+    read-only (as `evaluate` does on purpose) is read only."""
+
+    def filter(self, record: logging_std.LogRecord) -> bool:
+        return "is read only" not in record.getMessage()
 
 
 def quiet_logs() -> None:
@@ -12,6 +21,9 @@ def quiet_logs() -> None:
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)
+    handler = logging.get_absl_handler()
+    if not any(isinstance(f, _DropNotes) for f in handler.filters):
+        handler.addFilter(_DropNotes())
 
 
 EXIT_BAD_INPUT = 2
@@ -37,16 +49,19 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
     absl's `app.run` ends in `sys.exit`; a clean exit is caught so the code gets out."""
     from absl import app, flags
 
-    argv = argv or sys.argv
-    try:
-        flags.FLAGS(argv)  # parse once here, where its errors can be said in one line
-        for name in list(flags.FLAGS):
-            value = getattr(flags.FLAGS, name)
-            if type(value).__module__.startswith("ml_collections"):
-                value.get("model_name")  # a config file's load error surfaces on first use
-    except (flags.Error, KeyError, AttributeError, ValueError, TypeError, OSError) as e:
-        print(f"error: {flag_error(e)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    def parse(args: list[str]) -> list[str]:
+        """absl's parse, with a flag or config-file error said in one line (exit 2)."""
+        try:
+            rest = flags.FLAGS(args)
+            for name in list(flags.FLAGS):
+                value = getattr(flags.FLAGS, name)
+                if type(value).__module__.startswith("ml_collections"):
+                    value.get("model_name")  # a config file's load error surfaces on first use
+        except (flags.Error, KeyError, AttributeError, ValueError, TypeError, OSError) as e:
+            print(f"error: {flag_error(e)}", file=sys.stderr)
+            raise SystemExit(EXIT_BAD_INPUT) from None
+        return rest
+
     result = {"code": 0}
 
     def main(_):
@@ -54,10 +69,12 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
         result["code"] = body() or 0
 
     try:
-        app.run(main, argv=argv)
+        app.run(main, argv=argv or sys.argv, flags_parser=parse)
     except SystemExit as e:
         if isinstance(e.code, str):  # SystemExit("error: ..."): bad input, said in one line
             print(e.code, file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if e.code == EXIT_BAD_INPUT:
             return EXIT_BAD_INPUT
         if e.code not in (None, 0):
             raise
