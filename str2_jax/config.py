@@ -62,6 +62,7 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
     c.data.workers = 0  # grain worker processes (0: in the training process)
     c.data.augment = True  # the original's ego-pose perturbation (sample.py)
     c.data.on_error = "raise"  # or "skip" bad records
+    c.data.verify = False  # check every shard's sha256 against the manifest before starting
 
     c.optimizer = ml_collections.ConfigDict()
     c.optimizer.lr = 5e-5  # peak; the original's (HF Trainer default)
@@ -338,3 +339,16 @@ def ensure_data(config: ml_collections.ConfigDict) -> str:
             print(f"building the synthetic cache {directory} ...", file=sys.stderr)
         cache.build(settings, directory, progress=False)
     return str(directory)
+
+
+def verify_data(config: ml_collections.ConfigDict) -> None:
+    """With `data.verify`, checks the cache's shards against the manifest's sha256 (reads every
+    byte: catches damage anywhere, also in a shard's padding); raises ConfigError naming the shard."""
+    if not config.data.verify:
+        return
+    from str2_jax.data.cache_source import CacheError, ScenarioCache
+
+    try:
+        ScenarioCache(cache_dir(config)).verify()
+    except CacheError as e:
+        raise ConfigError(f"data.verify: {e}") from None

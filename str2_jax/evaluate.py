@@ -202,6 +202,10 @@ def main(argv: list[str] | None = None) -> int:
             ) from None
         cfg.ensure_data(config)
         try:
+            cfg.verify_data(config)
+        except cfg.ConfigError as e:
+            raise SystemExit(f"error: {e}") from None
+        try:
             WindowSource(cfg.cache_dir(config), FLAGS.split)
         except Exception as e:
             raise SystemExit(f"error: {e}") from e

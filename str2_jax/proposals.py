@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             trajs, a.k, batch=a.batch, epochs=a.epochs, seed=a.seed, progress=not a.no_progress
         )
     except ValueError as e:
-        print(f"error: {a.cache}: {e}", file=sys.stderr)
+        print(f"error: {e}", file=sys.stderr)
         return 2
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     np.save(a.out, centres)

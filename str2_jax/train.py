@@ -208,6 +208,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
         raise cfg.ConfigError(f"config section 'mesh': {e}") from e
     cfg.check_batch_split(config, mesh, count)
     cfg.ensure_data(config)
+    cfg.verify_data(config)
     windows = check_splits(config)
     workdir.mkdir(parents=True, exist_ok=True)
     saved_config = workdir / "config.json"

@@ -350,6 +350,11 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    except SystemExit as e:  # the checks of the settings: one "error: ..." line
+        if not isinstance(e.code, str):
+            raise
+        print(e.code, file=sys.stderr)
+        return 2
     c = manifest["counts"]
     print(
         f"{a.output}: {c['scenarios']} scenarios ({c['rejected']} rejected), "

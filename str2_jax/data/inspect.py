@@ -12,9 +12,9 @@ import sys
 import numpy as np
 
 from str2_jax.data import raster
-from str2_jax.data.cache_source import WindowSource
+from str2_jax.data.cache_source import CacheError, WindowSource
 from str2_jax.data.sample import SampleConfig, make_sample
-from str2_jax.data.scenario import AgentType, MapType, TrafficLight
+from str2_jax.data.scenario import AgentType, MapType, ScenarioError, TrafficLight
 
 # (distinct channel, RGB colour, opacity), drawn in this order
 _LAYERS = [
@@ -129,15 +129,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--split", default="train")
     p.add_argument("--index", type=int, default=0, help="window index within the split")
     p.add_argument("--out", required=True)
+    p.add_argument("--verify", action="store_true", help="check the shards' sha256 first")
     a = p.parse_args(argv)
-    source = WindowSource(a.cache, a.split)
+    try:
+        source = WindowSource(a.cache, a.split)
+        if a.verify:
+            source.cache.verify()
+    except CacheError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if not 0 <= a.index < len(source):
         print(
             f"error: --index {a.index} is outside the {len(source)} {a.split} windows",
             file=sys.stderr,
         )
         return 2
-    item = source[a.index]
+    try:
+        item = source[a.index]
+    except ScenarioError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     scenario = item["scenario"]
     sample = make_sample(
         scenario, item["t0"], item["record"], SampleConfig(), prepared=item["plan"]
