@@ -269,6 +269,19 @@ def test_config_errors_name_the_key(cache, tmp_path):
     with pytest.raises(cfg.ConfigError, match=r"'val' split has no windows.*eval\.every=-1"):
         train.train(c, tmp_path / "no-val-run")
     assert not (tmp_path / "no-val-run").exists()
+    # data.verify finds damage anywhere in a shard (here its last byte) before anything runs
+    import shutil
+
+    damaged = tmp_path / "damaged-cache"
+    shutil.copytree(cache, damaged)
+    shard = sorted(damaged.glob("*.array_record"))[0]
+    data = bytearray(shard.read_bytes())
+    data[-1] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    c = cfg.base()
+    c.data.source, c.data.cache_dir, c.data.verify = "cache", str(damaged), True
+    with pytest.raises(cfg.ConfigError, match=r"data.verify: .*array_record: contents differ"):
+        cfg.verify_data(c)
     # an evaluation batch the mesh cannot split is refused before anything runs
     c = cfg.base()
     c.eval.batch_size = 12
