@@ -78,7 +78,10 @@ def plot(centres: np.ndarray, path: str | Path, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 8))
+    lateral, longitudinal = -centres[..., 1], centres[..., 0]
+    span = max(np.ptp(lateral), 1.0) / max(np.ptp(longitudinal), 1.0)
+    # a figure shaped like the data, so that the equal-aspect plot fills it
+    fig, ax = plt.subplots(figsize=(float(np.clip(7.0 * span, 2.5, 12.0)) + 1.2, 7.5))
     for c in centres:
         ax.plot(-c[:, 1], c[:, 0], lw=0.6, alpha=0.6)
     ax.set_xlabel("lateral (m, right positive)")

@@ -25,12 +25,12 @@ _LAYERS = [
     (raster.ROAD_TYPES + MapType.ROADBLOCK_CONNECTOR, (0.65, 0.65, 0.72), 0.5),
     (raster.ROAD_TYPES + MapType.INTERSECTION, (0.60, 0.60, 0.68), 0.5),
     (raster.ROUTE, (0.55, 0.85, 0.55), 0.55),
-    (raster.ROAD_TYPES + MapType.CROSSWALK, (1.00, 1.00, 1.00), 0.9),
+    (raster.ROAD_TYPES + MapType.CROSSWALK, (0.10, 0.65, 0.65), 0.9),
     (raster.ROAD_TYPES + MapType.BOUNDARIES, (0.35, 0.35, 0.35), 1.0),
     (raster.ROAD_TYPES + MapType.LANE, (0.25, 0.45, 0.85), 1.0),
     (raster.ROAD_TYPES + MapType.LANE_CONNECTOR, (0.45, 0.30, 0.80), 1.0),
     (raster.ROUTE_LANES, (0.10, 0.60, 0.10), 1.0),
-    (raster.ROAD_TYPES + MapType.STOP_LINE, (0.85, 0.10, 0.10), 1.0),
+    (raster.ROAD_TYPES + MapType.STOP_LINE, (0.55, 0.00, 0.55), 1.0),
     (raster.LIGHTS + TrafficLight.GREEN, (0.00, 0.80, 0.00), 1.0),
     (raster.LIGHTS + TrafficLight.RED, (1.00, 0.00, 0.00), 1.0),
     (raster.LIGHTS + TrafficLight.YELLOW, (1.00, 0.80, 0.00), 1.0),
@@ -45,7 +45,7 @@ _AGENT_COLOURS = {
     AgentType.CONSTRUCTION_ZONE: (0.90, 0.75, 0.00),
     AgentType.GENERIC_STATIC: (0.40, 0.40, 0.40),
 }
-_EGO = (0.85, 0.00, 0.10)
+_EGO = (0.00, 0.00, 0.00)  # black: apart from the red light and the purple stop line
 
 
 def composite(planes: np.ndarray) -> np.ndarray:
@@ -99,6 +99,7 @@ def render(
             past[:, 1],
             "o-",
             color="black",
+            markerfacecolor="white",
             ms=4,
             lw=1,
             label="ego past (-2, -1, -0.5, 0 s)",
