@@ -110,6 +110,10 @@ ROUTE_LANE_TYPES = ("VEHICLE", "BUS")
 
 
 # ---------------------------------------------------------------------- discovery
+# what malformed input (a JSON value of the wrong type, a damaged table) raises deep in a reader
+MALFORMED = (KeyError, TypeError, AttributeError, ValueError, IndexError, pa.ArrowException)
+
+
 def find_inputs(root: str | Path) -> list[Path]:
     """Every forecasting-scenario or sensor-log directory below `root`, sorted."""
     root = Path(root)
@@ -119,15 +123,25 @@ def find_inputs(root: str | Path) -> list[Path]:
 
 
 def read(path: str | Path) -> Scenario:
-    """One Scenario from a forecasting-scenario or sensor-log directory."""
+    """One Scenario from a forecasting-scenario or sensor-log directory; any malformed input is a
+    ScenarioError naming the file (or the directory, when the damage is not tied to one file)."""
     path = Path(path)
     if list(path.glob("scenario_*.parquet")):
-        return read_forecasting(path)
-    if (path / "city_SE3_egovehicle.feather").exists():
-        return read_sensor_log(path)
-    raise ScenarioError(
-        str(path), path.name, "<directory>", "neither an AV2 scenario nor a sensor log"
-    )
+        reader = read_forecasting
+    elif (path / "city_SE3_egovehicle.feather").exists():
+        reader = read_sensor_log
+    else:
+        raise ScenarioError(
+            str(path), path.name, "<directory>", "neither an AV2 scenario nor a sensor log"
+        )
+    try:
+        return reader(path)
+    except ScenarioError:
+        raise
+    except MALFORMED as e:
+        raise ScenarioError(
+            str(path), path.name, "<data>", f"malformed input: {type(e).__name__}: {e}"
+        ) from e
 
 
 # ---------------------------------------------------------------------- forecasting
@@ -458,7 +472,14 @@ def _neighbour(lane: dict, key: str, group: list[str]) -> str | None:
 
 # ---------------------------------------------------------------------- helpers
 def _assemble(agents: Agents, map_file: Path, record: str, md: Metadata, T: int) -> Scenario:
-    map_data, candidates = read_map(map_file, record, md.origin_xy)
+    try:
+        map_data, candidates = read_map(map_file, record, md.origin_xy)
+    except ScenarioError:
+        raise
+    except MALFORMED as e:
+        raise ScenarioError(
+            str(map_file), record, "<map>", f"malformed map: {type(e).__name__}: {e}"
+        ) from e
     e = agents.ego
     xy = np.stack([agents.x[e], agents.y[e]], -1)
     lanes, roadblocks = geometry.derive_route(map_data, xy, agents.yaw[e], candidates)
@@ -479,7 +500,13 @@ def _read_feather(file: Path, record: str) -> pa.Table:
         raise ScenarioError(str(file), record, "<feather>", f"unreadable feather: {e}") from e
 
 
+TEXT_COLUMNS = frozenset(
+    {"track_id", "object_type", "city", "scenario_id", "track_uuid", "category"}
+)
+
+
 def _columns(table: pa.Table, file: Path, record: str, names: list[str]) -> dict[str, np.ndarray]:
+    """The named columns as numpy arrays; every column but TEXT_COLUMNS must hold finite numbers."""
     missing = [n for n in names if n not in table.column_names]
     if missing:
         raise ScenarioError(str(file), record, missing[0], f"missing column (needs {names})")
@@ -488,7 +515,12 @@ def _columns(table: pa.Table, file: Path, record: str, names: list[str]) -> dict
         col = table.column(n)
         if col.null_count:
             raise ScenarioError(str(file), record, n, f"{col.null_count} null values")
-        out[n] = col.to_numpy(zero_copy_only=False)
+        try:
+            out[n] = col.to_numpy(zero_copy_only=False)
+        except pa.ArrowException as e:  # a damaged buffer that the reader did not notice
+            raise ScenarioError(str(file), record, n, f"undecodable column: {e}") from e
+        if n not in TEXT_COLUMNS and out[n].dtype.kind not in "fiub":
+            raise ScenarioError(str(file), record, n, f"expected numbers, got {col.type}")
         if out[n].dtype.kind == "f" and not np.isfinite(out[n]).all():
             raise ScenarioError(str(file), record, n, "non-finite values")
     return out

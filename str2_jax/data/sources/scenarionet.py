@@ -145,8 +145,24 @@ def find_inputs(root: str | Path) -> list[Path]:
 
 
 # ---------------------------------------------------------------------- reader
+# what a malformed (but safely unpickled) structure raises deep in the reader
+MALFORMED = (KeyError, TypeError, AttributeError, ValueError, IndexError)
+
+
 def read(file: str | Path) -> Scenario:
+    """One Scenario from a ScenarioNet pickle; any malformed input is a ScenarioError naming it."""
     file = Path(file)
+    try:
+        return _read(file)
+    except ScenarioError:
+        raise
+    except MALFORMED as e:
+        raise ScenarioError(
+            str(file), file.stem, "<structure>", f"malformed scenario: {type(e).__name__}: {e}"
+        ) from e
+
+
+def _read(file: Path) -> Scenario:
     sd = safe_load(file)
     record = str(sd.get("id", file.stem)) if isinstance(sd, dict) else file.stem
 
