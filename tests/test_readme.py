@@ -1,0 +1,98 @@
+"""Every command in the README's code blocks runs as written, in a fresh folder, so the README
+cannot drift from the code. The commands run in a sandbox with `configs/`, `results/` and
+`tests/` of this checkout, in the README's order (later commands use what earlier ones built),
+with these rewrites to keep them short; each keeps the command's modules, flags and paths:
+
+- `.venv/bin/python` -> this interpreter; the install commands run only their last part;
+- training: 2 steps, one evaluation batch, any ladder size -> ladder-0;
+- evaluate: one batch; proposals: k 8; the sweep: `--backend print`; the fit: 20 bootstrap
+  samples; the world report: 8 scenarios;
+- the placeholder inputs `path/to/argoverse2` and `path/to/scenarionet` -> the real fixtures;
+- `tensorboard` (a server) is only checked to be named with the extra that installs it.
+"""
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = {
+    "path/to/argoverse2": str(ROOT / "tests/fixtures/real/argoverse2"),
+    "path/to/scenarionet": str(ROOT / "tests/fixtures/real/nuscenes-mini-scenarionet"),
+}
+
+
+def readme_commands(text: str) -> list[str]:
+    """The shell commands of every ```bash block, continuation lines joined."""
+    out = []
+    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+        joined = re.sub(r"\\\n\s*", " ", block)
+        for line in joined.splitlines():
+            line = line.split("  #")[0].strip()
+            if line and not line.startswith("#"):
+                out.append(line)
+    return out
+
+
+def rewrite(command: str) -> list[str] | None:
+    """The command as the test runs it (see the module docstring); None: not run."""
+    if "tensorboard --logdir" in command:
+        return None
+    command = command.split("&&")[-1].strip()  # the install's own part is CI's (.ci/run)
+    for placeholder, real in FIXTURES.items():
+        command = command.replace(placeholder, real)
+    args = shlex.split(command)
+    if args[0].endswith("python"):
+        args[0] = sys.executable
+    if "pytest" in args:
+        return None  # the test command itself: what is running now
+    module = args[args.index("-m") + 1] if "-m" in args else ""
+    args = [re.sub(r"ladder\.py:ladder-\d", "ladder.py:ladder-0", a) for a in args]
+    extra = {
+        "str2_jax.train": [
+            "--config.steps=2",
+            "--config.eval.batches=1",
+            "--config.log.progress=false",
+        ],
+        "str2_jax.evaluate": ["--batches", "1"],
+        "str2_jax.scaling.sweep": ["--backend", "print"],
+        "str2_jax.scaling.fit": ["--bootstrap", "20", "--quiet"],
+    }.get(module, [])
+    if module in ("str2_jax.train", "str2_jax.evaluate"):
+        extra += ["--config.data.synthetic_scenarios=200"]
+    if module == "str2_jax.proposals":
+        args[args.index("--k") + 1] = "8"
+    if module == "str2_jax.data.sources.synthetic":
+        args[args.index("--num-scenarios") + 1] = "8"
+    return args + extra
+
+
+def test_the_readme_commands_run_as_written(tmp_path):
+    text = (ROOT / "README.md").read_text()
+    commands = readme_commands(text)
+    assert any("str2_jax.train" in c for c in commands) and len(commands) >= 10
+    assert '.venv/bin/pip install -e ".[tensorboard]"' in text  # how to get the tensorboard command
+    for name in ("configs", "results", "tests"):
+        (tmp_path / name).symlink_to(ROOT / name)
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu"
+    )
+    ran = 0
+    for command in commands:
+        args = rewrite(command)
+        if args is None:
+            continue
+        r = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, f"{command}\n{r.stderr[-3000:]}"
+        ran += 1
+    assert ran >= 10
+
+
+@pytest.mark.parametrize("command", ["python -m a.b --x \\\n   --y 1", "echo hi  # a comment"])
+def test_commands_are_read_whole(command):
+    assert readme_commands(f"```bash\n{command}\n```") in (["python -m a.b --x --y 1"], ["echo hi"])
