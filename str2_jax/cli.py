@@ -65,8 +65,16 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
     result = {"code": 0}
 
     def main(_):
+        from str2_jax.config import ConfigError
+        from str2_jax.data.cache_source import CacheError
+        from str2_jax.data.scenario import ScenarioError
+
         quiet_logs()
-        result["code"] = body() or 0
+        try:
+            result["code"] = body() or 0
+        except (ConfigError, ScenarioError, CacheError) as e:  # bad input, found while running
+            print(f"error: {e}", file=sys.stderr)
+            result["code"] = EXIT_BAD_INPUT
 
     try:
         app.run(main, argv=argv or sys.argv, flags_parser=parse)

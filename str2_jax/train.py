@@ -414,11 +414,7 @@ def main(argv: list[str] | None = None) -> int:
     flags.mark_flags_as_required(["config", "workdir"])
 
     def body() -> int:
-        try:
-            return train(flags.FLAGS.config, flags.FLAGS.workdir)
-        except cfg.ConfigError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        return train(flags.FLAGS.config, flags.FLAGS.workdir)
 
     return cli.run(body, argv)
 
