@@ -55,6 +55,19 @@ def _unreadable(mngr: ocp.CheckpointManager, step: int, e: Exception) -> Checkpo
     )
 
 
+def remove_unfinished(directory: str | Path) -> list[Path]:
+    """Deletes the temporary folders of saves that never completed (a kill during an async
+    write leaves `<step>.orbax-checkpoint-tmp*`). orbax would try to reuse such a folder for the
+    same step and fail; nothing finished is in them. Returns what was removed."""
+    import shutil
+
+    d = Path(directory)
+    stale = sorted(p for p in d.glob("*.orbax-checkpoint-tmp*") if p.is_dir()) if d.is_dir() else []
+    for p in stale:
+        shutil.rmtree(p)
+    return stale
+
+
 def set_aside_after(directory: str | Path, step: int) -> list[Path]:
     """Renames the checkpoints newer than `step` to `<step>.set-aside` (nothing is deleted), so
     that a run resumes from `step`; returns the new paths."""

@@ -234,6 +234,13 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
             )
         for moved in checkpoint.set_aside_after(workdir / "checkpoints", restore_step):
             print(f"set aside {moved} (newer than restore_step {restore_step})", file=sys.stderr)
+    if primary:
+        for stale in checkpoint.remove_unfinished(workdir / "checkpoints"):
+            print(f"removed {stale} (a save interrupted before it completed)", file=sys.stderr)
+    if count > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("str2_jax: checkpoints cleaned")
     mngr = checkpoint.manager(
         workdir / "checkpoints",
         keep=config.checkpoint.keep,

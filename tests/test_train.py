@@ -409,7 +409,7 @@ def test_schedule_warmup_and_restarts():
     assert isinstance(tx, optax.GradientTransformation)
 
 
-def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(cache, tmp_path):
+def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(cache, tmp_path, capsys):
     import ml_collections as mlc
 
     def config(**kw) -> mlc.ConfigDict:
@@ -442,3 +442,14 @@ def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(cache, tm
     assert train.train(config(steps=6, **{"checkpoint.restore_step": 2}), workdir) == 0
     assert (workdir / "checkpoints" / "4.set-aside").is_dir()  # kept, not deleted
     assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 6
+    # a kill during an async save leaves the next step's temporary folder behind; orbax, removing
+    # it while the resumed run saves that step again, can fail the save (seen by
+    # bench/fault_bench.py's sweep kills): the resume removes such folders before anything starts
+    stale = workdir / "checkpoints" / "8.orbax-checkpoint-tmp" / "params.orbax-checkpoint-tmp"
+    stale.mkdir(parents=True)
+    (stale / "junk").write_bytes(b"\0" * 100)
+    capsys.readouterr()
+    assert train.train(config(steps=8), workdir) == 0
+    assert "8.orbax-checkpoint-tmp (a save interrupted before it completed)" in capsys.readouterr().err
+    assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 8
+    assert not list((workdir / "checkpoints").glob("*.orbax-checkpoint-tmp*"))

@@ -53,7 +53,9 @@ def checkpoint_items(workdir: Path, step: int | None = None) -> tuple[int, dict[
     as numpy arrays by path, and the data (iterator state) and meta items as parsed JSON."""
     import jax
     import orbax.checkpoint as ocp
+    from absl import logging
 
+    logging.set_verbosity(logging.ERROR)  # reading items one by one: orbax notes a missing index
     directory = workdir / "checkpoints"
     steps = sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit())
     step = steps[-1] if step is None else step
@@ -183,6 +185,7 @@ def sweep_kills(cache: str, workdir: Path, delays_s: list[float]) -> list[str]:
     """A 2-point sweep uninterrupted and again with SIGKILLs at `delays_s`, then to the end;
     returns the run ids whose results differ (val_loss, the steps and the status)."""
     results = {}
+    workdir.mkdir(parents=True, exist_ok=True)
     for name, delays in (("ref", []), ("killed", delays_s)):
         config = workdir / f"{name}.py"
         config.write_text(
