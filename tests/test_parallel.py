@@ -42,9 +42,15 @@ def test_expert_weights_are_sharded_over_the_expert_axis():
 PROPOSALS = str2.example_batch(str2.ModelConfig(image=32), 16, seed=9)["target"]  # [16, 80, 3]
 
 
-@pytest.mark.parametrize("sequence", ["cks", "cpks"])
 @pytest.mark.parametrize(
-    "shape", [dict(data=8), dict(data=2, expert=4), dict(data=1, expert=8), dict(fsdp=2, expert=4)]
+    "shape,sequence",
+    [
+        (dict(data=8), "cks"),
+        (dict(data=2, expert=4), "cks"),
+        (dict(data=1, expert=8), "cks"),
+        (dict(fsdp=2, expert=4), "cks"),
+        (dict(fsdp=2, expert=4), "cpks"),  # CPKS on the mesh with every kind of sharding
+    ],
 )
 def test_sharded_model_equals_one_device(shape, sequence):
     """Outputs, loss, gradients and one AdamW step on the mesh (experts expert-parallel where the

@@ -4,7 +4,7 @@ cannot drift from the code. The commands run in a sandbox with `configs/`, `resu
 with these rewrites to keep them short; each keeps the command's modules, flags and paths:
 
 - `.venv/bin/python` -> this interpreter; the install commands run only their last part;
-- training: 2 steps, one evaluation batch, any ladder size -> ladder-0;
+- training: 1 step and no evaluation (evaluate runs next), any ladder size -> ladder-0;
 - evaluate: one batch; proposals: k 8; the sweep: `--backend print`; the fit: 20 bootstrap
   samples; the world report: 8 scenarios;
 - the placeholder inputs `path/to/argoverse2` and `path/to/scenarionet` -> the real fixtures;
@@ -33,7 +33,7 @@ def readme_commands(text: str) -> list[str]:
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
         joined = re.sub(r"\\\n\s*", " ", block)
         for line in joined.splitlines():
-            line = line.split("  #")[0].strip()
+            line = " ".join(line.split("  #")[0].split())
             if line and not line.startswith("#"):
                 out.append(line)
     return out

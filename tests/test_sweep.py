@@ -122,7 +122,7 @@ def test_micro_sweep_resumes(tmp_path):
 def test_a_sweep_of_a_capacity_moe_is_refused():
     import pytest
 
-    from str2_jax import sweep
+    from str2_jax.scaling import sweep
 
     c = sweep.base()
     c.train_config = str(ROOT / "configs" / "ladder.py")

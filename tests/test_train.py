@@ -21,6 +21,9 @@ from str2_jax import config as cfg
 from str2_jax.data.cache_source import WindowSource
 from str2_jax.model import str2
 
+sys.path.insert(0, str(Path(__file__).parent / "helpers"))
+import faults
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "configs" / "tiny.py")
 
@@ -98,10 +101,12 @@ def wait_for(pred, proc, timeout=300):
 
 
 def test_resume_after_sigkill_is_exact(cache, tmp_path):
+    """SIGKILL once checkpoint 2 exists (somewhere in steps 3-4, an async save of 4 among the
+    moments), resume: every item of the final checkpoint (parameters, optimizer state, step, rng,
+    the data iterator's state, meta) equals an uninterrupted run's, bit for bit. bench/
+    fault_bench.py does this at 20 moments drawn from a seed."""
     ref = run(tmp_path / "ref", cache)
     assert ref.returncode == 0, ref.stderr
-    want, step = final_params(tmp_path / "ref")
-    assert step == 6
 
     workdir = tmp_path / "killed"
     cmd = cli("str2_jax.train", "--config", TINY, "--workdir", str(workdir), *overrides(cache))
@@ -114,10 +119,16 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
     again = run(workdir, cache)
     assert again.returncode == 0, again.stderr
     assert "resumed from" in again.stderr
-    got, step = final_params(workdir)
-    assert step == 6
-    for k in want:
-        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    (step_ref, want), (step, got) = (
+        faults.checkpoint_items(tmp_path / "ref"),
+        faults.checkpoint_items(workdir),
+    )
+    assert step_ref == step == 6
+    assert faults.differences(want, got) == []
+    assert (
+        len([k for k in got if k.startswith("opt_state")]) > 10
+        and "data/process_0-of-1.json" in got
+    )
     # the metrics log holds each step once, in order
     records = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == list(range(1, 7))
@@ -325,7 +336,7 @@ def test_config_arguments_and_model_names_are_checked():
         cfg.parse_arg("depth=3", size="a")
     c = cfg.base("ladder-2")
     c.model_name = "moe-1b"  # a name that does not describe the model section
-    with pytest.raises(cfg.ConfigError, match="model_name 'moe-1b' does not describe"):
+    with pytest.raises(cfg.ConfigError, match="'model_name': 'moe-1b' does not describe"):
         cfg.validate(c)
     c.model_name = "custom"
     cfg.validate(c)
@@ -439,17 +450,17 @@ def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(cache, tm
             f.write_bytes(b"\0" * 16)
     with pytest.raises(cfg.ConfigError, match=r"/4: cannot be read .*restore_step=2"):
         train.train(config(steps=6), workdir)
-    assert train.train(config(steps=6, **{"checkpoint.restore_step": 2}), workdir) == 0
-    assert (workdir / "checkpoints" / "4.set-aside").is_dir()  # kept, not deleted
-    assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 6
     # a kill during an async save leaves the next step's temporary folder behind; orbax, removing
     # it while the resumed run saves that step again, can fail the save (seen by
     # bench/fault_bench.py's sweep kills): the resume removes such folders before anything starts
-    stale = workdir / "checkpoints" / "8.orbax-checkpoint-tmp" / "params.orbax-checkpoint-tmp"
+    stale = workdir / "checkpoints" / "3.orbax-checkpoint-tmp" / "params.orbax-checkpoint-tmp"
     stale.mkdir(parents=True)
     (stale / "junk").write_bytes(b"\0" * 100)
     capsys.readouterr()
-    assert train.train(config(steps=8), workdir) == 0
-    assert "8.orbax-checkpoint-tmp (a save interrupted before it completed)" in capsys.readouterr().err
-    assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 8
+    assert train.train(config(steps=6, **{"checkpoint.restore_step": 2}), workdir) == 0
+    assert (
+        "3.orbax-checkpoint-tmp (a save interrupted before it completed)" in capsys.readouterr().err
+    )
+    assert (workdir / "checkpoints" / "4.set-aside").is_dir()  # kept, not deleted
+    assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 6
     assert not list((workdir / "checkpoints").glob("*.orbax-checkpoint-tmp*"))
