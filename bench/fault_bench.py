@@ -50,40 +50,46 @@ def main() -> None:
     c.data.cache_dir, c.data.synthetic_scenarios = str(work / "cache"), 24
     cache = cfg.ensure_data(c)
 
+    # every section draws its delays even when skipped (a count of 0), so the others stay the same
     t = time.perf_counter()
     delays = sorted(rng.uniform(4.0, 20.0, a.kills).round(2).tolist())
-    diff = faults.train_kills(cache, work / "train", delays, steps=24)
-    print(
-        f"\n1. training killed {a.kills} times at {delays} s: "
-        f"{'no difference' if not diff else diff} ({time.perf_counter() - t:.0f} s)"
-    )
+    if a.kills:
+        diff = faults.train_kills(cache, work / "train", delays, steps=24)
+        print(
+            f"\n1. training killed {a.kills} times at {delays} s: "
+            f"{'no difference' if not diff else diff} ({time.perf_counter() - t:.0f} s)"
+        )
 
     t = time.perf_counter()
     delays = sorted(rng.uniform(1.0, 4.0, a.cache_kills).round(2).tolist())
-    diff = faults.cache_kills(work / "cache-kills", delays, scenarios=300)
-    print(
-        f"2. cache build killed {a.cache_kills} times at {delays} s: "
-        f"{'same bytes' if not diff else diff} ({time.perf_counter() - t:.0f} s)"
-    )
+    if a.cache_kills:
+        diff = faults.cache_kills(work / "cache-kills", delays, scenarios=300)
+        print(
+            f"2. cache build killed {a.cache_kills} times at {delays} s: "
+            f"{'same bytes' if not diff else diff} ({time.perf_counter() - t:.0f} s)"
+        )
 
     t = time.perf_counter()
     delays = sorted(rng.uniform(8.0, 30.0, a.sweep_kills).round(2).tolist())
-    diff = faults.sweep_kills(cache, work / "sweep", delays)
-    print(
-        f"3. sweep killed {a.sweep_kills} times at {delays} s: "
-        f"{'same results' if not diff else diff} ({time.perf_counter() - t:.0f} s)"
-    )
+    if a.sweep_kills:
+        diff = faults.sweep_kills(cache, work / "sweep", delays)
+        print(
+            f"3. sweep killed {a.sweep_kills} times at {delays} s: "
+            f"{'same results' if not diff else diff} ({time.perf_counter() - t:.0f} s)"
+        )
 
-    t = time.perf_counter()
-    counts, rows = fuzz.run(a.seed, a.fuzz_per_target, work / "fuzz")
-    print(f"4. fuzzer: {len(rows)} cases ({time.perf_counter() - t:.0f} s)")
-    targets = sorted({k[0] for k in counts})
-    print(f"   {'target':<42}" + "".join(f"{o:>15}" for o in fuzz.OUTCOMES))
-    for target in targets:
-        print(f"   {target:<42}" + "".join(f"{counts[(target, o)]:>15}" for o in fuzz.OUTCOMES))
-    for row in rows:
-        if row[2] not in ("valid", "error"):
-            print("   DEFECT", row)
+    if a.fuzz_per_target:
+        t = time.perf_counter()
+        counts, rows = fuzz.run(a.seed, a.fuzz_per_target, work / "fuzz")
+        print(f"4. fuzzer: {len(rows)} cases ({time.perf_counter() - t:.0f} s)")
+        targets = sorted({k[0] for k in counts})
+        print(f"   {'target':<42}" + "".join(f"{o:>15}" for o in fuzz.OUTCOMES))
+        for target in targets:
+            row = "".join(f"{counts[(target, o)]:>15}" for o in fuzz.OUTCOMES)
+            print(f"   {target:<42}" + row)
+        for row in rows:
+            if row[2] not in ("valid", "error"):
+                print("   DEFECT", row)
 
     if a.disk_full:
         print("5. disk full:", json.dumps(faults.disk_full(cache, work / "tmpfs")))

@@ -36,6 +36,20 @@ class CheckpointUnreadable(RuntimeError):
     and the other steps in the folder."""
 
 
+def failure_reason(e: BaseException) -> str:
+    """One line for a failed save: the OS error when there is one (orbax and TensorStore wrap it
+    in long messages), else the first line."""
+    text = str(e)
+    for needle in ("No space left on device", "Disk quota exceeded", "Read-only file system"):
+        if needle in text:
+            return needle
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    return next((line.strip() for line in text.splitlines() if line.strip()), type(e).__name__)[
+        :200
+    ]
+
+
 def steps_on_disk(directory: str | Path) -> list[int]:
     """The finished checkpoint steps in a checkpoints folder (orbax's numbered folders)."""
     d = Path(directory)

@@ -20,6 +20,8 @@ eval_<step>.json (the full evaluation reports), profile/ (when profiling was ask
 from __future__ import annotations
 
 import json
+import logging
+import os
 import signal
 import sys
 import time
@@ -39,6 +41,7 @@ from str2_jax.evaluate import Evaluator, load_proposals, model_inputs, summary, 
 from str2_jax.model import counting, str2
 
 EXIT_NOT_FINITE = 3
+EXIT_SAVE_FAILED = 1  # the environment (a full disk, a lost mount), not the input
 
 
 # ---------------------------------------------------------------------- state and step
@@ -321,68 +324,77 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
         bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
         bar.set_postfix_str("compiling")
     code = 0
+    save_error: Exception | None = None
     step = start
     window_t, window_n = time.perf_counter(), 0
     skipped = 0  # windows replaced because their record was bad (data.on_error=skip), this run
     last_saved = latest
     profiling = False
     try:
-        while step < config.steps:
-            if config.profile.start >= 0 and step == config.profile.start and primary:
-                jax.profiler.start_trace(str(workdir / "profile"))
-                profiling = True
-            t0 = time.perf_counter()
-            host = next(it)
-            t_data = time.perf_counter() - t0
-            skipped += int(np.sum(host.get("skipped", 0)))
-            state, scalars = step_fn(state, model_inputs(host, b_sh), proposals)
-            step += 1
-            loss, gnorm = float(scalars["total"]), float(scalars["grad_norm"])
-            if not (np.isfinite(loss) and np.isfinite(gnorm)):
-                print(
-                    f"\nerror: step {step}: the loss ({loss}) or gradient norm ({gnorm}) is not finite; "
-                    f"stopping without saving. The last good checkpoint is "
-                    f"{workdir / 'checkpoints' / str(last_saved) if last_saved is not None else 'none'}.",
-                    file=sys.stderr,
-                )
-                code = EXIT_NOT_FINITE
-                break
-            if profiling and step >= config.profile.start + config.profile.steps:
-                jax.profiler.stop_trace()
-                profiling = False
-            window_n += 1
-            if step % config.log.every == 0 or step == config.steps:
-                dt = (time.perf_counter() - window_t) / window_n
-                rate = config.batch_size / dt
-                writer.write(
-                    step,
-                    "train",
-                    {
-                        **{k: v for k, v in scalars.items()},
-                        "samples_per_s": rate,
-                        "step_time_s": dt,
-                        "data_time_s": t_data,
-                        "model_flops_per_s": rate * flops,
-                        "data_skipped_windows": skipped,
-                    },
-                )
-                window_t, window_n = time.perf_counter(), 0
+        try:
+            while step < config.steps:
+                if config.profile.start >= 0 and step == config.profile.start and primary:
+                    jax.profiler.start_trace(str(workdir / "profile"))
+                    profiling = True
+                t0 = time.perf_counter()
+                host = next(it)
+                t_data = time.perf_counter() - t0
+                skipped += int(np.sum(host.get("skipped", 0)))
+                state, scalars = step_fn(state, model_inputs(host, b_sh), proposals)
+                step += 1
+                loss, gnorm = float(scalars["total"]), float(scalars["grad_norm"])
+                if not (np.isfinite(loss) and np.isfinite(gnorm)):
+                    print(
+                        f"\nerror: step {step}: the loss ({loss}) or gradient norm ({gnorm}) is not finite; "
+                        f"stopping without saving. The last good checkpoint is "
+                        f"{workdir / 'checkpoints' / str(last_saved) if last_saved is not None else 'none'}.",
+                        file=sys.stderr,
+                    )
+                    code = EXIT_NOT_FINITE
+                    break
+                if profiling and step >= config.profile.start + config.profile.steps:
+                    jax.profiler.stop_trace()
+                    profiling = False
+                window_n += 1
+                if step % config.log.every == 0 or step == config.steps:
+                    dt = (time.perf_counter() - window_t) / window_n
+                    rate = config.batch_size / dt
+                    writer.write(
+                        step,
+                        "train",
+                        {
+                            **{k: v for k, v in scalars.items()},
+                            "samples_per_s": rate,
+                            "step_time_s": dt,
+                            "data_time_s": t_data,
+                            "model_flops_per_s": rate * flops,
+                            "data_skipped_windows": skipped,
+                        },
+                    )
+                    window_t, window_n = time.perf_counter(), 0
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{loss:.4f}", samples_s=f"{rate:.1f}")
                 if bar is not None:
-                    bar.set_postfix(loss=f"{loss:.4f}", samples_s=f"{rate:.1f}")
-            if bar is not None:
-                bar.update(1)
-                if step == start + 1:  # the first step compiled: restart the rate and the ETA
-                    bar.reset(total=config.steps)
-                    bar.update(step)
-            if step % config.checkpoint.every == 0 or step == config.steps or stop.signal:
-                checkpoint.save(mngr, step, state, it.get_state(), meta)
-                last_saved = step
-            if stop.signal:
-                break
-            if config.eval.every != -1 and (
-                (config.eval.every > 0 and step % config.eval.every == 0) or step == config.steps
-            ):
-                run_eval(step)
+                    bar.update(1)
+                    if step == start + 1:  # the first step compiled: restart the rate and the ETA
+                        bar.reset(total=config.steps)
+                        bar.update(step)
+                if step % config.checkpoint.every == 0 or step == config.steps or stop.signal:
+                    try:  # an async save's failure surfaces here, at the next save
+                        checkpoint.save(mngr, step, state, it.get_state(), meta)
+                    except Exception as e:  # orbax wraps the OS error in its own types
+                        save_error, code = e, EXIT_SAVE_FAILED
+                        break
+                    last_saved = step
+                if stop.signal:
+                    break
+                if config.eval.every != -1 and (
+                    (config.eval.every > 0 and step % config.eval.every == 0)
+                    or step == config.steps
+                ):
+                    run_eval(step)
+        except OSError as e:  # the metrics or an evaluation report: the workdir's disk
+            save_error, code = e, EXIT_SAVE_FAILED
         if bar is not None:
             bar.close()
             bar = None
@@ -402,11 +414,25 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
             jax.profiler.stop_trace()
         if bar is not None:
             bar.close()
-        mngr.wait_until_finished()
-        mngr.close()
-        writer.close()
+        try:
+            mngr.wait_until_finished()
+            mngr.close()
+            writer.close()
+        except Exception as e:
+            save_error, code = save_error or e, EXIT_SAVE_FAILED
         if hasattr(it, "close"):
             it.close()
+    if save_error is not None and primary:
+        # orbax's writer threads keep logging the same failure: the line below must be the last
+        logging.getLogger().setLevel(logging.CRITICAL)
+        done = checkpoint.steps_on_disk(workdir / "checkpoints")
+        print(
+            f"error: writing to {workdir} failed ({checkpoint.failure_reason(save_error)}); the "
+            f"last complete checkpoint is "
+            f"{workdir / 'checkpoints' / str(done[-1]) if done else 'none'}; "
+            "make room and rerun the same command to resume from it",
+            file=sys.stderr,
+        )
     return code
 
 
@@ -421,7 +447,14 @@ def main(argv: list[str] | None = None) -> int:
     flags.mark_flags_as_required(["config", "workdir"])
 
     def body() -> int:
-        return train(flags.FLAGS.config, flags.FLAGS.workdir)
+        code = train(flags.FLAGS.config, flags.FLAGS.workdir)
+        if code == EXIT_SAVE_FAILED:
+            # the failed save's coroutines print tracebacks when the interpreter tears them down,
+            # after the error line; the last complete checkpoint is on disk, so leave now
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+        return code
 
     return cli.run(body, argv)
 

@@ -303,3 +303,19 @@ def test_truncated_pickle(tmp_path):
     with pytest.raises(ScenarioError, match="unreadable pickle"):
         scenarionet.read(f)
     assert os.path.exists(f)
+
+
+@pytest.mark.parametrize("protocol", [4, 5])
+def test_pickle_with_a_memo_slot_far_ahead_is_refused_before_unpickling(tmp_path, protocol):
+    """A flipped bit that turns a float into bytes can make the C unpickler read
+    `LONG_BINPUT 1149583431` and allocate a memo table of gigabytes (a fuzzer hang): refused from
+    the opcodes, while honest pickles still load (protocol 5 writes arrays through _frombuffer)."""
+    sd = _scene_dict()
+    good = tmp_path / "good.pkl"
+    good.write_bytes(pickle.dumps(sd, protocol=protocol))
+    assert scenarionet.safe_load(good).keys() == sd.keys()
+    scenarionet.read(good).validate()
+    bomb = tmp_path / "bomb.pkl"
+    bomb.write_bytes(b"\x80\x02]r" + (1149583431).to_bytes(4, "little") + b".")  # [] put 1.1e9
+    with pytest.raises(ScenarioError, match="memo slot 1149583431 at byte 3, after 0 objects"):
+        scenarionet.read(bomb)

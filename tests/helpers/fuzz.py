@@ -207,14 +207,10 @@ def _pickle_damage(rng: np.random.Generator, sd: dict) -> str:
 # ---------------------------------------------------------------------- cases
 def cases(seed: int, per_target: int) -> Iterator[Case]:
     """`per_target` cases for each of the 5 targets, drawn from `seed`."""
-    rng = np.random.default_rng(seed)
+    makers = (_forecasting_case, _sensor_case, _map_case, _pickle_case, _record_case)
     for i in range(per_target):
-        r = np.random.default_rng(rng.integers(2**63))
-        yield _forecasting_case(r, i)
-        yield _sensor_case(r, i)
-        yield _map_case(r, i)
-        yield _pickle_case(r, i)
-        yield _record_case(r, i)
+        for j, make in enumerate(makers):  # each case its own generator: reproducible alone
+            yield make(np.random.default_rng([seed, i, j]), i)
 
 
 def _copy(src: Path, workdir: Path) -> Path:

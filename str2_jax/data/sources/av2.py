@@ -156,6 +156,7 @@ def read_forecasting(directory: str | Path) -> Scenario:
     record = file.stem.removeprefix("scenario_")
     try:
         table = pq.read_table(file)
+        table.validate(full=True)  # as _read_feather: damaged buffers must not reach numpy
     except (pa.ArrowException, OSError) as e:
         raise ScenarioError(str(file), record, "<parquet>", f"unreadable parquet: {e}") from e
     cols = _columns(
@@ -495,7 +496,11 @@ def _assemble(agents: Agents, map_file: Path, record: str, md: Metadata, T: int)
 
 def _read_feather(file: Path, record: str) -> pa.Table:
     try:
-        return feather.read_table(file)
+        table = feather.read_table(file)
+        # a damaged offset buffer reads without complaint and crashes the process on use
+        # (found by the fuzzer): check every buffer first
+        table.validate(full=True)
+        return table
     except (pa.ArrowException, OSError) as e:
         raise ScenarioError(str(file), record, "<feather>", f"unreadable feather: {e}") from e
 

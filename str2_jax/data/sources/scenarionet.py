@@ -24,7 +24,9 @@ Mapping to the Scenario record:
 from __future__ import annotations
 
 import collections
+import io
 import pickle
+import pickletools
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +89,9 @@ _ALLOWED = {
     ("numpy._core.multiarray", "_reconstruct"): ("numpy._core.multiarray", "_reconstruct"),
     ("numpy.core.multiarray", "scalar"): ("numpy._core.multiarray", "scalar"),
     ("numpy._core.multiarray", "scalar"): ("numpy._core.multiarray", "scalar"),
+    # protocol 5 (pickle.HIGHEST_PROTOCOL) writes arrays through frombuffer + reshape
+    ("numpy.core.numeric", "_frombuffer"): ("numpy._core.numeric", "_frombuffer"),
+    ("numpy._core.numeric", "_frombuffer"): ("numpy._core.numeric", "_frombuffer"),
     ("numpy", "ndarray"): ("numpy", "ndarray"),
     ("numpy", "dtype"): ("numpy", "dtype"),
     ("collections", "defaultdict"): ("collections", "defaultdict"),
@@ -119,17 +124,43 @@ class _RestrictedUnpickler(pickle.Unpickler):
         if mod == "builtins":
             return {"set": set, "frozenset": frozenset, "list": list, "dict": dict}[attr]
         import numpy._core.multiarray as multiarray
+        import numpy._core.numeric as numeric
 
-        return {"_reconstruct": multiarray._reconstruct, "scalar": multiarray.scalar}.get(
-            attr, getattr(np, attr, None)
-        )
+        known = {
+            "_reconstruct": multiarray._reconstruct,
+            "scalar": multiarray.scalar,
+            "_frombuffer": numeric._frombuffer,
+        }
+        return known.get(attr, getattr(np, attr, None))
+
+
+_MEMO_STORES = {"MEMOIZE", "PUT", "BINPUT", "LONG_BINPUT"}
+
+
+def _check_opcodes(data: bytes, where: str) -> None:
+    """Walks the pickle's opcodes before anything is built: unknown opcodes are refused, and so
+    are memo slots beyond the objects stored so far. pickle writes them in sequence; a damaged
+    `LONG_BINPUT 1149583431` would make the C unpickler allocate a 9 GB memo table (found by
+    the fuzzer as a hang)."""
+    stored = 0
+    for op, arg, pos in pickletools.genops(data):
+        if op.name in _MEMO_STORES:
+            if op.name != "MEMOIZE" and arg > stored:
+                raise ScenarioError(
+                    where,
+                    Path(where).stem,
+                    "<pickle>",
+                    f"damaged pickle: memo slot {arg} at byte {pos}, after {stored} objects",
+                )
+            stored += 1
 
 
 def safe_load(file: str | Path) -> Any:
     """Unpickles `file` allowing only dict/list/set containers and numpy arrays/scalars/dtypes."""
     try:
-        with open(file, "rb") as f:
-            return _RestrictedUnpickler(f, str(file)).load()
+        data = Path(file).read_bytes()
+        _check_opcodes(data, str(file))
+        return _RestrictedUnpickler(io.BytesIO(data), str(file)).load()
     except ScenarioError:
         raise
     except Exception as e:  # truncated or corrupt pickles raise many types
