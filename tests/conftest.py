@@ -1,11 +1,21 @@
 """Every test sees 8 fake CPU devices; XLA_FLAGS must be set before jax is first imported."""
 
 import os
+import tempfile
 
+# XLA's LLVM optimisation off: the suite is dominated by compiling small programs, which this
+# makes about 1.6x faster (its runs are short); every comparison is made within one setting
 os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+    os.environ.get("XLA_FLAGS", "")
+    + " --xla_backend_optimization_level=0 --xla_force_host_platform_device_count=8"
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite compiles the same tiny model in many processes (train, sweep and README runs): XLA's
+# persistent cache, inherited by every subprocess, compiles each program once per machine.
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR",
+    os.path.join(tempfile.gettempdir(), f"str2_jax-tests-xla-cache-{os.getuid()}"),
+)
 
 from pathlib import Path
 

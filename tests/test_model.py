@@ -309,8 +309,7 @@ def test_blockwise_causal_attention_equals_dense(T):
 
     (v_ref, g_ref), (v, g) = run(None), run(64)
     np.testing.assert_allclose(v, v_ref, rtol=1e-5)
-    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert_trees_close(g, g_ref, rtol=1e-4)  # blocks sum the softmax in another order
     y_ref, _ = attention.apply(p, x, block=None)
     y, _ = attention.apply(p, x, block=64)
     np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-6)

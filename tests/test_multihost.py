@@ -1,7 +1,6 @@
 """Real processes on localhost: 2 processes x 4 CPU devices train like 1 process x 8 devices."""
 
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -14,15 +13,11 @@ from str2_jax import parallel
 SCRIPT = Path(__file__).parent / "helpers" / "multihost_train.py"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_two_processes_train_like_one(tmp_path):
-    """3 AdamW steps of an expert-parallel model on a (data=2, expert=4) mesh: the parameters agree
-    within f32 tolerance (not bit for bit: gloo's cross-process sums add in another order)."""
+    """3 AdamW steps of an expert-parallel model on a (data=2, expert=4) mesh, as 2 processes x 4
+    devices started by launch/local.sh (with the STR2_* variables parallel.initialize reads) and as
+    1 process x 8 devices: the parameters agree within f32 tolerance (not bit for bit: gloo's
+    cross-process sums add in another order)."""
     ref = tmp_path / "ref.npz"
     subprocess.run(
         [sys.executable, str(SCRIPT), "--devices", "8", "--out", str(ref)],
@@ -30,32 +25,15 @@ def test_two_processes_train_like_one(tmp_path):
         timeout=300,
         capture_output=True,
     )
-    port = _free_port()
+    launcher = Path(__file__).parents[1] / "launch" / "local.sh"
     out = tmp_path / "mp.npz"
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                str(SCRIPT),
-                "--devices",
-                "4",
-                "--coordinator",
-                f"127.0.0.1:{port}",
-                "--num-processes",
-                "2",
-                "--process-id",
-                str(i),
-                "--out",
-                str(out),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for i in range(2)
-    ]
-    logs = [p.communicate(timeout=300)[0] for p in procs]
-    assert all(p.returncode == 0 for p in procs), "\n".join(logs)[-3000:]
+    env = {**os.environ, "STR2_LOG_DIR": str(tmp_path)}
+    r = subprocess.run(
+        ["bash", str(launcher), "2", sys.executable, str(SCRIPT), "--devices", "4", "--out", str(out)],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    logs = [(tmp_path / f"process-{i}.log").read_text() for i in range(2)]
+    assert r.returncode == 0, "\n".join(logs)[-3000:]
     assert "process 0/2" in logs[0] and "process 1/2" in logs[1]
     a, b = np.load(ref), np.load(out)
     assert a.files == b.files and len(a.files) > 50
@@ -73,17 +51,3 @@ def test_single_process_needs_no_initialization(monkeypatch):
     for var in ("STR2_COORDINATOR", "STR2_NUM_PROCESSES", "STR2_PROCESS_ID", "SLURM_NTASKS"):
         monkeypatch.delenv(var, raising=False)
     assert parallel.initialize() == (0, 1)
-
-
-def test_local_launcher_runs_a_two_process_job(tmp_path):
-    """launch/local.sh starts the processes with the STR2_* variables parallel.initialize reads."""
-    launcher = Path(__file__).parents[1] / "launch" / "local.sh"
-    out = tmp_path / "mp.npz"
-    env = {**os.environ, "STR2_LOG_DIR": str(tmp_path)}
-    r = subprocess.run(
-        ["bash", str(launcher), "2", sys.executable, str(SCRIPT), "--devices", "4", "--out", str(out)],
-        env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    logs = "".join((tmp_path / f"process-{i}.log").read_text() for i in range(2))
-    assert r.returncode == 0, logs[-3000:]
-    assert "process 0/2" in logs and "process 1/2" in logs and out.exists()

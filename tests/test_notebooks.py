@@ -1,12 +1,16 @@
 """The notebooks run end to end (nbclient) on small fixtures, and their .ipynb pairs match the
 jupytext py:percent sources, so neither can rot."""
 
+import sys
 from pathlib import Path
 
 import jupytext
 import nbformat
 import pytest
 from nbclient import NotebookClient
+
+sys.path.insert(0, str(Path(__file__).parent / "helpers"))
+import faults
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
@@ -28,7 +32,7 @@ def test_notebook_runs_and_is_paired(name, monkeypatch):
     )
     monkeypatch.setenv("STR2_BOOTSTRAP", "20")
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    monkeypatch.setenv("XLA_FLAGS", faults.xla_flags(1))
     client = NotebookClient(
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}
     )

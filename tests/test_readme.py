@@ -11,7 +11,6 @@ with these rewrites to keep them short; each keeps the command's modules, flags 
 - `tensorboard` (a server) is only checked to be named with the extra that installs it.
 """
 
-import os
 import re
 import shlex
 import subprocess
@@ -19,6 +18,9 @@ import sys
 from pathlib import Path
 
 import pytest
+
+sys.path.insert(0, str(Path(__file__).parent / "helpers"))
+import faults
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = {
@@ -55,8 +57,8 @@ def rewrite(command: str) -> list[str] | None:
     args = [re.sub(r"ladder\.py:ladder-\d", "ladder.py:ladder-0", a) for a in args]
     extra = {
         "str2_jax.train": [
-            "--config.steps=2",
-            "--config.eval.batches=1",
+            "--config.steps=1",
+            "--config.eval.every=-1",
             "--config.log.progress=false",
         ],
         "str2_jax.evaluate": ["--batches", "1"],
@@ -79,9 +81,7 @@ def test_the_readme_commands_run_as_written(tmp_path):
     assert '.venv/bin/pip install -e ".[tensorboard]"' in text  # how to get the tensorboard command
     for name in ("configs", "results", "tests"):
         (tmp_path / name).symlink_to(ROOT / name)
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu"
-    )
+    env = faults.env(1)
     ran = 0
     for command in commands:
         args = rewrite(command)

@@ -11,6 +11,9 @@ from pathlib import Path
 
 from str2_jax import config as cfg
 
+sys.path.insert(0, str(Path(__file__).parent / "helpers"))
+import faults
+
 ROOT = Path(__file__).resolve().parents[1]
 
 SWEEP = """
@@ -46,9 +49,7 @@ def test_micro_sweep_resumes(tmp_path):
             cache=c.data.cache_dir,
         )
     )
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu"
-    )
+    env = faults.env(1)
     cmd = [sys.executable, "-m", "str2_jax.scaling.sweep", "--config", str(sweep_file)]
     printed = subprocess.run(
         [*cmd, "--backend", "print"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120

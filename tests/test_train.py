@@ -2,7 +2,6 @@
 restoring onto another mesh, gradient accumulation, the schedule."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -26,6 +25,9 @@ import faults
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "configs" / "tiny.py")
+# a schedule that does not depend on `steps`: every tiny run below compiles the same train step,
+# which XLA's persistent cache (conftest) then compiles once for all of them
+SAME_PROGRAM = {"optimizer.warmup_steps": 0, "optimizer.restart_period": 1000}
 
 
 @pytest.fixture(scope="module")
@@ -46,16 +48,14 @@ def overrides(cache: str, **kw) -> list[str]:
         "eval.every": -1,
         "log.every": 1,
         "log.progress": False,
+        **SAME_PROGRAM,
     }
     base.update(kw)
     return [f"--config.{k}={v}" for k, v in base.items()]
 
 
 def env() -> dict:
-    e = dict(os.environ)
-    e["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
-    e["JAX_PLATFORMS"] = "cpu"
-    return e
+    return faults.env(1)
 
 
 def cli(module: str, *args) -> list[str]:
@@ -420,7 +420,13 @@ def test_schedule_warmup_and_restarts():
     assert isinstance(tx, optax.GradientTransformation)
 
 
-def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(cache, tmp_path, capsys):
+def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(
+    cache, tmp_path, capsys, monkeypatch
+):
+    """Then a save that fails (a full disk) ends the run with exit 1 and names the last complete
+    checkpoint (bench/fault_bench.py --disk-full does it on a real full tmpfs)."""
+    import errno
+
     import ml_collections as mlc
 
     def config(**kw) -> mlc.ConfigDict:
@@ -436,6 +442,7 @@ def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(cache, tm
             "checkpoint.async_save": False,
             "eval.every": -1,
             "log.progress": False,
+            **SAME_PROGRAM,
             **kw,
         }.items():
             section, _, key = k.rpartition(".")
@@ -464,3 +471,20 @@ def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(cache, tm
     assert (workdir / "checkpoints" / "4.set-aside").is_dir()  # kept, not deleted
     assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 6
     assert not list((workdir / "checkpoints").glob("*.orbax-checkpoint-tmp*"))
+
+    save = checkpoint.save
+
+    def full_disk_at_8(mngr, step, *args):
+        if step == 8:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return save(mngr, step, *args)
+
+    monkeypatch.setattr(checkpoint, "save", full_disk_at_8)
+    assert train.train(config(steps=10), workdir) == train.EXIT_SAVE_FAILED
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last == (
+        f"error: writing to {workdir} failed (No space left on device); the last complete "
+        f"checkpoint is {workdir / 'checkpoints' / '6'}; make room and rerun the same command "
+        "to resume from it"
+    )
+    assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 6

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,11 +19,18 @@ ROOT = Path(__file__).resolve().parents[2]
 TINY = str(ROOT / "configs" / "tiny.py")
 
 
+def xla_flags(devices: int) -> str:
+    """The inherited XLA_FLAGS (the suite's compile settings, conftest.py) with `devices` fake CPU
+    devices."""
+    kept = re.sub(
+        r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", "")
+    )
+    return f"{' '.join(kept.split())} --xla_force_host_platform_device_count={devices}".strip()
+
+
 def env(devices: int = 1) -> dict:
-    e = dict(os.environ)
-    e["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-    e["JAX_PLATFORMS"] = "cpu"
-    return e
+    """The environment of a subprocess that runs on `devices` CPU devices."""
+    return {**os.environ, "XLA_FLAGS": xla_flags(devices), "JAX_PLATFORMS": "cpu"}
 
 
 def train_cmd(workdir: Path, cache: str, steps: int = 8, every: int = 2, **kw) -> list[str]:

@@ -17,7 +17,10 @@ p.add_argument("--num-processes", type=int)
 p.add_argument("--process-id", type=int)
 p.add_argument("--out", required=True)
 a = p.parse_args()
-os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={a.devices}"
+os.environ["XLA_FLAGS"] = " ".join(  # keep the suite's other XLA flags
+    [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    + [f"--xla_force_host_platform_device_count={a.devices}"]
+)
 os.environ["JAX_PLATFORMS"] = "cpu"
 
 import functools  # noqa: E402
