@@ -10,6 +10,8 @@ os.environ["XLA_FLAGS"] = (
     + " --xla_backend_optimization_level=0 --xla_force_host_platform_device_count=8"
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# `-n 2` runs two workers on two cores: one BLAS thread each, not two that fight over them
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # The suite compiles the same tiny model in many processes (train, sweep and README runs): XLA's
 # persistent cache, inherited by every subprocess, compiles each program once per machine.
 os.environ.setdefault(

@@ -196,3 +196,25 @@ def test_an_exact_fit_has_no_interval_and_says_so():
     assert fit._with_ci({"alpha": 0.0479123, "alpha_ci": [0.0121, 0.35678]}, "alpha") == (
         "alpha 0.0479 [0.0121, 0.357]"
     )
+
+
+@pytest.mark.parametrize(
+    "name, offset, theta",
+    [
+        ("L_N", False, [7.0, 0.3]),
+        ("L_D", True, [4.0, 0.2, -1.0]),
+        ("kaplan", False, [7.0, 4.0, 0.3, 0.2]),
+        ("chinchilla", False, [-1.0, 3.0, 2.0, 0.35, 0.3]),
+    ],
+)
+def test_law_gradients_equal_finite_differences(name, offset, theta):
+    lw = laws.law(name, offset=offset)
+    logN, logD = np.log(np.geomspace(1e3, 1e7, 6)), np.log(np.geomspace(1e2, 1e5, 6))
+    theta = np.asarray(theta)
+    numeric = np.stack(
+        [
+            (lw.log_pred(theta + h, logN, logD) - lw.log_pred(theta - h, logN, logD)) / 2e-6
+            for h in np.eye(len(theta)) * 1e-6
+        ]
+    )
+    np.testing.assert_allclose(lw.jac(theta, logN, logD), numeric, rtol=1e-5, atol=1e-7)

@@ -19,7 +19,8 @@ from collections.abc import Callable
 
 import numpy as np
 from scipy.optimize import minimize
-from scipy.special import logsumexp
+from scipy.special import expit, logsumexp, softmax
+from threadpoolctl import threadpool_limits
 
 HUBER_DELTA = 1e-3
 
@@ -33,6 +34,9 @@ class Law:
     natural: Callable[[np.ndarray], dict[str, float]]  # theta -> reported parameter values
     inits: Callable[[np.ndarray, np.ndarray, np.ndarray], list[np.ndarray]]  # grid of starts
     bounds: tuple[tuple[float | None, float | None], ...]
+    # (theta, logN, logD) -> d log L / d theta, [len(theta), n]: L-BFGS-B gets exact gradients
+    # (finite differences cost len(theta) + 1 evaluations per step and stall near the optimum)
+    jac: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
 def _single(var: str, offset: bool) -> Law:
@@ -46,6 +50,14 @@ def _single(var: str, offset: bool) -> Law:
         if not offset:
             return power
         return np.logaddexp(power, theta[2])
+
+    def jac(theta, logN, logD):
+        lever = theta[0] - x_of(logN, logD)
+        d_power = [np.full_like(lever, theta[1]), lever]  # d power / d (log Xc, alpha)
+        if not offset:
+            return np.stack(d_power)
+        w = expit(theta[1] * lever - theta[2])  # the power term's share of L
+        return np.stack([w * d_power[0], w * d_power[1], 1.0 - w])
 
     def natural(theta):
         out = {
@@ -73,7 +85,7 @@ def _single(var: str, offset: bool) -> Law:
 
     params = (f"{var}c", "alpha") + (("E",) if offset else ())
     bounds = ((None, None), (1e-4, 5.0)) + (((None, None),) if offset else ())
-    return Law(f"L_{var}" + ("+E" if offset else ""), params, log_pred, natural, inits, bounds)
+    return Law(f"L_{var}" + ("+E" if offset else ""), params, log_pred, natural, inits, bounds, jac)
 
 
 def _kaplan() -> Law:
@@ -82,6 +94,12 @@ def _kaplan() -> Law:
     def log_pred(theta, logN, logD):
         lNc, lDc, aN, aD = theta
         return aD * np.logaddexp((aN / aD) * (lNc - logN), lDc - logD)
+
+    def jac(theta, logN, logD):
+        lNc, lDc, aN, aD = theta
+        u, v = (aN / aD) * (lNc - logN), lDc - logD
+        w = expit(u - v)  # the N term's share inside the bracket
+        return np.stack([aN * w, aD * (1.0 - w), w * (lNc - logN), np.logaddexp(u, v) - w * u])
 
     def natural(theta):
         return {
@@ -108,6 +126,7 @@ def _kaplan() -> Law:
         natural,
         inits,
         ((None, None), (None, None), (1e-4, 5.0), (1e-4, 5.0)),
+        jac,
     )
 
 
@@ -119,6 +138,12 @@ def _chinchilla() -> Law:
         e, a, b, alpha, beta = theta
         terms = np.stack(np.broadcast_arrays(e, a - alpha * logN, b - beta * logD), axis=0)
         return logsumexp(terms, axis=0)
+
+    def jac(theta, logN, logD):
+        e, a, b, alpha, beta = theta
+        terms = np.stack(np.broadcast_arrays(e, a - alpha * logN, b - beta * logD), axis=0)
+        p = softmax(terms, axis=0)  # each term's share of L
+        return np.stack([p[0], p[1], p[2], -p[1] * logN, -p[2] * logD])
 
     def natural(theta):
         return {
@@ -145,6 +170,7 @@ def _chinchilla() -> Law:
         natural,
         inits,
         ((None, None), (None, None), (None, None), (1e-4, 5.0), (1e-4, 5.0)),
+        jac,
     )
 
 
@@ -189,25 +215,31 @@ def fit(
     scale = 1.0 / (len(logL) * HUBER_DELTA**2)
 
     def objective(theta):
-        return float(huber(lw.log_pred(theta, logN, logD) - logL).sum() * scale)
+        r = lw.log_pred(theta, logN, logD) - logL
+        grad = lw.jac(theta, logN, logD) @ np.clip(r, -HUBER_DELTA, HUBER_DELTA)  # Huber'(r)
+        return float(huber(r).sum() * scale), grad * scale
 
     def run(start):
         return minimize(
             objective,
             start,
+            jac=True,
             method="L-BFGS-B",
             bounds=lw.bounds,
             options={"maxiter": 5000, "ftol": 1e-14, "gtol": 1e-10},
         )
 
-    best = min(
-        (run(s) for s in (starts if starts is not None else lw.inits(logN, logD, logL))),
-        key=lambda r: r.fun,
-    )
-    if not check:
-        return Fit(np.asarray(best.x), float(best.fun), bool(best.success))
-    # convergence check: a restart from the optimum must not find anything lower
-    again = run(best.x)
+    # L-BFGS-B's vectors have a handful of entries: a multi-threaded BLAS spends 10x the fit's
+    # time waking its threads (measured: 40 bootstrap fits of L_N, 5.5 s -> 0.5 s on one thread)
+    with threadpool_limits(limits=1, user_api="blas"):
+        best = min(
+            (run(s) for s in (starts if starts is not None else lw.inits(logN, logD, logL))),
+            key=lambda r: r.fun,
+        )
+        if not check:
+            return Fit(np.asarray(best.x), float(best.fun), bool(best.success))
+        # convergence check: a restart from the optimum must not find anything lower
+        again = run(best.x)
     converged = bool(best.fun - again.fun <= 1e-8 * max(1.0, abs(best.fun)))
     if again.fun < best.fun:
         best = again
