@@ -1,4 +1,5 @@
-"""What the absl-flag CLIs (train, evaluate, sweep) share."""
+"""What the CLIs share: one `error:` line and exit code 2 for bad input (the traceback too with
+`--verbose`), and for the absl-flag CLIs (train, evaluate, sweep) the flag parsing."""
 
 from __future__ import annotations
 
@@ -27,6 +28,19 @@ def quiet_logs() -> None:
 
 
 EXIT_BAD_INPUT = 2
+VERBOSE_HELP = "with an error, print its traceback too"
+
+
+def bad_input(e: BaseException | str, verbose: bool = False, hint: str = "") -> int:
+    """Says a bad-input error as one `error:` line (and `hint` on a second), after its traceback
+    when `verbose`; returns EXIT_BAD_INPUT. A SystemExit(str) already carries its "error: ..."."""
+    import traceback
+
+    if verbose and isinstance(e, BaseException):
+        traceback.print_exception(e.__cause__ or e.__context__ or e, file=sys.stderr)
+    text = e.code if isinstance(e, SystemExit) else f"error: {e}"
+    print(text + (f"\n{hint}" if hint else ""), file=sys.stderr)
+    return EXIT_BAD_INPUT
 
 
 def flag_error(e: BaseException) -> str:
@@ -48,6 +62,9 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
     A flag or config-file error is one `error:` line and exit code 2, before anything runs.
     absl's `app.run` ends in `sys.exit`; a clean exit is caught so the code gets out."""
     from absl import app, flags
+
+    if "verbose" not in flags.FLAGS:
+        flags.DEFINE_bool("verbose", False, VERBOSE_HELP)
 
     def parse(args: list[str]) -> list[str]:
         """absl's parse, with a flag or config-file error said in one line (exit 2)."""
@@ -73,8 +90,11 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
         try:
             result["code"] = body() or 0
         except (ConfigError, ScenarioError, CacheError) as e:  # bad input, found while running
-            print(f"error: {e}", file=sys.stderr)
-            result["code"] = EXIT_BAD_INPUT
+            result["code"] = bad_input(e, flags.FLAGS.verbose)
+        except SystemExit as e:
+            if not isinstance(e.code, str):
+                raise
+            result["code"] = bad_input(e, flags.FLAGS.verbose)
 
     try:
         app.run(main, argv=argv or sys.argv, flags_parser=parse)

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import ml_collections
 import numpy as np
 from jax.experimental import multihost_utils
 
@@ -30,13 +29,7 @@ from str2_jax import checkpoint, cli, metrics, parallel
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
 from str2_jax.model import str2
-
-MODEL_KEYS = ("raster_high", "raster_low", "ego_past", "target", "target_valid")
-
-
-def model_inputs(batch: dict[str, np.ndarray], sharding) -> dict[str, jax.Array]:
-    """The model's arrays of a host batch, as global arrays on the mesh."""
-    return pipeline.device_put_batch({k: batch[k] for k in MODEL_KEYS}, sharding)
+from str2_jax.proposals import load_proposals
 
 
 def _pad(batch: dict[str, np.ndarray], size: int) -> tuple[dict[str, np.ndarray], int]:
@@ -89,7 +82,7 @@ class Evaluator:
         n = 0
         for batch in batches:
             batch, real = _pad(batch, self.batch_size)
-            x = model_inputs(batch, self.sharding)
+            x = pipeline.model_inputs(batch, self.sharding)
             out = self._generate(params, x, self.proposals)
             parts = self._loss(params, x, self.proposals)
             losses.append({k: float(v) for k, v in parts.items() if np.ndim(v) == 0})
@@ -130,23 +123,6 @@ def summary(report: dict[str, Any]) -> dict[str, float]:
         out[f"val/{k}"] = m[k]
         out[f"val/cv_{k}"] = cv[k]
     return out
-
-
-def load_proposals(config: ml_collections.ConfigDict, model: str2.ModelConfig):
-    """The CPKS proposals [K, 80, 3] float32 (None for CKS); errors name the file."""
-    if model.sequence != "cpks":
-        return None
-    path = Path(config.proposals_path)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"{path}: proposals file not found (make it with python -m str2_jax.proposals)"
-        )
-    props = np.load(path, allow_pickle=False)
-    if props.shape != (model.proposals, str2.FUTURE, 3):
-        raise ValueError(
-            f"{path}: proposals of shape {props.shape}, the model wants {(model.proposals, str2.FUTURE, 3)}"
-        )
-    return jax.numpy.asarray(props, jax.numpy.float32)
 
 
 def _checkpoint_dir(path: Path) -> tuple[Path, int | None]:
@@ -191,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg.check_batch_split(config, mesh, jax.process_count())
         except (ValueError, cfg.ConfigError) as e:
             raise SystemExit(f"error: {e}") from e
-        like = train_like_params(model, config.seed, mesh)
+        like = str2.abstract_params(model, mesh)
         try:
             params, _ = checkpoint.restore_params(mngr, step, like)
         except checkpoint.CheckpointMismatch as e:
@@ -231,15 +207,6 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     return cli.run(body, argv)
-
-
-def train_like_params(model: str2.ModelConfig, seed: int, mesh):
-    """ShapeDtypeStructs of the parameters, sharded over `mesh` by their logical axes."""
-    shapes = jax.eval_shape(lambda: str2.init(model, jax.random.key(seed)))
-    shardings = parallel.param_shardings(str2.logical_axes(model), shapes, mesh)
-    return jax.tree.map(
-        lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings
-    )
 
 
 if __name__ == "__main__":

@@ -14,8 +14,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from sklearn.cluster import MiniBatchKMeans
 
+from str2_jax import cli
 from str2_jax.data.cache_source import WindowSource
 from str2_jax.data.sample import logged_future
 
@@ -53,6 +53,8 @@ def kmeans(
     if n < k:
         raise ValueError(f"{n} trajectories cannot make {k} clusters (need at least k)")
     x = trajectories.reshape(n, -1).astype(np.float64)
+    from sklearn.cluster import MiniBatchKMeans  # only here: train imports load_proposals
+
     model = MiniBatchKMeans(n_clusters=k, batch_size=batch, random_state=seed, n_init=3)
     rng = np.random.default_rng(seed)
     chunks = []
@@ -93,6 +95,28 @@ def plot(centres: np.ndarray, path: str | Path, title: str = "") -> None:
     plt.close(fig)
 
 
+def load_proposals(config, model):
+    """The CPKS proposals [K, 80, 3] float32 of a run config's `proposals_path` for `model` (a
+    ModelConfig; None for CKS); errors name the file."""
+    import jax
+
+    from str2_jax.model.config import FUTURE
+
+    if model.sequence != "cpks":
+        return None
+    path = Path(config.proposals_path)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{path}: proposals file not found (make it with python -m str2_jax.proposals)"
+        )
+    props = np.load(path, allow_pickle=False)
+    if props.shape != (model.proposals, FUTURE, 3):
+        raise ValueError(
+            f"{path}: proposals of shape {props.shape}, the model wants {(model.proposals, FUTURE, 3)}"
+        )
+    return jax.numpy.asarray(props, jax.numpy.float32)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m str2_jax.proposals", description=__doc__.split("\n\n")[0]
@@ -105,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help=".npy file of the centres [K, 80, 3]")
     p.add_argument("--plot", help="also draw the centres into this PNG")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--verbose", action="store_true", help=cli.VERBOSE_HELP)
     a = p.parse_args(argv)
     try:
         trajs = futures(a.cache, progress=not a.no_progress)
@@ -112,8 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             trajs, a.k, batch=a.batch, epochs=a.epochs, seed=a.seed, progress=not a.no_progress
         )
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.bad_input(e, a.verbose)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     np.save(a.out, centres)
     if a.plot:

@@ -1,9 +1,14 @@
 """Training: `python -m str2_jax.train --config configs/X.py [--config.key=value ...] --workdir DIR`.
 
-The loop, per step: the next host batch from the grain pipeline -> global arrays on the mesh ->
-one jitted `train_step` (donating the state) -> scalars to the progress bar, TensorBoard and
-`metrics.jsonl` every `log.every` steps -> a checkpoint every `checkpoint.every` steps and at the
-end -> an evaluation on the validation split every `eval.every` steps and at the end.
+`train` is `setup` (every check on the input, before anything is written), `restore_or_init`,
+`loop` and the teardown (the last asynchronous save lands). The loop, per step: the next host batch
+from the grain pipeline -> global arrays on the mesh -> one jitted `train_step` (donating the
+state), dispatched without waiting -> the previous step's scalars: its finiteness flag (computed on
+the device) every step, the rest to the progress bar, TensorBoard and `metrics.jsonl` every
+`log.every` steps -> a checkpoint every `checkpoint.every` steps and at the end, once its step was
+seen finite -> an evaluation on the validation split every `eval.every` steps and at the end.
+Reading the scalars one step late lets the host fetch and transfer the next batch while the device
+computes (as MaxText's metric logger does).
 
 Run the same command again and it resumes from the latest checkpoint in `WORKDIR/checkpoints`:
 parameters, optimizer state, step, rng and the data iterator come back, so it continues with the
@@ -19,6 +24,7 @@ eval_<step>.json (the full evaluation reports), profile/ (when profiling was ask
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -37,8 +43,10 @@ import optax
 from str2_jax import checkpoint, cli, optim, parallel
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
-from str2_jax.evaluate import Evaluator, load_proposals, model_inputs, summary, train_like_params
+from str2_jax.data.pipeline import model_inputs
+from str2_jax.evaluate import Evaluator, summary
 from str2_jax.model import counting, str2
+from str2_jax.proposals import load_proposals
 
 EXIT_NOT_FINITE = 3
 EXIT_SAVE_FAILED = 1  # the environment (a full disk, a lost mount), not the input
@@ -48,7 +56,7 @@ EXIT_SAVE_FAILED = 1  # the environment (a full disk, a lost mount), not the inp
 def init_state(model: str2.ModelConfig, tx, seed: int, mesh) -> dict[str, Any]:
     """{"params", "opt_state", "step", "rng"}, each array laid out on `mesh` (params by their
     logical axes; the optimizer moments follow their parameters)."""
-    p_sh = jax.tree.map(lambda s: s.sharding, train_like_params(model, seed, mesh))
+    p_sh = jax.tree.map(lambda s: s.sharding, str2.abstract_params(model, mesh))
     params = jax.jit(lambda: str2.init(model, jax.random.key(seed)), out_shardings=p_sh)()
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     # the moments follow their parameters; optax's scalars (step counts) would land on one device,
@@ -110,7 +118,13 @@ def make_train_step(model: str2.ModelConfig, tx, lr_schedule, mesh, accumulation
             "step": state["step"] + 1,
             "rng": state["rng"],
         }
-        scalars = {**aux, "grad_norm": optax.global_norm(grads), "lr": lr_schedule(state["step"])}
+        gnorm = optax.tree.norm(grads)
+        scalars = {
+            **aux,
+            "grad_norm": gnorm,
+            "lr": lr_schedule(state["step"]),
+            "finite": jnp.isfinite(aux["total"]) & jnp.isfinite(gnorm),  # read every step
+        }
         return new, scalars
 
     return parallel.on_mesh(jax.jit(step, donate_argnums=0), mesh)
@@ -197,13 +211,36 @@ class _Stop:
         self.signal = signum
 
 
-# ---------------------------------------------------------------------- main
-def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
-    """Runs (or resumes) the training of `config` in `workdir`; returns the exit code."""
+# ---------------------------------------------------------------------- the run
+@dataclasses.dataclass
+class Run:
+    """What `setup` resolves before anything is trained: the checks are done, the workdir exists."""
+
+    config: ml_collections.ConfigDict
+    workdir: Path
+    process: tuple[int, int]  # (index, count)
+    model: str2.ModelConfig
+    mesh: jax.sharding.Mesh
+    windows: dict[str, int]  # the windows of each split the run reads
+    proposals: jax.Array | None
+    mngr: Any  # orbax CheckpointManager of workdir/checkpoints
+
+    @property
+    def primary(self) -> bool:
+        return self.process[0] == 0
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.workdir / "checkpoints"
+
+
+def setup(config: ml_collections.ConfigDict, workdir: str | Path) -> Run:
+    """Every check that can fail on the input, before the workdir is written: the config, the
+    mesh, the batch split, the data; then the workdir, its config.json and its checkpoints folder
+    (a `restore_step` sets newer steps aside; unfinished saves are removed)."""
     cfg.validate(config)
     workdir = Path(workdir)
     index, count = parallel.initialize()
-    primary = index == 0
     model = cfg.model_config(config)
     try:
         mesh = parallel.make_mesh(cfg.mesh_config(config))
@@ -223,217 +260,286 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
                     f"error: {workdir} holds a run of another model (model.{k} was {before.get(k)!r}, now {v!r}); "
                     "use a new --workdir"
                 )
-    if primary:
+    if index == 0:
         saved_config.write_text(config.to_json_best_effort(indent=1) + "\n")
     proposals = load_proposals(config, model)
 
+    folder = workdir / "checkpoints"
     restore_step = config.checkpoint.restore_step
     if restore_step >= 0:
-        if restore_step not in checkpoint.steps_on_disk(workdir / "checkpoints"):
+        if restore_step not in checkpoint.steps_on_disk(folder):
             raise cfg.ConfigError(
-                f"config key 'checkpoint.restore_step': no checkpoint {restore_step} in "
-                f"{workdir / 'checkpoints'} (there: "
-                f"{', '.join(map(str, checkpoint.steps_on_disk(workdir / 'checkpoints'))) or 'none'})"
+                f"config key 'checkpoint.restore_step': no checkpoint {restore_step} in {folder} "
+                f"(there: {', '.join(map(str, checkpoint.steps_on_disk(folder))) or 'none'})"
             )
-        for moved in checkpoint.set_aside_after(workdir / "checkpoints", restore_step):
+        for moved in checkpoint.set_aside_after(folder, restore_step):
             print(f"set aside {moved} (newer than restore_step {restore_step})", file=sys.stderr)
-    if primary:
-        for stale in checkpoint.remove_unfinished(workdir / "checkpoints"):
+    if index == 0:
+        for stale in checkpoint.remove_unfinished(folder):
             print(f"removed {stale} (a save interrupted before it completed)", file=sys.stderr)
     if count > 1:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices("str2_jax: checkpoints cleaned")
     mngr = checkpoint.manager(
-        workdir / "checkpoints",
-        keep=config.checkpoint.keep,
-        async_save=config.checkpoint.async_save,
+        folder, keep=config.checkpoint.keep, async_save=config.checkpoint.async_save
     )
-    latest = mngr.latest_step()
-    if latest is not None and latest >= config.steps:
-        print(f"{workdir}: already trained to step {latest} of {config.steps}", file=sys.stderr)
-        mngr.close()
-        return 0
-    tx = optim.make(config.optimizer, config.steps)
-    lr = optim.schedule(config.optimizer, config.steps)
-    state = init_state(model, tx, config.seed, mesh)
+    return Run(config, workdir, (index, count), model, mesh, windows, proposals, mngr)
+
+
+def restore_or_init(run: Run, tx) -> tuple[dict[str, Any], Any, int]:
+    """(state, train iterator, first step): the latest checkpoint's state and iterator position,
+    or a fresh state at step 0. A checkpoint that cannot be read is named, with the older steps."""
+    config = run.config
+    state = init_state(run.model, tx, config.seed, run.mesh)
     train_ds = pipeline.make_dataset(
-        cfg.pipeline_config(config, "train", config.batch_size, count), index, count
+        cfg.pipeline_config(config, "train", config.batch_size, run.process[1]), *run.process
     )
     it = iter(train_ds)
-    start = 0
-    if latest is not None:
-        try:
-            state, data_state, _ = checkpoint.restore(mngr, latest, state)
-        except checkpoint.CheckpointUnreadable as e:
-            mngr.close()
-            it.close()
-            older = [s for s in checkpoint.steps_on_disk(workdir / "checkpoints") if s < latest]
-            hint = (
-                f"; resume from step {older[-1]} with --config.checkpoint.restore_step={older[-1]}"
-                " (newer checkpoints are kept, renamed <step>.set-aside)"
-                if older
-                else ""
-            )
-            raise cfg.ConfigError(f"{e}{hint}") from None
-        it.set_state(data_state)
-        start = int(latest)
-        print(f"resumed from {workdir}/checkpoints/{latest}", file=sys.stderr)
-    meta = {"model": config.model.to_dict(), "model_name": config.model_name}
-
-    b_sh = parallel.batch_sharding(mesh)
-    step_fn = make_train_step(model, tx, lr, mesh, config.optimizer.accumulation)
-    evaluator = Evaluator(model, mesh, b_sh, config.eval.batch_size, proposals)
-    writer = Writer(workdir, config.log.tensorboard, start, enabled=primary)
-    stop = _Stop()
-    n = counting.counts(model)
-    flops = counting.flops_per_sample(model)["forward_backward"]
-    if primary:
-        print(
-            f"{config.model_name}: {n['total'] / 1e6:.2f}M parameters ({n['active'] / 1e6:.2f}M active), "
-            f"{model.seq_len} tokens, batch {config.batch_size}, {config.steps} steps, "
-            f"mesh {dict(mesh.shape)}, data {cfg.cache_dir(config)}",
-            file=sys.stderr,
+    latest = run.mngr.latest_step()
+    if latest is None:
+        return state, it, 0
+    try:
+        state, data_state, _ = checkpoint.restore(run.mngr, latest, state)
+    except checkpoint.CheckpointUnreadable as e:
+        run.mngr.close()
+        it.close()
+        older = [s for s in checkpoint.steps_on_disk(run.checkpoints) if s < latest]
+        hint = (
+            f"; resume from step {older[-1]} with --config.checkpoint.restore_step={older[-1]}"
+            " (newer checkpoints are kept, renamed <step>.set-aside)"
+            if older
+            else ""
         )
+        raise cfg.ConfigError(f"{e}{hint}") from None
+    it.set_state(data_state)
+    print(f"resumed from {run.checkpoints / str(latest)}", file=sys.stderr)
+    return state, it, int(latest)
 
-    def run_eval(step: int) -> None:
-        val = iter(
-            pipeline.make_dataset(
-                cfg.pipeline_config(config, "val", config.eval.batch_size, count), index, count
-            )
-        )
-        report = evaluator(state["params"], val, config.eval.ols_rate, config.eval.batches)
-        if hasattr(val, "close"):
-            val.close()
-        writer.write(step, "eval", summary(report))
-        if primary:
-            (workdir / f"eval_{step}.json").write_text(json.dumps(report, indent=1, default=str))
-            m, cv = report["model"], report["constant_velocity"]
-            line = (
-                f"step {step} val ({m['samples']} of {windows['val']} windows): "
-                f"loss {report['loss']['total']:.2f}, "
-                f"ADE8 {m['ade_8s']:.2f} m, FDE8 {m['fde_8s']:.2f} m, OLS {m['ols']:.3f} "
-                f"(constant velocity: ADE8 {cv['ade_8s']:.2f} m, OLS {cv['ols']:.3f})"
-            )
-            (bar.write(line) if bar is not None else print(line))
 
+class _Pending:
+    """The scalars of the last dispatched step, read one step late: reading them at once would
+    wait for the step and leave the device idle while the host fetches the next batch. Only the
+    finiteness flag is read every step; the rest at log steps."""
+
+    def __init__(self):
+        self.step: int | None = None
+        self.scalars: dict[str, jax.Array] = {}
+        self.data_time_s = 0.0
+
+    def set(self, step: int, scalars: dict[str, jax.Array], data_time_s: float) -> None:
+        self.step, self.scalars, self.data_time_s = step, scalars, data_time_s
+
+    def finite(self) -> bool:
+        return self.step is None or bool(self.scalars["finite"])
+
+
+def loop(run: Run, state, it, start: int, step_fn, writer: Writer, stop: _Stop) -> int:
+    """Trains from `start` to `config.steps`; returns the exit code. A checkpoint is saved only
+    after its step's loss and gradient norm were seen finite."""
+    config, primary = run.config, run.primary
+    b_sh = parallel.batch_sharding(run.mesh)
+    evaluator = Evaluator(run.model, run.mesh, b_sh, config.eval.batch_size, run.proposals)
+    flops = counting.flops_per_sample(run.model)["forward_backward"]
     bar = None
     if primary and config.log.progress:
         from tqdm import tqdm
 
         bar = tqdm(total=config.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
         bar.set_postfix_str("compiling")
-    code = 0
-    save_error: Exception | None = None
-    step = start
+    last_saved = start if start else None
     window_t, window_n = time.perf_counter(), 0
     skipped = 0  # windows replaced because their record was bad (data.on_error=skip), this run
-    last_saved = latest
     profiling = False
-    try:
-        try:
-            while step < config.steps:
-                if config.profile.start >= 0 and step == config.profile.start and primary:
-                    jax.profiler.start_trace(str(workdir / "profile"))
-                    profiling = True
-                t0 = time.perf_counter()
-                host = next(it)
-                t_data = time.perf_counter() - t0
-                skipped += int(np.sum(host.get("skipped", 0)))
-                state, scalars = step_fn(state, model_inputs(host, b_sh), proposals)
-                step += 1
-                loss, gnorm = float(scalars["total"]), float(scalars["grad_norm"])
-                if not (np.isfinite(loss) and np.isfinite(gnorm)):
-                    print(
-                        f"\nerror: step {step}: the loss ({loss}) or gradient norm ({gnorm}) is not finite; "
-                        f"stopping without saving. The last good checkpoint is "
-                        f"{workdir / 'checkpoints' / str(last_saved) if last_saved is not None else 'none'}.",
-                        file=sys.stderr,
-                    )
-                    code = EXIT_NOT_FINITE
-                    break
-                if profiling and step >= config.profile.start + config.profile.steps:
-                    jax.profiler.stop_trace()
-                    profiling = False
-                window_n += 1
-                if step % config.log.every == 0 or step == config.steps:
-                    dt = (time.perf_counter() - window_t) / window_n
-                    rate = config.batch_size / dt
-                    writer.write(
-                        step,
-                        "train",
-                        {
-                            **{k: v for k, v in scalars.items()},
-                            "samples_per_s": rate,
-                            "step_time_s": dt,
-                            "data_time_s": t_data,
-                            "model_flops_per_s": rate * flops,
-                            "data_skipped_windows": skipped,
-                        },
-                    )
-                    window_t, window_n = time.perf_counter(), 0
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{loss:.4f}", samples_s=f"{rate:.1f}")
-                if bar is not None:
-                    bar.update(1)
-                    if step == start + 1:  # the first step compiled: restart the rate and the ETA
-                        bar.reset(total=config.steps)
-                        bar.update(step)
-                if step % config.checkpoint.every == 0 or step == config.steps or stop.signal:
-                    try:  # an async save's failure surfaces here, at the next save
-                        checkpoint.save(mngr, step, state, it.get_state(), meta)
-                    except Exception as e:  # orbax wraps the OS error in its own types
-                        save_error, code = e, EXIT_SAVE_FAILED
-                        break
-                    last_saved = step
-                if stop.signal:
-                    break
-                if config.eval.every != -1 and (
-                    (config.eval.every > 0 and step % config.eval.every == 0)
-                    or step == config.steps
-                ):
-                    run_eval(step)
-        except OSError as e:  # the metrics or an evaluation report: the workdir's disk
-            save_error, code = e, EXIT_SAVE_FAILED
-        if bar is not None:
-            bar.close()
-            bar = None
-        if primary and stop.signal:
+    pending = _Pending()
+
+    def settle() -> bool:
+        """Checks the pending step (waiting for it) and logs it at log steps; False: not finite."""
+        nonlocal window_t, window_n
+        if pending.step is None:
+            return True
+        s, scalars = pending.step, pending.scalars
+        if not pending.finite():
+            loss, gnorm = float(scalars["total"]), float(scalars["grad_norm"])
+            where = run.checkpoints / str(last_saved) if last_saved is not None else "none"
+            if bar is not None:
+                bar.close()
             print(
-                f"stopped at step {step} ({signal.Signals(stop.signal).name}), saved; "
-                "rerun the same command to resume",
+                f"\nerror: step {s}: the loss ({loss}) or gradient norm ({gnorm}) is not finite; "
+                f"stopping without saving. The last good checkpoint is {where}.",
                 file=sys.stderr,
             )
-        elif primary and code == 0:
-            print(
-                f"done: step {step}, checkpoints in {workdir / 'checkpoints'}, scalars in "
-                f"{workdir / 'metrics.jsonl'} and {workdir / 'tensorboard'}"
+            return False
+        if s % config.log.every == 0 or s == config.steps:
+            dt = (time.perf_counter() - window_t) / max(window_n, 1)
+            rate = config.batch_size / dt
+            logged = {k: v for k, v in scalars.items() if k != "finite"}
+            writer.write(
+                s,
+                "train",
+                {
+                    **logged,
+                    "samples_per_s": rate,
+                    "step_time_s": dt,
+                    "data_time_s": pending.data_time_s,
+                    "model_flops_per_s": rate * flops,
+                    "data_skipped_windows": skipped,
+                },
             )
+            window_t, window_n = time.perf_counter(), 0
+            if bar is not None:
+                bar.set_postfix(loss=f"{float(scalars['total']):.4f}", samples_s=f"{rate:.1f}")
+        pending.step = None
+        return True
+
+    step = start
+    try:
+        while step < config.steps:
+            if config.profile.start >= 0 and step == config.profile.start and primary:
+                jax.profiler.start_trace(str(run.workdir / "profile"))
+                profiling = True
+            t0 = time.perf_counter()
+            host = next(it)  # runs while the previous step computes: nothing has waited for it
+            batch = model_inputs(host, b_sh)
+            t_data = time.perf_counter() - t0
+            skipped += int(np.sum(host.get("skipped", 0)))
+            state, scalars = step_fn(state, batch, run.proposals)
+            if not settle():  # the previous step
+                return EXIT_NOT_FINITE
+            step += 1
+            window_n += 1
+            pending.set(step, scalars, t_data)
+            if profiling and step >= config.profile.start + config.profile.steps:
+                jax.profiler.stop_trace()
+                profiling = False
+            if bar is not None:
+                bar.update(1)
+                if step == start + 1:  # the first step compiled: restart the rate and the ETA
+                    bar.reset(total=config.steps)
+                    bar.update(step)
+            if step % config.checkpoint.every == 0 or step == config.steps or stop.signal:
+                if not settle():  # never save a state whose step was not finite
+                    return EXIT_NOT_FINITE
+                checkpoint.save(run.mngr, step, state, it.get_state(), meta(config))
+                last_saved = step
+            if stop.signal:
+                break
+            if config.eval.every != -1 and (
+                (config.eval.every > 0 and step % config.eval.every == 0) or step == config.steps
+            ):
+                if not settle():
+                    return EXIT_NOT_FINITE
+                run_validation(run, evaluator, state, step, writer, bar)
+                window_t, window_n = time.perf_counter(), 0  # the rate is of training steps
+        if not settle():
+            return EXIT_NOT_FINITE
     finally:
         if profiling:
             jax.profiler.stop_trace()
         if bar is not None:
             bar.close()
-        try:
-            mngr.wait_until_finished()
-            mngr.close()
+    if primary and stop.signal:
+        print(
+            f"stopped at step {step} ({signal.Signals(stop.signal).name}), saved; "
+            "rerun the same command to resume",
+            file=sys.stderr,
+        )
+    elif primary:
+        print(
+            f"done: step {step}, checkpoints in {run.checkpoints}, scalars in "
+            f"{run.workdir / 'metrics.jsonl'} and {run.workdir / 'tensorboard'}"
+        )
+    return 0
+
+
+def meta(config: ml_collections.ConfigDict) -> dict[str, Any]:
+    """The JSON item saved with every checkpoint."""
+    return {"model": config.model.to_dict(), "model_name": config.model_name}
+
+
+def run_validation(run: Run, evaluator: Evaluator, state, step: int, writer: Writer, bar) -> None:
+    """The validation split (up to `eval.batches`): scalars to the writer, the whole report to
+    eval_<step>.json, one line to the terminal."""
+    config = run.config
+    val = iter(
+        pipeline.make_dataset(
+            cfg.pipeline_config(config, "val", config.eval.batch_size, run.process[1]),
+            *run.process,
+        )
+    )
+    report = evaluator(state["params"], val, config.eval.ols_rate, config.eval.batches)
+    if hasattr(val, "close"):
+        val.close()
+    writer.write(step, "eval", summary(report))
+    if run.primary:
+        (run.workdir / f"eval_{step}.json").write_text(json.dumps(report, indent=1, default=str))
+        m, cv = report["model"], report["constant_velocity"]
+        line = (
+            f"step {step} val ({m['samples']} of {run.windows['val']} windows): "
+            f"loss {report['loss']['total']:.2f}, "
+            f"ADE8 {m['ade_8s']:.2f} m, FDE8 {m['fde_8s']:.2f} m, OLS {m['ols']:.3f} "
+            f"(constant velocity: ADE8 {cv['ade_8s']:.2f} m, OLS {cv['ols']:.3f})"
+        )
+        (bar.write(line) if bar is not None else print(line))
+
+
+def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
+    """Runs (or resumes) the training of `config` in `workdir`; returns the exit code."""
+    run = setup(config, workdir)
+    latest = run.mngr.latest_step()
+    if latest is not None and latest >= config.steps:
+        print(f"{run.workdir}: already trained to step {latest} of {config.steps}", file=sys.stderr)
+        run.mngr.close()
+        return 0
+    tx = optim.make(config.optimizer, config.steps)
+    lr = optim.schedule(config.optimizer, config.steps)
+    state, it, start = restore_or_init(run, tx)
+    step_fn = make_train_step(run.model, tx, lr, run.mesh, config.optimizer.accumulation)
+    writer = Writer(run.workdir, config.log.tensorboard, start, enabled=run.primary)
+    if run.primary:
+        n = counting.counts(run.model)
+        print(
+            f"{config.model_name}: {n['total'] / 1e6:.2f}M parameters ({n['active'] / 1e6:.2f}M active), "
+            f"{run.model.seq_len} tokens, batch {config.batch_size}, {config.steps} steps, "
+            f"mesh {dict(run.mesh.shape)}, data {cfg.cache_dir(config)}",
+            file=sys.stderr,
+        )
+    error: Exception | None = None
+    try:
+        code = loop(run, state, it, start, step_fn, writer, _Stop())
+    except Exception as e:  # orbax wraps the OS error of a full disk in its own types
+        if not _is_write_failure(e):
+            raise
+        error, code = e, EXIT_SAVE_FAILED
+    finally:
+        try:  # teardown: the last async save lands (or fails) here
+            run.mngr.wait_until_finished()
+            run.mngr.close()
             writer.close()
         except Exception as e:
-            save_error, code = save_error or e, EXIT_SAVE_FAILED
+            if not _is_write_failure(e):
+                raise
+            error, code = error or e, EXIT_SAVE_FAILED
         if hasattr(it, "close"):
             it.close()
-    if save_error is not None and primary:
+    if error is not None and run.primary:
         # orbax's writer threads keep logging the same failure: the line below must be the last
         logging.getLogger().setLevel(logging.CRITICAL)
-        done = checkpoint.steps_on_disk(workdir / "checkpoints")
+        done = checkpoint.steps_on_disk(run.checkpoints)
         print(
-            f"error: writing to {workdir} failed ({checkpoint.failure_reason(save_error)}); the "
-            f"last complete checkpoint is "
-            f"{workdir / 'checkpoints' / str(done[-1]) if done else 'none'}; "
+            f"error: writing to {run.workdir} failed ({checkpoint.failure_reason(error)}); the "
+            f"last complete checkpoint is {run.checkpoints / str(done[-1]) if done else 'none'}; "
             "make room and rerun the same command to resume from it",
             file=sys.stderr,
         )
     return code
+
+
+def _is_write_failure(e: BaseException) -> bool:
+    """An OS error writing the workdir, raw (metrics) or wrapped by orbax / TensorStore (saves)."""
+    return isinstance(e, OSError) or any(
+        s in str(e) for s in ("RESOURCE_EXHAUSTED", "No space left", "Read-only file system")
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,7 +11,7 @@ import pytest
 from str2_jax import checkpoint, parallel
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
-from str2_jax.evaluate import Evaluator, train_like_params
+from str2_jax.evaluate import Evaluator
 from str2_jax.model import str2
 
 RESULT = Path(__file__).resolve().parents[1] / "results" / "ladder2_cks"
@@ -24,7 +24,7 @@ def committed(tmp_path_factory):
     mesh = parallel.make_mesh(parallel.MeshConfig(), jax.devices()[:1])
     mngr = checkpoint.manager(RESULT / "checkpoints", read_only=True)
     params, _ = checkpoint.restore_params(
-        mngr, mngr.latest_step(), train_like_params(model, saved["seed"], mesh)
+        mngr, mngr.latest_step(), str2.abstract_params(model, mesh)
     )
     c = cfg.base(saved["model_name"])
     c.data.cache_dir = str(tmp_path_factory.mktemp("data") / "synthetic")

@@ -155,7 +155,7 @@ def test_bad_results_files_are_named(tmp_path, content, message):
         fit.load(p)
 
 
-def test_non_positive_loss_and_too_few_points(tmp_path):
+def test_non_positive_loss_and_too_few_points(tmp_path, capsys):
     p = tmp_path / "results.jsonl"
     write_results(p, [row(0, 100, 10, 1.0), row(1, 1000, 10, -0.5)])
     with pytest.raises(
@@ -182,7 +182,15 @@ def test_non_positive_loss_and_too_few_points(tmp_path):
         text=True,
         timeout=120,
     )
-    assert r.returncode == 2 and "2 points cannot fit the 3 parameters" in r.stderr
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("error: ")
+    assert "2 points cannot fit the 3 parameters" in r.stderr
+    # the same in-process with --verbose: the traceback first, then the same last line
+    argv = ["--results", str(p), "--law", "L_N", "--out", str(tmp_path / "f.json")]
+    assert fit.main([*argv, "--with-offset", "--verbose"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err
+    assert err.strip().splitlines()[-1] == r.stderr.strip().splitlines()[-1]
 
 
 def test_an_exact_fit_has_no_interval_and_says_so():

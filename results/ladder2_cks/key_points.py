@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 from str2_jax import checkpoint, parallel  # noqa: E402
 from str2_jax import config as cfg  # noqa: E402
 from str2_jax.data import pipeline  # noqa: E402
-from str2_jax.evaluate import MODEL_KEYS, train_like_params  # noqa: E402
+from str2_jax.data.pipeline import MODEL_KEYS  # noqa: E402
 from str2_jax.model import str2  # noqa: E402
 
 HERE = Path(__file__).parent
@@ -32,7 +32,7 @@ saved = json.loads((HERE / "config.json").read_text())
 model = str2.ModelConfig(**saved["model"])
 mesh = parallel.make_mesh(parallel.MeshConfig(), jax.devices()[:1])
 mngr = checkpoint.manager(HERE / "checkpoints", read_only=True)
-params, _ = checkpoint.restore_params(mngr, 2000, train_like_params(model, saved["seed"], mesh))
+params, _ = checkpoint.restore_params(mngr, 2000, str2.abstract_params(model, mesh))
 c = cfg.base("ladder-2")
 c.data.synthetic_scenarios = 1000
 cfg.ensure_data(c)

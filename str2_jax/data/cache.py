@@ -42,6 +42,7 @@ from array_record.python.array_record_module import ArrayRecordWriter
 from tqdm import tqdm
 
 import str2_jax
+from str2_jax import cli
 from str2_jax.data.raster import PLAN_VERSION, RasterConfig, prepare_map
 from str2_jax.data.scenario import (
     FUTURE_STEPS,
@@ -330,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--on-error", choices=["raise", "skip"], default="raise")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--verbose", action="store_true", help=cli.VERBOSE_HELP)
     a = p.parse_args(argv)
     if not 0.0 <= a.val_fraction < 1.0:
         p.error("--val-fraction must be in [0, 1)")
@@ -345,16 +347,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         manifest = build(settings, a.output, overwrite=a.overwrite, progress=not a.no_progress)
     except ScenarioError as e:
-        print(
-            f"error: {e}\n(pass --on-error skip to leave out bad inputs and count them)",
-            file=sys.stderr,
-        )
-        return 2
+        hint = "(pass --on-error skip to leave out bad inputs and count them)"
+        return cli.bad_input(e, a.verbose, hint)
     except SystemExit as e:  # the checks of the settings: one "error: ..." line
         if not isinstance(e.code, str):
             raise
-        print(e.code, file=sys.stderr)
-        return 2
+        return cli.bad_input(e, a.verbose)
     c = manifest["counts"]
     print(
         f"{a.output}: {c['scenarios']} scenarios ({c['rejected']} rejected), "

@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 
+from str2_jax import cli
 from str2_jax.data import raster
 from str2_jax.data.cache_source import CacheError, WindowSource
 from str2_jax.data.sample import SampleConfig, make_sample
@@ -131,14 +132,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--index", type=int, default=0, help="window index within the split")
     p.add_argument("--out", required=True)
     p.add_argument("--verify", action="store_true", help="check the shards' sha256 first")
+    p.add_argument("--verbose", action="store_true", help=cli.VERBOSE_HELP)
     a = p.parse_args(argv)
     try:
         source = WindowSource(a.cache, a.split)
         if a.verify:
             source.cache.verify()
     except CacheError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.bad_input(e, a.verbose)
     if not 0 <= a.index < len(source):
         print(
             f"error: --index {a.index} is outside the {len(source)} {a.split} windows",
@@ -148,8 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         item = source[a.index]
     except ScenarioError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.bad_input(e, a.verbose)
     scenario = item["scenario"]
     sample = make_sample(
         scenario, item["t0"], item["record"], SampleConfig(), prepared=item["plan"]

@@ -129,6 +129,14 @@ def make_dataset(
     return it
 
 
+MODEL_KEYS = ("raster_high", "raster_low", "ego_past", "target", "target_valid")
+
+
+def model_inputs(batch: dict[str, np.ndarray], sharding) -> dict[str, Any]:
+    """The model's arrays of a host batch (MODEL_KEYS), as global arrays on the mesh."""
+    return device_put_batch({k: batch[k] for k in MODEL_KEYS}, sharding)
+
+
 def device_put_batch(batch: dict[str, np.ndarray], sharding) -> dict[str, Any]:
     """This process's part of the global batch -> global jax Arrays split along the batch axis by
     `sharding` (a `NamedSharding` whose spec names the batch mesh axes first)."""

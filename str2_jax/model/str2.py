@@ -78,6 +78,19 @@ def logical_axes(config: ModelConfig) -> dict:
     return layers.axes_of(jax.eval_shape(lambda: init_boxed(config, jax.random.key(0))))
 
 
+def abstract_params(config: ModelConfig, mesh: jax.sharding.Mesh) -> dict:
+    """Same structure as `init`'s output, with a `jax.ShapeDtypeStruct` per parameter carrying the
+    sharding its logical axes get on `mesh` (nothing allocated): what a checkpoint restores onto
+    and the layout `init` is jitted into."""
+    from str2_jax import parallel
+
+    shapes = jax.eval_shape(lambda: init(config, jax.random.key(0)))
+    shardings = parallel.param_shardings(logical_axes(config), shapes, mesh)
+    return jax.tree.map(
+        lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings
+    )
+
+
 # ---------------------------------------------------------------------- sequence pieces
 def _context(params: dict, batch: dict, config: ModelConfig, dtype) -> jax.Array:
     """[B, F (P + 1), d]: per frame, the patch tokens then the ego-state token.

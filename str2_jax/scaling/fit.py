@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from str2_jax import cli
 from str2_jax.scaling import laws
 
 REQUIRED = (
@@ -278,12 +279,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--at-n", type=float, help="L_D: the runs of this N (default: the largest)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--verbose", action="store_true", help=cli.VERBOSE_HELP)
     a = p.parse_args(argv)
     try:
         out = run(a)
     except (ResultsError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.bad_input(e, a.verbose)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(_finite(out), indent=1, allow_nan=False))
     if a.plot:
