@@ -16,25 +16,6 @@ import faults
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SWEEP = """
-from str2_jax.scaling.sweep import base
-
-def get_config():
-    c = base()
-    c.directory = {directory!r}
-    c.train_config = {train!r}
-    c.sizes = ("ladder-0",)
-    c.data_sizes = (16, 24)
-    c.epochs = 1.0
-    c.min_steps = 2
-    c.max_steps = 3
-    c.eval_points = 1
-    c.overrides.data__cache_dir = {cache!r}
-    c.overrides.data__synthetic_scenarios = 24
-    c.overrides.eval__batches = 1
-    return c
-"""
-
 
 def test_micro_sweep_resumes(tmp_path):
     c = cfg.base()
@@ -43,10 +24,8 @@ def test_micro_sweep_resumes(tmp_path):
     cfg.ensure_data(c)
     sweep_file = tmp_path / "sweep.py"
     sweep_file.write_text(
-        SWEEP.format(
-            directory=str(tmp_path / "sw"),
-            train=str(ROOT / "configs" / "ladder.py"),
-            cache=c.data.cache_dir,
+        faults.sweep_config(
+            tmp_path / "sw", c.data.cache_dir, min_steps=2, max_steps=3, eval_points=1
         )
     )
     env = faults.env(1)

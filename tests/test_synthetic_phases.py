@@ -67,14 +67,7 @@ def traffic(w: sim.World, s, v=None, path=None, **kw) -> sim.Traffic:
         s=s,
         v=np.zeros(N) if v is None else np.asarray(v, float),
         active=np.ones(N, bool),
-        done=np.zeros(N, bool),
-        stopped_at=np.full(N, np.inf),
-        lateral=np.zeros(N),
-        lc_left=np.zeros(N),
-        lc_cool=np.zeros(N),
-        lc_from=np.zeros(N),
-        lc_prev=np.full(N, -1),
-        lc_k=np.full(N, -1),
+        **sim.idle_state(N),
     )
     fields.update(kw)
     return sim.Traffic(**fields)

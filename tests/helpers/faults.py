@@ -179,14 +179,28 @@ def get_config():
     c.sizes = ("ladder-0",)
     c.data_sizes = (16, 24)
     c.epochs = 1.0
-    c.min_steps = 3
-    c.max_steps = 4
-    c.eval_points = 2
+    c.min_steps = {min_steps}
+    c.max_steps = {max_steps}
+    c.eval_points = {eval_points}
     c.overrides.data__cache_dir = {cache!r}
     c.overrides.data__synthetic_scenarios = 24
     c.overrides.eval__batches = 1
     return c
 """
+
+
+def sweep_config(
+    directory: Path, cache: str, min_steps: int = 3, max_steps: int = 4, eval_points: int = 2
+) -> str:
+    """A sweep config file's text: ladder-0 at 16 and 24 training windows of a synthetic cache."""
+    return SWEEP.format(
+        directory=str(directory),
+        train=str(ROOT / "configs" / "ladder.py"),
+        cache=cache,
+        min_steps=min_steps,
+        max_steps=max_steps,
+        eval_points=eval_points,
+    )
 
 
 def sweep_kills(cache: str, workdir: Path, delays_s: list[float]) -> list[str]:
@@ -196,13 +210,7 @@ def sweep_kills(cache: str, workdir: Path, delays_s: list[float]) -> list[str]:
     workdir.mkdir(parents=True, exist_ok=True)
     for name, delays in (("ref", []), ("killed", delays_s)):
         config = workdir / f"{name}.py"
-        config.write_text(
-            SWEEP.format(
-                directory=str(workdir / name),
-                train=str(ROOT / "configs" / "ladder.py"),
-                cache=cache,
-            )
-        )
+        config.write_text(sweep_config(workdir / name, cache))
         cmd = [sys.executable, "-m", "str2_jax.scaling.sweep", "--config", str(config)]
         for d in delays:
             kill_at(cmd, d)

@@ -234,15 +234,22 @@ def build_traffic(world: World, layouts: list[Layout], actors: list[Actors]) -> 
         s=cat("s").astype(np.float64),
         v=cat("v").astype(np.float64),
         active=np.zeros(N, bool),
-        done=np.zeros(N, bool),
-        stopped_at=np.full(N, np.inf),
-        lateral=np.zeros(N),
-        lc_left=np.zeros(N),
-        lc_cool=np.zeros(N),
-        lc_from=np.zeros(N),
-        lc_prev=np.full(N, -1),
-        lc_k=np.full(N, -1),
+        **idle_state(N),
     )
+
+
+def idle_state(N: int) -> dict[str, np.ndarray]:
+    """The Traffic fields of N vehicles that have not yet stopped, finished or changed lanes."""
+    return {
+        "done": np.zeros(N, bool),
+        "stopped_at": np.full(N, np.inf),
+        "lateral": np.zeros(N),
+        "lc_left": np.zeros(N),
+        "lc_cool": np.zeros(N),
+        "lc_from": np.zeros(N),
+        "lc_prev": np.full(N, -1),
+        "lc_k": np.full(N, -1),
+    }
 
 
 # ---------------------------------------------------------------------- the phases
