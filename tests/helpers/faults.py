@@ -185,6 +185,9 @@ def get_config():
     c.overrides.data__cache_dir = {cache!r}
     c.overrides.data__synthetic_scenarios = 24
     c.overrides.eval__batches = 1
+    # a schedule that does not depend on the point's steps: every point compiles one train step
+    c.overrides.optimizer__warmup_steps = 0
+    c.overrides.optimizer__restart_period = 1000
     return c
 """
 
