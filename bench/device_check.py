@@ -19,6 +19,10 @@ Sections, each skipped (and said so in the JSON) once the budget is spent:
 
 `--dry-run` runs every section on this CPU with tiny budgets (ladder-0 in place of each size, run
 once; batch 2; one step; 2 pipeline batches; batches up to 4), so the script stands ready for a GPU.
+Measured on an idle 2-core CPU: 4.1 min in float32 (`--dtype float32`), 1.8 min with the suite's
+XLA settings (LLVM optimisation off, the persistent cache), and 7.7 min in bf16 beside another job.
+That is too long for the suite while each compile of the step takes 10-40 s there (issue 17's scanned
+layers are what would shorten it), so it is run by hand for now.
 """
 
 from __future__ import annotations
@@ -118,13 +122,14 @@ def main() -> None:
     p.add_argument("--out", default=os.environ.get("OUT") or str(ROOT / "bench/device_check_out"))
     p.add_argument("--budget-s", type=float, default=420.0)
     p.add_argument("--dry-run", action="store_true", help="tiny budgets on this CPU (the tests)")
+    p.add_argument("--dtype", default="bfloat16", help="compute dtype")
     a = p.parse_args()
     t0 = time.perf_counter()
     deadline = t0 + a.budget_s
     dev = jax.devices()[0]
     dry = a.dry_run
     steps = 1 if dry else 5
-    dtype = "bfloat16"
+    dtype = a.dtype
 
     def size(name: str, **kw) -> str2.ModelConfig:
         base = sizes.get("ladder-0" if dry else name)
