@@ -36,11 +36,24 @@ class CheckpointUnreadable(RuntimeError):
     and the other steps in the folder."""
 
 
+WRITE_ERRORS = ("No space left on device", "Disk quota exceeded", "Read-only file system")
+
+
+def is_write_failure(e: BaseException) -> bool:
+    """An OS error writing a workdir, raw (metrics) or wrapped by orbax / TensorStore (saves)."""
+    text = str(e)
+    return (
+        isinstance(e, OSError)
+        or "RESOURCE_EXHAUSTED" in text
+        or any(n in text for n in WRITE_ERRORS)
+    )
+
+
 def failure_reason(e: BaseException) -> str:
     """One line for a failed save: the OS error when there is one (orbax and TensorStore wrap it
     in long messages), else the first line."""
     text = str(e)
-    for needle in ("No space left on device", "Disk quota exceeded", "Read-only file system"):
+    for needle in WRITE_ERRORS:
         if needle in text:
             return needle
     if isinstance(e, OSError) and e.strerror:

@@ -508,7 +508,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
     try:
         code = loop(run, state, it, start, step_fn, writer, _Stop())
     except Exception as e:  # orbax wraps the OS error of a full disk in its own types
-        if not _is_write_failure(e):
+        if not checkpoint.is_write_failure(e):
             raise
         error, code = e, EXIT_SAVE_FAILED
     finally:
@@ -517,7 +517,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
             run.mngr.close()
             writer.close()
         except Exception as e:
-            if not _is_write_failure(e):
+            if not checkpoint.is_write_failure(e):
                 raise
             error, code = error or e, EXIT_SAVE_FAILED
         if hasattr(it, "close"):
@@ -533,13 +533,6 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path) -> int:
             file=sys.stderr,
         )
     return code
-
-
-def _is_write_failure(e: BaseException) -> bool:
-    """An OS error writing the workdir, raw (metrics) or wrapped by orbax / TensorStore (saves)."""
-    return isinstance(e, OSError) or any(
-        s in str(e) for s in ("RESOURCE_EXHAUSTED", "No space left", "Read-only file system")
-    )
 
 
 def main(argv: list[str] | None = None) -> int:
