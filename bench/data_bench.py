@@ -98,20 +98,13 @@ def main() -> None:
             work = tmp / "w"
             shutil.rmtree(work, ignore_errors=True)
             work.mkdir()
-            cache._write(
-                settings,
-                settings.identity(),
-                names,
-                lambda: zip(names, scenarios, strict=True),
-                work,
-                False,
-            )
+            cache.write_shard(work / "s.array_record", zip(names, scenarios, strict=True), settings)
 
         t_write = best(write, a.repeats)
         print(
-            f"{'cache write (serialize + zstd + index)':<46} {raw_bytes / t_write / 1e6:10.1f} MB/s"
+            f"{'cache write (serialize + zstd + summary)':<46} {raw_bytes / t_write / 1e6:10.1f} MB/s"
         )
-        (tmp / "w").rename(tmp / "c")
+        cache.build(settings, tmp / "c", progress=False)
         c = ScenarioCache(tmp / "c")
         on_disk = c.manifest["bytes"]
         t_raw = best(lambda: [c.raw(k) for k in range(len(c))], a.repeats)

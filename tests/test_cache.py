@@ -104,31 +104,93 @@ def test_other_settings_need_overwrite(built):
         cache.build(synthetic_settings(seed=4), out, progress=False)
 
 
-def test_an_interrupted_build_leaves_nothing_that_reads_as_a_cache(tmp_path, monkeypatch):
+def files(directory: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir())}
+
+
+def test_an_interrupted_build_keeps_its_finished_shards_and_resumes_to_the_same_bytes(
+    built, tmp_path, monkeypatch
+):
     out = tmp_path / "cut"
-    real_iterate = synthetic.iterate
+    legacy = tmp_path / ".cut.partial-999999"  # left by an interrupted build of version <= 0.4
+    legacy.mkdir()
+    real, calls = synthetic.generate_batch, []
 
     def dying(*args, **kw):
-        for k, s in enumerate(real_iterate(*args, **kw)):
-            if k == 7:
-                raise KeyboardInterrupt  # as if killed mid-build
-            yield s
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as if killed while shard 1 of 3 is written
+        return real(*args, **kw)
 
-    monkeypatch.setattr(synthetic, "iterate", dying)
+    monkeypatch.setattr(synthetic, "generate_batch", dying)
     with pytest.raises(KeyboardInterrupt):
         cache.build(synthetic_settings(), out, progress=False)
     assert not out.exists()
-    assert not list(tmp_path.glob(".cut.partial-*"))
-    # a hard kill leaves a partial folder beside the output: it is not a cache, and the next build
-    # removes it
-    partial = tmp_path / ".cut.partial-999999"
-    partial.mkdir()
-    (partial / "scenarios-00000-of-00003.array_record.tmp").write_bytes(b"half")
+    partial = tmp_path / ".cut.partial"
     with pytest.raises(CacheError, match="no manifest"):
-        ScenarioCache(partial)
-    monkeypatch.setattr(synthetic, "iterate", real_iterate)
+        ScenarioCache(partial)  # a partial build does not read as a cache
+    assert [p.name for p in partial.glob("part-*.json")] == ["part-00000.json"]
+    first = partial / "scenarios-00000-of-00003.array_record"
+    kept = first.stat().st_mtime_ns
+    monkeypatch.setattr(synthetic, "generate_batch", real)
     cache.build(synthetic_settings(), out, progress=False)
-    assert not partial.exists() and ScenarioCache(out).manifest["counts"]["scenarios"] == 12
+    assert not partial.exists() and not legacy.exists()
+    assert (out / first.name).stat().st_mtime_ns == kept  # shard 0 was not built again
+    assert files(out) == files(built[0])
+    # a partial folder of other settings is not mixed in: it is removed
+    cache.plan(synthetic_settings(seed=9), tmp_path / "other")
+    (tmp_path / ".other.partial" / "part-00000.json").write_text("{}")
+    cache.build(synthetic_settings(), tmp_path / "other", progress=False)
+    assert files(tmp_path / "other") == files(built[0])
+
+
+def test_workers_and_beam_write_the_same_cache_and_merge_names_missing_shards(
+    built, tmp_path, capsys
+):
+    reference = files(built[0])
+    cache.build(synthetic_settings(), tmp_path / "w2", progress=False, workers=2)
+    assert files(tmp_path / "w2") == reference
+    args = ["--source", "synthetic", "--num-scenarios", "12", "--seed", "3", "--shards", "3",
+            "--val-fraction", "0.25", "--no-progress"]  # fmt: skip
+    assert cache.main([*args, "--output", str(tmp_path / "m"), "--merge"]) == 2
+    assert "3 of 3 shards are not built yet (0, 1, 2)" in capsys.readouterr().err
+    beam = ["--output", str(tmp_path / "beam"), "--beam", "--", "--runner=DirectRunner"]
+    assert cache.main([*args, *beam]) == 0
+    assert files(tmp_path / "beam") == reference
+
+
+def test_the_slurm_template_builds_the_same_cache(built, tmp_path):
+    helpers = Path(__file__).parent / "helpers"
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    shutil.copy(helpers / "fake_sbatch.py", bin_dir / "sbatch")
+    (bin_dir / "sbatch").chmod(0o755)
+    out = tmp_path / "slurm"
+    env = {
+        **os.environ,
+        "PATH": f"{bin_dir}:{os.environ['PATH']}",
+        "TASKS": "2",
+        "CPUS": "1",
+        "PYTHON": sys.executable,
+        "CACHE_ARGS": f"--source synthetic --num-scenarios 12 --seed 3 --shards 3 "
+        f"--val-fraction 0.25 --output {out}",
+    }
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run(
+        ["bash", str(root / "launch" / "slurm_cache.sh")],
+        env=env, cwd=tmp_path, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "task 1 of 2: shards 1..2 built" in r.stderr and "array job 1000" in r.stdout
+    assert files(out) == files(built[0])
+
+
+def test_a_worker_error_names_the_file(tmp_path):
+    d = _bad_inputs(tmp_path)
+    settings = cache.Settings("scenarionet", str(d), None, None, 4, 0.0, "raise")
+    with pytest.raises(ScenarioError, match=r"evil\.pkl.*refused to load class"):
+        cache.build(settings, tmp_path / "out", progress=False, workers=2)
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_truncated_shard_is_refused(built, tmp_path):

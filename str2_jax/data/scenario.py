@@ -117,6 +117,9 @@ class ScenarioError(ValueError):
         self.file, self.record, self.field, self.problem = file, record, field, problem
         super().__init__(f"{file}: record {record!r}: field {field!r}: {problem}")
 
+    def __reduce__(self):  # so that it crosses a process boundary (cache build workers) whole
+        return type(self), (self.file, self.record, self.field, self.problem)
+
 
 @dataclasses.dataclass(frozen=True)
 class Agents:
@@ -195,6 +198,7 @@ class Metadata:
     location: str
     source_file: str  # where it was read from (for error messages)
     origin_xy: tuple[float, float]  # world frame = source frame - origin_xy, metres (float64)
+    scenario_type: str = ""  # the source's scenario tag (nuPlan's scenario_tag type), if any
 
 
 @dataclasses.dataclass(frozen=True)
