@@ -22,4 +22,6 @@ def test_fuzzed_inputs_end_in_a_scenario_or_a_named_error(tmp_path):
 
 
 def test_a_killed_cache_build_resumes_to_the_same_bytes(tmp_path):
-    assert faults.cache_kills(tmp_path, [2.5], scenarios=150) == []
+    # two worker processes, the parent killed: its workers die with it, and the rerun keeps the
+    # shards they finished; the result is the one-process build's bytes
+    assert faults.cache_kills(tmp_path, [3.0], scenarios=150, workers=2) == []

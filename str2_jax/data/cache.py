@@ -212,7 +212,9 @@ def write_shard(
     returns the shard's summary: its rows, windows (local record, t0), rejected inputs, counts."""
     rows, windows, rejected = [], [], []
     static_dropped = 0
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(
+        f"{path.name}.tmp-{os.getpid()}"
+    )  # a writer of its own, even beside a stray one
     writer = ArrayRecordWriter(str(tmp), WRITER_OPTIONS)
     try:
         for name, item in items:
@@ -273,6 +275,11 @@ _progress: Any = None  # in a worker process: the queue that counts scenarios fo
 def _init_worker(progress_queue: Any) -> None:
     global _progress
     _progress = progress_queue
+    if sys.platform == "linux":  # die with the parent, even a SIGKILLed one: no stray writers
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
 def _report_to_parent(n: int) -> None:
@@ -436,8 +443,9 @@ def merge(p: Plan, output: str | Path) -> dict:
 
 
 def _finish(work: Path, output: Path) -> None:
-    """Drops the build's bookkeeping from `work` and moves it to `output`."""
-    for f in [work / "build.json", *work.glob("part-*.json")]:
+    """Drops the build's bookkeeping (and temp files of killed writers) from `work` and moves it
+    to `output`."""
+    for f in [work / "build.json", *work.glob("part-*.json"), *work.glob("*.tmp-*")]:
         f.unlink(missing_ok=True)
     _atomic_replace_dir(work, output)
 
@@ -496,6 +504,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--scenario-types", help="nuplan: comma-separated scenario types to keep (scenario_tag)"
+    )
+    p.add_argument(
+        "--timestamp-threshold-s",
+        type=float,
+        default=15.0,
+        help="nuplan, without a token list: at most one scenario per type in this many seconds",
     )
     p.add_argument("--num-scenarios", type=int, help="synthetic: how many scenarios")
     p.add_argument("--seed", type=int, default=0, help="synthetic: dataset seed")
@@ -556,7 +570,9 @@ def settings_from_args(a: argparse.Namespace) -> Settings:
     if a.source == "nuplan":
         from str2_jax.data.sources import nuplan
 
-        scenario_filter = nuplan.ScenarioFilter.from_args(a.scenario_filter, a.scenario_types)
+        scenario_filter = nuplan.ScenarioFilter.from_args(
+            a.scenario_filter, a.scenario_types, a.timestamp_threshold_s
+        )
     elif a.scenario_filter or a.scenario_types or a.maps:
         raise SystemExit(
             "error: --maps, --scenario-filter and --scenario-types are for --source nuplan"

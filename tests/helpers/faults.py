@@ -136,7 +136,7 @@ def train_kills(cache: str, workdir: Path, delays_s: list[float], steps: int = 8
     return problems
 
 
-def cache_cmd(output: Path, scenarios: int) -> list[str]:
+def cache_cmd(output: Path, scenarios: int, workers: int = 1) -> list[str]:
     return [
         sys.executable,
         "-m",
@@ -148,6 +148,8 @@ def cache_cmd(output: Path, scenarios: int) -> list[str]:
         "--output",
         str(output),
         "--no-progress",
+        "--workers",
+        str(workers),
     ]
 
 
@@ -155,14 +157,17 @@ def cache_files(directory: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}
 
 
-def cache_kills(workdir: Path, delays_s: list[float], scenarios: int = 200) -> list[str]:
-    """Builds a cache uninterrupted and again with SIGKILLs at `delays_s`, then to the end;
-    returns the files that differ (the manifest's build time aside: none is written)."""
+def cache_kills(
+    workdir: Path, delays_s: list[float], scenarios: int = 200, workers: int = 1
+) -> list[str]:
+    """Builds a cache uninterrupted with one process, and again with `workers` processes and
+    SIGKILLs of the parent at `delays_s`, then to the end; returns the files that differ (the
+    manifest's build time aside: none is written)."""
     if run(cache_cmd(workdir / "ref", scenarios)).returncode != 0:
         raise RuntimeError("the reference cache build failed")
     for d in delays_s:
-        kill_at(cache_cmd(workdir / "killed", scenarios), d)
-    done = run(cache_cmd(workdir / "killed", scenarios))
+        kill_at(cache_cmd(workdir / "killed", scenarios, workers), d)
+    done = run(cache_cmd(workdir / "killed", scenarios, workers))
     if done.returncode != 0:
         raise RuntimeError(done.stderr[-2000:])
     a, b = cache_files(workdir / "ref"), cache_files(workdir / "killed")

@@ -61,6 +61,9 @@ CREATE TABLE scenario_tag (token BLOB NOT NULL, lidar_pc_token BLOB NOT NULL, ty
     agent_track_token BLOB, PRIMARY KEY (token));
 CREATE TABLE traffic_light_status (token BLOB NOT NULL, lidar_pc_token BLOB NOT NULL,
     lane_connector_id INTEGER, status VARCHAR(8), PRIMARY KEY (token));
+-- indexes on the frame keys, which the devkit's per-frame queries (and this reader's) select by
+CREATE INDEX lidar_box_lidar_pc_token ON lidar_box (lidar_pc_token);
+CREATE INDEX traffic_light_status_lidar_pc_token ON traffic_light_status (lidar_pc_token);
 """
 
 
@@ -82,8 +85,10 @@ def light(t: float) -> str:
     return "green" if t < 22 else "yellow" if t < 25 else "red"
 
 
-def write_log(path: Path, log: int = 1) -> Path:
-    """The log `.db` (see the module docstring); `log` makes its tokens distinct from other logs'."""
+def write_log(path: Path, log: int = 1, parked: int = 0, tag_every: int = 0) -> Path:
+    """The log `.db` (see the module docstring); `log` makes its tokens distinct from other logs'.
+    For benchmarks: `parked` more parked vehicles along the road, and a tag on every `tag_every`-th
+    frame of scene-2."""
     path.parent.mkdir(parents=True, exist_ok=True)
     con = sqlite3.connect(path)
     con.executescript(LOG_SCHEMA)
@@ -99,6 +104,7 @@ def write_log(path: Path, log: int = 1) -> Path:
     for c, name in enumerate(CATEGORY_NAMES):
         con.execute("INSERT INTO category VALUES (?,?,?)", (T(3, c), name, name))
     tracks = {"A": (0, 2.0, 4.5), "B": (0, 1.8, 4.0), "P": (2, 0.6, 0.6)}
+    tracks |= {f"V{k}": (0, 1.9, 4.6) for k in range(parked)}
     for k, (cat, w, length) in enumerate(tracks.values()):
         con.execute("INSERT INTO track VALUES (?,?,?,?,?)", (T(4, k), T(3, cat), w, length, 1.5))
     for s in range(5):
@@ -123,10 +129,11 @@ def write_log(path: Path, log: int = 1) -> Path:
             boxes.append(("B", 1, 50.0, 6.0, np.pi / 2, None, None))
         if 15.0 - 1e-9 <= t <= 31.0 + 1e-9:
             boxes.append(("P", 2, 104.0, -8.0 + (t - 15.0), np.pi / 2, 0.0, 1.0))
+        boxes += [(f"V{k}", 3 + k, -90.0 + 6.0 * k, -4.0, 0.0, 0.0, 0.0) for k in range(parked)]
         for name, k, bx, by, yaw, vx, vy in boxes:
             _, w, length = tracks[name]
             gx, gy = BASE + [bx, by]
-            rows_box.append((T(8, i * 4 + k), T(7, i), T(4, k), None, None, gx, gy, 0.0, w, length, 1.5,
+            rows_box.append((T(8, i * (len(tracks) + 1) + k), T(7, i), T(4, k), None, None, gx, gy, 0.0, w, length, 1.5,
                              vx, vy, 0.0, yaw, 1.0))  # fmt: skip
         if abs(t - 30.0) > 1e-9:
             rows_tl.append((T(9, i), T(7, i), 50, light(t)))
@@ -135,6 +142,8 @@ def write_log(path: Path, log: int = 1) -> Path:
     con.executemany(f"INSERT INTO lidar_box VALUES ({','.join('?' * 16)})", rows_box)
     con.executemany("INSERT INTO traffic_light_status VALUES (?,?,?,?)", rows_tl)
     tags = [(ANCHOR, TAG), (ANCHOR, "changing_lane"), (420, TAG), (40, "stationary")]
+    if tag_every:
+        tags += [(i, "bench") for i in range(2 * SCENE_FRAMES, 3 * SCENE_FRAMES, tag_every)]
     for k, (i, kind) in enumerate(tags):
         con.execute("INSERT INTO scenario_tag VALUES (?,?,?,?)", (T(10, k), T(7, i), kind, None))
     con.commit()

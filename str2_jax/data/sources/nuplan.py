@@ -35,6 +35,9 @@ step with no frame within `MAX_FRAME_GAP_US` (two or more frames missing) is ref
 - **Route**: `scene.roadblock_ids` of the tagged frame's scene (space-separated ids of roadblocks or
   roadblock connectors), not map matching; its lanes are the lanes inside those roadblocks, in order.
 - **Map**: the elements within `MAP_MARGIN_M` of the ego's path (past the low-res canvas's 145.5 m).
+
+The per-scenario queries select boxes and lights by `lidar_pc_token`; a log without an index on it
+(the test logs have one) costs a scan of the table per scenario.
 - `Metadata.scenario_type` is the tag; `location` the map's (log.map_version).
 """
 
@@ -125,8 +128,14 @@ class ScenarioFilter:
         }
 
     @classmethod
-    def from_args(cls, scenario_filter: str | None, scenario_types: str | None) -> ScenarioFilter:
-        """From --scenario-filter (a split name or a token file) and --scenario-types (a,b,c)."""
+    def from_args(
+        cls,
+        scenario_filter: str | None,
+        scenario_types: str | None,
+        timestamp_threshold_s: float = TIMESTAMP_THRESHOLD_S,
+    ) -> ScenarioFilter:
+        """From --scenario-filter (a split name or a token file), --scenario-types (a,b,c) and
+        --timestamp-threshold-s."""
         tokens, name = None, None
         if scenario_filter:
             path = SPLITS_DIR / f"{scenario_filter}.txt"
@@ -143,7 +152,11 @@ class ScenarioFilter:
         types = None
         if scenario_types:
             types = frozenset(t.strip() for t in scenario_types.split(",") if t.strip())
-        return cls(name=name, tokens=tokens, types=types)
+        if not timestamp_threshold_s >= 0:
+            raise SystemExit("error: --timestamp-threshold-s must be >= 0")
+        return cls(
+            name=name, tokens=tokens, types=types, timestamp_threshold_s=timestamp_threshold_s
+        )
 
 
 def read_tokens(path: Path) -> list[str]:
@@ -226,7 +239,6 @@ class Log:
             raise ScenarioError(db, "-", "<file>", "no such file")
         try:
             self.con = sqlite3.connect(f"file:{Path(db).resolve()}?mode=ro", uri=True)
-            self.con.text_factory = lambda b: b.decode(errors="replace")
             self._check_tables()
             self._read_log()
         except sqlite3.DatabaseError as e:
@@ -281,6 +293,12 @@ class Log:
         if not rows:
             raise ScenarioError(self.db, "-", "table lidar_pc", "no frames of the merged lidar")
         self.frames = self._chain(rows)
+        self.categories = dict(
+            self._query(
+                "SELECT t.token, c.name FROM track AS t "
+                "LEFT JOIN category AS c ON c.token = t.category_token"
+            )
+        )
         scenes = self._query("SELECT token, name, roadblock_ids FROM scene ORDER BY name ASC")
         self.scene_names = [_hex(r[0]) for r in scenes]
         self.roadblock_ids = {_hex(r[0]): r[2] for r in scenes}
@@ -448,42 +466,61 @@ class Log:
         """Tracks [A] on the grid: x, y, yaw, vx, vy, length, width [A, T], valid, types, ids."""
         T = len(frames)
         rows = self._query(
-            "SELECT lb.token, lb.lidar_pc_token, lb.track_token, c.name, lb.x, lb.y, lb.yaw, "
-            "lb.length, lb.width, lb.vx, lb.vy, t.token "
-            "FROM lidar_box AS lb LEFT JOIN track AS t ON t.token = lb.track_token "
-            "LEFT JOIN category AS c ON c.token = t.category_token "
-            f"WHERE lb.lidar_pc_token IN ({','.join('?' * len(set(frames)))})",
+            "SELECT lidar_pc_token, track_token, x, y, yaw, length, width, vx, vy FROM lidar_box "
+            f"WHERE lidar_pc_token IN ({','.join('?' * len(set(frames)))})",
             [bytes.fromhex(t) for t in sorted(set(frames))],
         )
-        tracks = sorted({_hex(r[2]) for r in rows})
-        index = {t: i for i, t in enumerate(tracks)}
-        A = len(tracks)
-        out = {n: np.zeros((A, T)) for n in ("x", "y", "yaw", "length", "width", "vx", "vy")}
-        valid = np.zeros((A, T), bool)
-        types = np.zeros(A, np.int8)
-        steps_of: dict[str, list[int]] = {}
+        # one (row, step) pair per box and grid step (a frame serves two steps only at a gap)
+        steps_of: dict[bytes, list[int]] = {}
         for k, t in enumerate(frames):
-            steps_of.setdefault(t, []).append(k)
-        for r in rows:
-            box = f"lidar_box {_hex(r[0])}"
-            if r[11] is None:
-                raise ScenarioError(self.db, box, "lidar_box.track_token", f"no track {_hex(r[2])}")
-            if r[3] not in CATEGORIES:
+            steps_of.setdefault(bytes.fromhex(t), []).append(k)
+        pairs = [(n, k) for n, r in enumerate(rows) for k in steps_of[r[0]]]
+        row, step = (
+            (np.array(c, np.int64).reshape(-1) for c in zip(*pairs, strict=True))
+            if pairs
+            else (np.zeros(0, np.int64),) * 2
+        )
+        track_tokens = sorted({r[1] for r in rows})
+        index = {t: i for i, t in enumerate(track_tokens)}
+        A = len(track_tokens)
+        types = np.zeros(A, np.int8)
+        for i, t in enumerate(track_tokens):
+            if t not in self.categories:
+                box = self._query("SELECT token FROM lidar_box WHERE track_token = ?", (t,))[0][0]
                 raise ScenarioError(
-                    self.db, f"track {_hex(r[2])}", "category.name",
-                    f"unknown category {r[3]!r} (known: {', '.join(CATEGORIES)})",
+                    self.db,
+                    f"lidar_box {_hex(box)}",
+                    "lidar_box.track_token",
+                    f"no track {_hex(t)}",
+                )
+            name = self.categories[t]
+            if name not in CATEGORIES:
+                raise ScenarioError(
+                    self.db, f"track {_hex(t)}", "category.name",
+                    f"unknown category {name!r} (known: {', '.join(CATEGORIES)})",
                 )  # fmt: skip
-            values = r[4:9]
-            if any(v is None or not np.isfinite(v) for v in values):
-                raise ScenarioError(self.db, box, "lidar_box.x", "NULL or non-finite box values")
-            i = index[_hex(r[2])]
-            types[i] = CATEGORIES[r[3]]
-            for k in steps_of[_hex(r[1])]:
-                out["x"][i, k], out["y"][i, k] = values[0] - origin[0], values[1] - origin[1]
-                out["yaw"][i, k], out["length"][i, k], out["width"][i, k] = values[2:5]
-                out["vx"][i, k] = 0.0 if r[9] is None else r[9]
-                out["vy"][i, k] = 0.0 if r[10] is None else r[10]
-                valid[i, k] = True
+            types[i] = CATEGORIES[name]
+        values = np.array([r[2:9] for r in rows], np.float64).reshape(-1, 7)  # NULL -> NaN
+        bad = ~np.isfinite(values[:, :5]).all(axis=1)
+        if bad.any():
+            r = rows[int(np.flatnonzero(bad)[0])]
+            (box,) = self._query(
+                "SELECT token FROM lidar_box WHERE lidar_pc_token = ? AND track_token = ?", r[:2]
+            )[0]
+            raise ScenarioError(
+                self.db, f"lidar_box {_hex(box)}", "lidar_box.x", "NULL or non-finite box values"
+            )
+        values[:, 5:] = np.nan_to_num(values[:, 5:], nan=0.0)  # no velocity logged: 0 (static)
+        values[:, 0] -= origin[0]
+        values[:, 1] -= origin[1]
+        track = np.array([index[r[1]] for r in rows], np.int64)[row]
+        out = {}
+        for c, name in enumerate(("x", "y", "yaw", "length", "width", "vx", "vy")):
+            out[name] = np.zeros((A, T))
+            out[name][track, step] = values[row, c]
+        valid = np.zeros((A, T), bool)
+        valid[track, step] = True
+        tracks = [t.hex() for t in track_tokens]
         return {**out, "valid": valid, "types": types, "ids": tracks}
 
     def _lights(self, frames: np.ndarray, cropped: nuplan_map.CroppedMap) -> TrafficLights:
