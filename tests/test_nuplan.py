@@ -76,11 +76,15 @@ def test_map_route_speed_limits_and_lights(world):
     assert list(m.successors_of(lane1)) == [conn] and list(m.successors_of(conn)) == [lane2]
     assert np.allclose(m.element(m.left_boundary[lane1])[:, 1], 1.75, atol=1e-3)
     assert np.allclose(m.element(m.right_boundary[lane1])[:, 1], -1.75, atol=1e-3)
+    lane3 = element["lane:3"]  # lane_index 1 of lane group 100: lane 1's right neighbour
+    assert (m.right_neighbour[lane1], m.left_neighbour[lane3]) == (lane3, lane1)
+    assert m.left_neighbour[lane1] == m.right_neighbour[lane3] == m.left_neighbour[lane2] == -1
+    assert m.left_boundary[lane3] == m.right_boundary[lane1]  # one element per boundary fid
     rb = [element[f"lane_groups_polygons:{f}"] for f in (100, 101)]
     rbc = element["lane_group_connectors:300"]
     assert m.parent[lane1] == rb[0] and m.parent[lane2] == rb[1] and m.parent[conn] == rbc
     assert list(s.route.roadblocks) == [rb[0], rbc, rb[1]]  # scene.roadblock_ids "100 300 101"
-    assert list(s.route.lanes) == [lane1, conn, lane2]
+    assert list(s.route.lanes) == [lane1, lane3, conn, lane2]  # every lane of each roadblock
     kinds = {MapType(t) for t in m.types}
     assert {
         MapType.CROSSWALK,
@@ -122,8 +126,9 @@ def test_raster_pixels_by_hand(world):
         img[cross, round(row(102 - ego_x)), col(0)] and img[cross, round(row(104 - ego_x)), col(-8)]
     )
     assert not img[cross, round(row(104 - ego_x)), col(0)]
-    # route roadblocks filled around the ego (|y| <= 1.75 m), not 3 m to the side
-    assert img[raster.ROUTE, 112, 112] and not img[raster.ROUTE, 112, col(-3)]
+    # the route's roadblock filled over its lanes (y -5.25 .. 1.75 m), not 3 m to the left
+    assert img[raster.ROUTE, 112, 112] and img[raster.ROUTE, 112, col(-4)]
+    assert not img[raster.ROUTE, 112, col(3)]
     # at 17 s the light is green on the connector
     assert img[raster.LIGHTS + TrafficLight.GREEN, round(row(110 - ego_x)), 112]
     assert not img[raster.LIGHTS + TrafficLight.RED].any()

@@ -8,6 +8,8 @@ with these rewrites to keep them short; each keeps the command's modules, flags 
 - evaluate: one batch; proposals: k 8; the sweep: `--backend print`; the fit: 20 bootstrap
   samples; the world report: 8 scenarios;
 - the placeholder inputs `path/to/argoverse2` and `path/to/scenarionet` -> the real fixtures;
+  `$NUPLAN_DATA_ROOT` and `$NUPLAN_MAPS_ROOT` -> a log and a map the test makes
+  (tests/helpers/nuplan_fixture.py; none of its frames is in Val14, so that cache holds none);
 - `tensorboard` (a server) is only checked to be named with the extra that installs it.
 """
 
@@ -21,6 +23,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent / "helpers"))
 import faults
+import nuplan_fixture
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = {
@@ -41,12 +44,13 @@ def readme_commands(text: str) -> list[str]:
     return out
 
 
-def rewrite(command: str) -> list[str] | None:
-    """The command as the test runs it (see the module docstring); None: not run."""
+def rewrite(command: str, made: dict[str, str] | None = None) -> list[str] | None:
+    """The command as the test runs it (see the module docstring), with the placeholders of the
+    files the test `made` too; None: not run."""
     if "tensorboard --logdir" in command:
         return None
     command = command.split("&&")[-1].strip()  # the install's own part is CI's (.ci/run)
-    for placeholder, real in FIXTURES.items():
+    for placeholder, real in {**FIXTURES, **(made or {})}.items():
         command = command.replace(placeholder, real)
     args = shlex.split(command)
     if args[0].endswith("python"):
@@ -81,10 +85,15 @@ def test_the_readme_commands_run_as_written(tmp_path):
     assert '.venv/bin/pip install -e ".[tensorboard]"' in text  # how to get the tensorboard command
     for name in ("configs", "results", "tests"):
         (tmp_path / name).symlink_to(ROOT / name)
+    made = {
+        "$NUPLAN_DATA_ROOT": str(tmp_path / "nuplan-data"),
+        "$NUPLAN_MAPS_ROOT": str(nuplan_fixture.write_maps(tmp_path / "nuplan-maps")),
+    }
+    nuplan_fixture.write_log(tmp_path / "nuplan-data/nuplan-v1.1/splits/val/log.db")
     env = faults.env(1)
     ran = 0
     for command in commands:
-        args = rewrite(command)
+        args = rewrite(command, made)
         if args is None:
             continue
         r = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)

@@ -335,7 +335,7 @@ def build_shards(p: Plan, shards: list[int], *, workers: int = 1, progress: bool
         n = bar.n
         seconds = time.perf_counter() - started
         print(
-            f"{len(shards)} shards, {n} scenarios read in {seconds:.1f} s "
+            f"{len(shards)} shard{'s' * (len(shards) != 1)}, {n} scenarios read in {seconds:.1f} s "
             f"({n / max(seconds, 1e-9):.1f} scenarios/s, {workers} workers)",
             file=sys.stderr,
         )
@@ -554,6 +554,16 @@ def main(argv: list[str] | None = None) -> int:
         f"{c['windows_train']} train / {c['windows_val']} val windows, "
         f"{c['static_windows_dropped']} static windows dropped, {manifest['bytes'] / 1e6:.1f} MB"
     )
+    if c["scenarios"] == 0:
+        hint = ""
+        if a.source == "nuplan" and (a.scenario_filter or a.scenario_types):
+            hint = " matched --scenario-filter / --scenario-types" if c["rejected"] == 0 else ""
+        print(
+            f"warning: no scenario of the {c['inputs']} inputs{hint or ' was stored'}; "
+            "this cache cannot be trained on",
+            file=sys.stderr,
+        )
+        return 0
     for split in ("train", "val"):
         if c[f"windows_{split}"] == 0 and (split == "train" or a.val_fraction > 0):
             print(

@@ -154,6 +154,10 @@ class MapData:
     left_boundary: np.ndarray  # [M] int32, element index of a lane's left boundary, -1 if none
     right_boundary: np.ndarray  # [M] int32, element index of its right boundary, -1 if none
     parent: np.ndarray  # [M] int32, a lane's roadblock (connector) element, -1 if none
+    left_neighbour: (
+        np.ndarray
+    )  # [M] int32, the lane beside it to the left, same direction; -1 if none or unknown
+    right_neighbour: np.ndarray  # [M] int32, the lane beside it to the right; -1 if none or unknown
     successor_offsets: np.ndarray  # [M + 1] int32, CSR into `successors`
     successors: np.ndarray  # [S] int32, element indices of lanes following each lane
     drivable_rule: int  # DrivableRule
@@ -279,7 +283,13 @@ class Scenario:
         if m.ids.shape != (M,) or m.ids.dtype.kind != "U":
             fail("map.ids", f"expected str array of shape {(M,)}, got {m.ids.dtype}{m.ids.shape}")
         _check_array(fail, "map.speed_limit", m.speed_limit, np.float32, (M,), finite=False)
-        for name in ("left_boundary", "right_boundary", "parent"):
+        for name in (
+            "left_boundary",
+            "right_boundary",
+            "parent",
+            "left_neighbour",
+            "right_neighbour",
+        ):
             ref = getattr(m, name)
             _check_array(fail, f"map.{name}", ref, np.int32, (M,))
             _check_index(fail, f"map.{name}", ref, M, allow_missing=True)
@@ -365,13 +375,20 @@ class Scenario:
         md = header["metadata"]
         md["origin_xy"] = tuple(md["origin_xy"])
         try:
+            M = arrays["map.types"].shape[0] if "map.types" in arrays else 0
+            added = {  # fields added after records were first written: their defaults
+                "map.left_neighbour": np.full(M, -1, np.int32),
+                "map.right_neighbour": np.full(M, -1, np.int32),
+            }
 
             def group(name: str, klass: type, **extra: Any) -> Any:
-                kw = {
-                    f.name: arrays[f"{name}.{f.name}"]
-                    for f in dataclasses.fields(klass)
-                    if f.name not in extra
-                }
+                kw = {}
+                for f in dataclasses.fields(klass):
+                    if f.name not in extra:
+                        key = f"{name}.{f.name}"
+                        kw[f.name] = (
+                            arrays[key] if key in arrays or key not in added else added[key]
+                        )
                 return klass(**kw, **extra)
 
             scenario = cls(
@@ -396,6 +413,8 @@ def build_map(
     right_boundary: dict[int, int] | None = None,
     parent: dict[int, int] | None = None,
     successors: dict[int, list[int]] | None = None,
+    left_neighbour: dict[int, int] | None = None,
+    right_neighbour: dict[int, int] | None = None,
     drivable_rule: DrivableRule = DrivableRule.UNION,
 ) -> MapData:
     """Packs (type, id, points [n, 2]) elements and per-element attributes (keyed by element index)."""
@@ -428,6 +447,8 @@ def build_map(
         left_boundary=column(left_boundary, -1, np.int32),
         right_boundary=column(right_boundary, -1, np.int32),
         parent=column(parent, -1, np.int32),
+        left_neighbour=column(left_neighbour, -1, np.int32),
+        right_neighbour=column(right_neighbour, -1, np.int32),
         successor_offsets=succ_offsets,
         successors=np.array([s for ss in succ_lists for s in ss], np.int32),
         drivable_rule=int(drivable_rule),

@@ -4,7 +4,7 @@ GeoPackage map of one location, with geometries stored as WGS84 lon/lat and a UT
 projection as the real maps have them.
 
 The world, in UTM metres relative to BASE (zone 11N, EPSG:32611, Las Vegas):
-- lane 1 (y = 0, x -100 .. 100, 15 m/s), connector 50 (x 100 .. 120, 10 m/s, traffic light), lane 2
+- lane 1 (y = 0, x -100 .. 100, 15 m/s) and lane 3 on its right (y = -3.5, sharing boundary 202), connector 50 (x 100 .. 120, 10 m/s, traffic light), lane 2
   (x 120 .. 300, 20 m/s); roadblocks 100 and 101, roadblock connector 300, an intersection over
   the connector, a crosswalk at x 102 .. 106, a stop polygon at x 97 .. 99, a drivable area;
 - the ego (rear axle) at x = -80 + 10 t, y = 0, heading +x, 10 m/s;
@@ -177,24 +177,27 @@ LAYERS = {
                                    "left_boundary_fid": "INTEGER", "right_boundary_fid": "INTEGER", "speed_limit_mps": "REAL"}, [
         (1, rect(-100, 100, -1.75, 1.75), dict(lane_fid=1, lane_group_fid=100, lane_index=0, left_boundary_fid=201, right_boundary_fid=202, speed_limit_mps=15.0)),
         (2, rect(120, 300, -1.75, 1.75), dict(lane_fid=2, lane_group_fid=101, lane_index=0, left_boundary_fid=203, right_boundary_fid=204, speed_limit_mps=20.0)),
+        (3, rect(-100, 100, -5.25, -1.75), dict(lane_fid=3, lane_group_fid=100, lane_index=1, left_boundary_fid=202, right_boundary_fid=205, speed_limit_mps=15.0)),
     ]),
     "baseline_paths": ("LINESTRING", {"lane_fid": "INTEGER", "lane_connector_fid": "INTEGER"}, [
         (11, [(-100, 0), (0, 0), (100, 0)], dict(lane_fid=1, lane_connector_fid=None)),
         (12, [(100, 0), (110, 0), (120, 0)], dict(lane_fid=None, lane_connector_fid=50)),
         (13, [(120, 0), (300, 0)], dict(lane_fid=2, lane_connector_fid=None)),
+        (14, [(-100, -3.5), (100, -3.5)], dict(lane_fid=3, lane_connector_fid=None)),
     ]),
     "lane_connectors": ("LINESTRING", {"exit_lane_fid": "INTEGER", "entry_lane_fid": "INTEGER",
                                        "lane_group_connector_fid": "INTEGER", "speed_limit_mps": "REAL",
                                        "traffic_light_stop_line_fids": "TEXT"}, [
         (50, [(100, 0), (120, 0)], dict(exit_lane_fid=1, entry_lane_fid=2, lane_group_connector_fid=300, speed_limit_mps=10.0, traffic_light_stop_line_fids="600")),
     ]),
-    "lane_groups_polygons": ("POLYGON", {}, [(100, rect(-100, 100, -1.75, 1.75), {}), (101, rect(120, 300, -1.75, 1.75), {})]),
+    "lane_groups_polygons": ("POLYGON", {}, [(100, rect(-100, 100, -5.25, 1.75), {}), (101, rect(120, 300, -1.75, 1.75), {})]),
     "lane_group_connectors": ("POLYGON", {"from_lane_group_fid": "INTEGER", "to_lane_group_fid": "INTEGER"}, [
         (300, rect(100, 120, -1.75, 1.75), dict(from_lane_group_fid=100, to_lane_group_fid=101)),
     ]),
     "boundaries": ("LINESTRING", {}, [
         (201, [(-100, 1.75), (100, 1.75)], {}), (202, [(-100, -1.75), (100, -1.75)], {}),
         (203, [(120, 1.75), (300, 1.75)], {}), (204, [(120, -1.75), (300, -1.75)], {}),
+        (205, [(-100, -5.25), (100, -5.25)], {}),
     ]),
     "intersections": ("POLYGON", {}, [(400, rect(100, 120, -10, 10), {})]),
     "crosswalks": ("POLYGON", {}, [(500, rect(102, 106, -8, 8), {})]),

@@ -13,7 +13,8 @@ STRtree; a scenario takes the elements whose bounding boxes meet its crop box (`
 
 What becomes which MapType (nuPlan's SemanticMapLayer numbering, which MapType follows):
 - LANE: a lane's baseline path (`baseline_paths` row with `lane_fid`), with `speed_limit_mps`, its
-  roadblock (`lane_group_fid` -> ROADBLOCK) and its left / right boundaries (BOUNDARIES);
+  roadblock (`lane_group_fid` -> ROADBLOCK), its left / right boundaries (BOUNDARIES) and its left /
+  right neighbours (the lanes of its lane group with `lane_index` - 1 / + 1, as the devkit);
 - LANE_CONNECTOR: a connector's baseline path (`lane_connector_fid`, else its own line), parent
   `lane_group_connector_fid` -> ROADBLOCK_CONNECTOR; successors: a lane's connectors are those whose
   `exit_lane_fid` is the lane, a connector's successor is its `entry_lane_fid` lane;
@@ -44,7 +45,7 @@ _ENVELOPE_BYTES = {0: 0, 1: 32, 2: 48, 3: 48, 4: 64}
 
 #: layer -> the attribute columns read; the first six layers must be present.
 LAYERS: dict[str, tuple[str, ...]] = {
-    "lanes_polygons": ("lane_fid", "lane_group_fid", "left_boundary_fid", "right_boundary_fid", "speed_limit_mps"),
+    "lanes_polygons": ("lane_fid", "lane_group_fid", "lane_index", "left_boundary_fid", "right_boundary_fid", "speed_limit_mps"),
     "baseline_paths": ("lane_fid", "lane_connector_fid"),
     "lane_connectors": ("exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "speed_limit_mps"),
     "lane_groups_polygons": (),
@@ -339,6 +340,7 @@ def crop(nmap: NuPlanMap, box, origin: np.ndarray) -> CroppedMap:
         return element[("boundaries", int(fid))]
 
     lane_rows = lanes.rows_in(box)
+    slot: dict[tuple[float, float], int] = {}  # (lane group, lane index) -> element
     connector_rows = connectors.rows_in(box)
     for i in lane_rows:
         fid = (
@@ -357,6 +359,12 @@ def crop(nmap: NuPlanMap, box, origin: np.ndarray) -> CroppedMap:
         parent[m] = ("lane_groups_polygons", lanes.columns["lane_group_fid"][i])
         left[m] = boundary(lanes.columns["left_boundary_fid"][i])
         right[m] = boundary(lanes.columns["right_boundary_fid"][i])
+        slot[(lanes.columns["lane_group_fid"][i], lanes.columns["lane_index"][i])] = m
+    # neighbours as the devkit's adjacent_edges: the same lane group, lane_index - 1 (left) / + 1
+    neighbours = {}
+    for (group, index), m in slot.items():
+        if np.isfinite(group) and np.isfinite(index):
+            neighbours[m] = (slot.get((group, index - 1), -1), slot.get((group, index + 1), -1))
     for i in connector_rows:
         fid = int(connectors.fids[i])
         geom = (
@@ -390,6 +398,8 @@ def crop(nmap: NuPlanMap, box, origin: np.ndarray) -> CroppedMap:
         right_boundary={m: b for m, b in right.items() if b >= 0},
         parent=parents,
         successors={m: sorted(set(s)) for m, s in successors.items()},
+        left_neighbour={m: a for m, (a, _) in neighbours.items() if a >= 0},
+        right_neighbour={m: b for m, (_, b) in neighbours.items() if b >= 0},
         drivable_rule=DrivableRule.UNION,
     )
     return CroppedMap(data, element)
