@@ -16,9 +16,9 @@ def test_fuzzed_inputs_end_in_a_scenario_or_a_named_error(tmp_path):
     counts, rows = fuzz.run(seed=0, per_target=8, workdir=tmp_path)
     bad = [r for r in rows if r[2] not in ("valid", "error")]
     assert not bad, bad
-    assert sum(counts.values()) == 40
+    assert sum(counts.values()) == 56
     errors = {target for (target, outcome) in counts if outcome == "error"}
-    assert len(errors) >= 4  # the damage was real for (nearly) every kind of file
+    assert len(errors) >= 6  # the damage was real for (nearly) every kind of file
 
 
 def test_a_killed_cache_build_resumes_to_the_same_bytes(tmp_path):

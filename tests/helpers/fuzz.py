@@ -7,8 +7,9 @@ payload is a defect. Used by tests/test_faults.py (a few dozen cases) and bench/
 Damage kinds: file level (truncation, bit flips), table level (a dropped column, NaN / inf
 values, a column of the wrong dtype, shuffled or rescaled timestamps), JSON level (a deleted key,
 a value of the wrong type), pickle level (hostile pickles whose payload would create a marker
-file, deleted keys, wrong dtypes, NaN, a wrong sample rate, shuffled timestamps) and cache
-records (bit flips in a stored record).
+file, deleted keys, wrong dtypes, NaN, a wrong sample rate, shuffled timestamps), SQLite level
+(nuPlan logs and GeoPackage maps: a dropped table, NULLs, text where numbers belong, shuffled
+timestamps) and cache records (bit flips in a stored record).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import json
 import pickle
 import shutil
 import signal
+import sqlite3
+import sys
 from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -28,7 +31,10 @@ import pyarrow.feather as feather
 import pyarrow.parquet as pq
 
 from str2_jax.data.scenario import Scenario, ScenarioError
-from str2_jax.data.sources import av2, scenarionet
+from str2_jax.data.sources import av2, nuplan, scenarionet
+
+sys.path.insert(0, str(Path(__file__).parent))
+import nuplan_fixture
 
 ROOT = Path(__file__).resolve().parents[2]
 REAL = ROOT / "tests" / "fixtures" / "real"
@@ -206,8 +212,9 @@ def _pickle_damage(rng: np.random.Generator, sd: dict) -> str:
 
 # ---------------------------------------------------------------------- cases
 def cases(seed: int, per_target: int) -> Iterator[Case]:
-    """`per_target` cases for each of the 5 targets, drawn from `seed`."""
+    """`per_target` cases for each of the 7 targets, drawn from `seed`."""
     makers = (_forecasting_case, _sensor_case, _map_case, _pickle_case, _record_case)
+    makers += (_nuplan_log_case, _nuplan_map_case)
     for i in range(per_target):
         for j, make in enumerate(makers):  # each case its own generator: reproducible alone
             yield make(np.random.default_rng([seed, i, j]), i)
@@ -309,6 +316,99 @@ def _record_case(r: np.random.Generator, i: int) -> Case:
         return Scenario.split_bytes(f.read_bytes(), where=str(f))[0].validate()
 
     return Case("cache record", "bits", prepare, read)
+
+
+def _sql_damage(r: np.random.Generator, file: Path, tables: dict[str, tuple[str, ...]]) -> str:
+    """One SQL-level damage of a SQLite file: a dropped table, NULLs or text in a column, or (for
+    a log) shuffled frame timestamps; returns what was done."""
+    con = sqlite3.connect(file)
+    present = {row[0] for row in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    table = str(r.choice(sorted(set(tables) & present)))
+    columns = [c for c in tables[table] if c not in ("token", "fid")]  # keys stay keys
+    column = str(r.choice(columns))
+    how = str(
+        r.choice(
+            ["drop table", "nulls", "text", "shuffle"]
+            if "timestamp" in tables.get("lidar_pc", ())
+            else ["drop table", "nulls", "text"]
+        )
+    )
+    try:
+        if how == "nulls":
+            con.execute(
+                f'UPDATE "{table}" SET "{column}" = NULL WHERE rowid % 7 = {int(r.integers(7))}'
+            )
+        elif how == "text":
+            con.execute(
+                f'UPDATE "{table}" SET "{column}" = \'x\' WHERE rowid % 5 = {int(r.integers(5))}'
+            )
+        elif how == "shuffle":
+            table, column = "lidar_pc", "timestamp"
+            rows = [row[0] for row in con.execute("SELECT rowid FROM lidar_pc")]
+            a, b = (int(v) for v in r.choice(rows, 2, replace=False))
+            con.execute(
+                "UPDATE lidar_pc SET timestamp = CASE rowid WHEN ? THEN (SELECT timestamp FROM "
+                "lidar_pc WHERE rowid = ?) ELSE (SELECT timestamp FROM lidar_pc WHERE rowid = ?) "
+                "END WHERE rowid IN (?, ?)",
+                (a, b, a, a, b),
+            )
+    except sqlite3.IntegrityError:  # a NOT NULL column: the table goes instead
+        how = "drop table"
+    if how == "drop table":
+        con.execute(f'DROP TABLE "{table}"')
+    con.commit()
+    con.close()
+    return f"{how} {table}.{column}"
+
+
+def _nuplan_files(workdir: Path) -> tuple[Path, Path]:
+    """A made log and map (tests/helpers/nuplan_fixture.py) in workdir."""
+    return nuplan_fixture.write_log(workdir / "data" / "log.db"), nuplan_fixture.write_maps(
+        workdir / "maps"
+    )
+
+
+def _read_nuplan(db: Path) -> Scenario:
+    for _, item in nuplan.read_log(db, db.parent.parent / "maps"):
+        if isinstance(item, ScenarioError):
+            raise item
+        return item
+    raise ScenarioError(str(db), "-", "<log>", "no scenario selected")
+
+
+def _nuplan_log_case(r: np.random.Generator, i: int) -> Case:
+    kind = r.choice(["truncate", "bits", "sql"])
+
+    def prepare(workdir: Path) -> tuple[Path, str]:
+        db, _ = _nuplan_files(workdir)
+        if kind == "truncate":
+            _truncate(r, db)
+        elif kind == "bits":
+            _flip_bits(r, db)
+        else:
+            _sql_damage(r, db, nuplan.TABLES)
+        return db, str(db)
+
+    return Case("nuplan log db", kind, prepare, _read_nuplan)
+
+
+def _nuplan_map_case(r: np.random.Generator, i: int) -> Case:
+    kind = r.choice(["truncate", "bits", "sql"])
+    from str2_jax.data.sources import nuplan_map
+
+    def prepare(workdir: Path) -> tuple[Path, str]:
+        db, maps = _nuplan_files(workdir)
+        gpkg = next(maps.rglob("map.gpkg"))
+        if kind == "truncate":
+            _truncate(r, gpkg)
+        elif kind == "bits":
+            _flip_bits(r, gpkg)
+        else:
+            _sql_damage(r, gpkg, {k: ("fid", "geom", *v) for k, v in nuplan_map.LAYERS.items()})
+        nuplan_map.load_map.cache_clear()  # each case reads its own map file
+        return db, str(gpkg)
+
+    return Case("nuplan map gpkg", kind, prepare, _read_nuplan)
 
 
 def run(

@@ -189,24 +189,52 @@ def read_log(
     except ScenarioError as e:
         yield db, e
         return
+    except MALFORMED as e:
+        yield db, _malformed(db, "-", "log", e)
+        return
     try:
         try:
             where = (db, f"log {log.token}")
-            nmap = nuplan_map.load_map(
-                str(nuplan_map.find_map(maps_root, log.location, where)), log.location
-            )
+            map_file = str(nuplan_map.find_map(maps_root, log.location, where))
+            try:
+                nmap = nuplan_map.load_map(map_file, log.location)
+            except MALFORMED as e:
+                raise _malformed(map_file, "-", "map", e) from e
             selected = log.select(scenario_filter or ScenarioFilter())
         except ScenarioError as e:
             yield db, e
             return
+        except MALFORMED as e:
+            yield db, _malformed(db, "-", "log", e)
+            return
         for frame, scenario_type in selected:
             token = log.frames.token[frame]
             try:
-                yield f"{db}:{token}", log.scenario(frame, scenario_type, nmap)
+                scenario: Scenario | ScenarioError = log.scenario(frame, scenario_type, nmap)
             except ScenarioError as e:
-                yield f"{db}:{token}", e
+                scenario = e
+            except MALFORMED as e:
+                scenario = _malformed(db, f"lidar_pc {token}", "log", e)
+            yield f"{db}:{token}", scenario
     finally:
         log.close()
+
+
+#: what a damaged file can raise past the checks (a value of the wrong type in a column, a broken
+#: geometry, a page SQLite finds malformed mid-query): each becomes a ScenarioError naming the file
+MALFORMED = (
+    TypeError,
+    ValueError,
+    KeyError,
+    IndexError,
+    OverflowError,
+    AttributeError,
+    sqlite3.Error,
+)
+
+
+def _malformed(file: str, record: str, what: str, e: BaseException) -> ScenarioError:
+    return ScenarioError(file, record, f"<{what}>", f"malformed {what}: {type(e).__name__}: {e}")
 
 
 def read(db: str | Path, maps_root: str | Path, token: str) -> Scenario:
