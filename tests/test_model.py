@@ -291,7 +291,7 @@ def test_shared_channel_patch_embedding_equals_full_frame_images():
         B, config.frames, raster.AGENT_CHANNELS, config.image, config.image
     )
     tokens = vit.embed_shared(params["vit"], shared, per_frame, config)
-    factored = vit.encode(params["vit"], tokens.reshape(-1, *tokens.shape[2:]))
+    factored = vit.encode(params["vit"], tokens.reshape(-1, *tokens.shape[2:]), config)
     np.testing.assert_allclose(factored, full, rtol=1e-5, atol=1e-5)
 
 
@@ -346,3 +346,26 @@ def test_the_model_object_binds_the_pure_functions():
     np.testing.assert_allclose(
         generated["trajectory"], generate(TINY, params, batch)["trajectory"], rtol=1e-5, atol=1e-5
     )
+
+
+@pytest.mark.parametrize("remat", ["none", "dots", "full"])
+def test_scanned_layers_equal_the_unrolled_loops(remat):
+    """The same parameters through `lax.scan` over stacked blocks (backbone and ViT, with each
+    remat policy): the loss, every gradient and the KV-cached generation of the unrolled form."""
+    config = dataclasses.replace(TINY, layers=3, vit_depth=2)
+    scanned = dataclasses.replace(config, scan_layers=True, remat=remat)
+    params = str2.init(config, jax.random.key(5))
+    batch = make_batch(config, seed=3)
+
+    def value_and_grad(c):
+        return jax.jit(jax.value_and_grad(lambda p: str2.loss(c, p, batch)[0]))(params)
+
+    (l0, g0), (l1, g1) = value_and_grad(config), value_and_grad(scanned)
+    np.testing.assert_allclose(l1, l0, rtol=1e-6)
+    assert_trees_close(g1, g0, rtol=1e-5)
+    if remat == "none":  # generation has no backward pass: one policy suffices
+        cache = transformer.init_cache(scanned, B, 8)
+        assert cache[0].shape == (3, B, 8, config.kv_heads, config.head_dim)  # stacked [L, ...]
+        a, b = generate(config, params, batch), generate(scanned, params, batch)
+        np.testing.assert_allclose(b["trajectory"], a["trajectory"], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(b["key_points"], a["key_points"], rtol=1e-5, atol=1e-5)

@@ -1,5 +1,7 @@
 """The mesh, the logical-axis rules, and sharded == unsharded on 8 fake CPU devices (GSPMD)."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -105,17 +107,18 @@ def test_tiny_dimensions_stay_replicated():
 
 
 @pytest.mark.parametrize(
-    "mesh_shape,strategy",
+    "mesh_shape,strategy,scan",
     [
-        (dict(data=2, expert=4), "dropless"),
-        (dict(data=1, expert=8), "dropless"),
-        (dict(fsdp=2, expert=4), "dropless"),
-        (dict(data=2, expert=4), "capacity"),
+        (dict(data=2, expert=4), "dropless", False),
+        (dict(data=1, expert=8), "dropless", False),
+        (dict(fsdp=2, expert=4), "dropless", True),
+        (dict(data=2, expert=4), "capacity", False),
     ],
 )
-def test_expert_parallel_model_equals_one_device(mesh_shape, strategy):
+def test_expert_parallel_model_equals_one_device(mesh_shape, strategy, scan):
     """The whole model with its experts expert-parallel (the dropless ring, or the capacity
-    all_to_all) equals the single-device model of the same strategy: loss, drops, gradients."""
+    all_to_all) equals the single-device model of the same strategy: loss, drops, gradients; with
+    `scan`, the mesh runs the blocks as a lax.scan and the reference unrolled."""
     import dataclasses
 
     config = dataclasses.replace(TINY, moe_strategy=strategy, capacity_factor=0.75)
@@ -123,13 +126,14 @@ def test_expert_parallel_model_equals_one_device(mesh_shape, strategy):
     batch = str2.example_batch(config, 8, seed=2)
     mesh = parallel.make_mesh(parallel.MeshConfig(**mesh_shape))
 
-    def grad_fn(p, b):
-        return jax.value_and_grad(lambda p: str2.loss(config, p, b), has_aux=True)(p)
+    def grad_fn(p, b, c=config):
+        return jax.value_and_grad(lambda p: str2.loss(c, p, b), has_aux=True)(p)
 
     (loss_ref, m_ref), grads_ref = jax.jit(grad_fn)(params, batch)
     p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
     b_sh = jax.tree.map(lambda _: parallel.batch_sharding(mesh), batch)
-    ep = jax.jit(grad_fn, in_shardings=(p_sh, b_sh))
+    on_mesh = dataclasses.replace(config, scan_layers=scan)
+    ep = jax.jit(functools.partial(grad_fn, c=on_mesh), in_shardings=(p_sh, b_sh))
     with jax.set_mesh(mesh):
         (loss, m), grads = ep(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
     np.testing.assert_allclose(loss, loss_ref, rtol=1e-5)

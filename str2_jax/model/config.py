@@ -50,6 +50,8 @@ class ModelConfig:
     proposal_mask_m: float = 30.0  # proposals farther than this (ADE, m) get no target mass
     head_mlp: int | None = None  # hidden width of the output heads; default 4 x d_model (n_inner)
     dtype: str = "float32"  # compute dtype; parameters stay f32
+    scan_layers: bool = False  # the backbone's and the ViT's blocks as one lax.scan each
+    remat: str = "none"  # recompute block activations in the backward pass: none | dots | full
     position_scale_m: float = 10.0  # metre quantities enter divided by this and leave multiplied
 
     def __post_init__(self):
@@ -62,6 +64,8 @@ class ModelConfig:
             )
         if self.image % self.patch or self.vit_width % self.vit_heads:
             raise ValueError("the patch size must divide the image, and vit_heads the ViT width")
+        if self.remat not in ("none", "dots", "full"):
+            raise ValueError(f"remat must be 'none', 'dots' or 'full', not {self.remat!r}")
         if self.moe_strategy not in MOE_STRATEGIES:
             raise ValueError(
                 f"unknown MoE strategy {self.moe_strategy!r}: one of {', '.join(MOE_STRATEGIES)}"

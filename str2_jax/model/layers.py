@@ -117,6 +117,21 @@ def head(p: dict, x: jax.Array) -> jax.Array:
     return dense(p["out"], jnp.concatenate([h, x], axis=-1))
 
 
+REMAT_POLICIES = ("none", "dots", "full")
+
+
+def remat(fn: Callable, policy: str, scanned: bool = False) -> Callable:
+    """`fn` with its activations recomputed in the backward pass: "none" keeps them all, "dots"
+    keeps the matmul outputs (`dots_saveable`) and recomputes the rest, "full" recomputes all."""
+    if policy == "none":
+        return fn
+    policies = {"dots": jax.checkpoint_policies.dots_saveable, "full": None}
+    if policy not in policies:
+        raise ValueError(f"unknown remat policy {policy!r}: one of {', '.join(REMAT_POLICIES)}")
+    # inside a scan, common-subexpression elimination cannot merge the recomputation away
+    return jax.checkpoint(fn, policy=policies[policy], prevent_cse=not scanned)
+
+
 def count(tree) -> int:
     """Number of scalars in a pytree of arrays (or ShapeDtypeStructs)."""
     return int(sum(math.prod(x.shape) for x in jax.tree.leaves(tree)))

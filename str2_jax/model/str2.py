@@ -107,7 +107,7 @@ def _context(params: dict, batch: dict, config: ModelConfig, dtype) -> jax.Array
         planes[:, raster.MAP_CHANNELS :], "n (f c) h w -> n f c h w", f=F, c=raster.AGENT_CHANNELS
     )
     tokens = vit.embed_shared(params["vit"], shared, per_frame, config, dtype)  # [B 2, F, P, w]
-    feats = vit.encode(params["vit"], rearrange(tokens, "n f p w -> (n f) p w"))
+    feats = vit.encode(params["vit"], rearrange(tokens, "n f p w -> (n f) p w"), config)
     # a patch's token is [high-res | low-res] features
     feats = rearrange(feats, "(b canvas f) p w -> b f p (canvas w)", b=B, canvas=2, f=F)
     if "patch_proj" in params:

@@ -2,7 +2,7 @@
 residual -> RMSNorm -> MoE SwiGLU FFN -> residual], then a final RMSNorm.
 
 x [B, T, d] -> hidden [B, T, d]. With a KV cache (one (k, v) pair of [B, S, kv_heads, head_dim]
-per layer), a chunk of T tokens at positions index ... index + T - 1 is appended and attends to the
+per layer; stacked [L, B, S, ...] with `scan_layers`), a chunk of T tokens at positions index ... index + T - 1 is appended and attends to the
 whole cached prefix: prefill and step-by-step decoding are the same call.
 """
 
@@ -34,8 +34,13 @@ def init(config: ModelConfig, rng: jax.Array) -> dict:
     return {"blocks": blocks, "final_norm": layers.init_norm(d, "embed", bias=False)}
 
 
-def init_cache(config: ModelConfig, batch: int, length: int, dtype=jnp.float32) -> list:
+def init_cache(config: ModelConfig, batch: int, length: int, dtype=jnp.float32):
+    """Zeros for the KV cache of `length` positions: one (k, v) pair of [B, S, kv_heads,
+    head_dim] per layer, or with `scan_layers` one pair stacked over the layers [L, B, S, ...]."""
     shape = (batch, length, config.kv_heads, config.head_dim)
+    if config.scan_layers:
+        stacked = (config.layers, *shape)
+        return (jnp.zeros(stacked, dtype), jnp.zeros(stacked, dtype))
     return [(jnp.zeros(shape, dtype), jnp.zeros(shape, dtype)) for _ in range(config.layers)]
 
 
@@ -44,38 +49,59 @@ def apply(
     x: jax.Array,
     config: ModelConfig,
     *,
-    cache: list | None = None,
+    cache: list | tuple | None = None,
     index: jax.Array | int = 0,
-) -> tuple[jax.Array, dict[str, jax.Array], list | None]:
+) -> tuple[jax.Array, dict[str, jax.Array], list | tuple | None]:
     """x [B, T, d] -> (hidden [B, T, d], MoE metrics pooled over layers (`moe.summarize`),
     updated cache). Under a mesh (`jax.set_mesh`) activations stay batch-sharded between blocks
-    and, when its `expert` axis has more than one device, the experts run expert-parallel."""
+    and, when its `expert` axis has more than one device, the experts run expert-parallel.
+
+    With `config.scan_layers` the blocks run as one `lax.scan` over their parameters stacked
+    here (the stored tree keeps one entry per block, so checkpoints and sharding rules are those
+    of the unrolled form): XLA compiles one block instead of `layers`. `config.remat` recomputes
+    each block's activations in the backward pass: "dots" keeps the matmul outputs, "full" none."""
     positions = jnp.arange(x.shape[1]) + index
     mesh = jax.sharding.get_abstract_mesh()
     # keep activations batch-sharded between blocks (FSDP shards the weights, not them)
     sharded = not mesh.empty
     if sharded:
         x = jax.lax.with_sharding_constraint(x, P(BATCH_AXES))
-    new_cache, stats = [], []
-    for i, blk in enumerate(params["blocks"]):
+
+    def block(x, blk, c):
         h, c = attention.apply(
             blk["attn"],
             layers.rms_norm(blk["attn_norm"], x),
             positions,
-            cache=None if cache is None else cache[i],
+            cache=c,
             index=index,
             implementation=config.attention_impl,
             rope_theta=config.rope_theta,
             block=config.attention_block,
         )
-        new_cache.append(c)
         x = x + h
         y, s = _moe(blk["moe"], layers.rms_norm(blk["ffn_norm"], x), config, mesh)
         x = x + y
         if sharded:
             x = jax.lax.with_sharding_constraint(x, P(BATCH_AXES))
-        stats.append(s)
-    merged = moe.summarize(jax.tree.map(lambda *s: jnp.stack(s), *stats), config.top_k)
+        return x, c, s
+
+    block = layers.remat(block, config.remat, scanned=config.scan_layers)
+    if config.scan_layers:
+        stacked = jax.tree.map(lambda *p: jnp.stack(p), *params["blocks"])
+
+        def body(x, layer):
+            x, c, s = block(x, *layer)
+            return x, (c, s)
+
+        x, (new_cache, stats) = jax.lax.scan(body, x, (stacked, cache))
+    else:
+        new_cache, per_layer = [], []
+        for i, blk in enumerate(params["blocks"]):
+            x, c, s = block(x, blk, None if cache is None else cache[i])
+            new_cache.append(c)
+            per_layer.append(s)
+        stats = jax.tree.map(lambda *s: jnp.stack(s), *per_layer)
+    merged = moe.summarize(stats, config.top_k)
     return (
         layers.rms_norm(params["final_norm"], x),
         merged,

@@ -52,7 +52,9 @@ def patchify(images: jax.Array, patch: int) -> jax.Array:
 def apply(params: dict, images: jax.Array, config: ModelConfig, dtype=jnp.float32) -> jax.Array:
     """Frame images [N, H, W, C] (bool or float) -> patch features [N, P, width]."""
     return encode(
-        params, layers.dense(params["patch_embed"], patchify(images.astype(dtype), config.patch))
+        params,
+        layers.dense(params["patch_embed"], patchify(images.astype(dtype), config.patch)),
+        config,
     )
 
 
@@ -86,10 +88,12 @@ def _patchify_channels_first(x: jax.Array, patch: int) -> jax.Array:
     return x.reshape(N, (H // patch) * (W // patch), patch * patch * C)
 
 
-def encode(params: dict, tokens: jax.Array) -> jax.Array:
-    """Patch embeddings [N, P, width] -> + position table -> blocks -> LayerNorm -> [N, P, width]."""
+def encode(params: dict, tokens: jax.Array, config: ModelConfig) -> jax.Array:
+    """Patch embeddings [N, P, width] -> + position table -> blocks -> LayerNorm -> [N, P, width].
+    With `config.scan_layers` the blocks run as one `lax.scan` (see transformer.apply)."""
     x = tokens + params["pos_embed"].astype(tokens.dtype)
-    for b in params["blocks"]:
+
+    def block(x, b):
         h, _ = attention.apply(
             b["attn"], layers.layer_norm(b["norm1"], x), causal=False, rope_theta=None
         )
@@ -97,5 +101,13 @@ def encode(params: dict, tokens: jax.Array) -> jax.Array:
         h = layers.dense(
             b["mlp_out"], jax.nn.gelu(layers.dense(b["mlp_in"], layers.layer_norm(b["norm2"], x)))
         )
-        x = x + h
+        return x + h
+
+    block = layers.remat(block, config.remat, scanned=config.scan_layers)
+    if config.scan_layers:
+        stacked = jax.tree.map(lambda *p: jnp.stack(p), *params["blocks"])
+        x, _ = jax.lax.scan(lambda x, b: (block(x, b), None), x, stacked)
+    else:
+        for b in params["blocks"]:
+            x = block(x, b)
     return layers.layer_norm(params["norm"], x)
