@@ -348,12 +348,11 @@ def test_the_model_object_binds_the_pure_functions():
     )
 
 
-@pytest.mark.parametrize("remat", ["none", "dots", "full"])
-def test_scanned_layers_equal_the_unrolled_loops(remat):
-    """The same parameters through `lax.scan` over stacked blocks (backbone and ViT, with each
-    remat policy): the loss, every gradient and the KV-cached generation of the unrolled form."""
+def test_scanned_layers_equal_the_unrolled_loops():
+    """The same parameters through `lax.scan` over stacked blocks (backbone and ViT): the loss,
+    every gradient and the KV-cached generation of the unrolled form."""
     config = dataclasses.replace(TINY, layers=3, vit_depth=2)
-    scanned = dataclasses.replace(config, scan_layers=True, remat=remat)
+    scanned = dataclasses.replace(config, scan_layers=True)
     params = str2.init(config, jax.random.key(5))
     batch = make_batch(config, seed=3)
 
@@ -363,9 +362,27 @@ def test_scanned_layers_equal_the_unrolled_loops(remat):
     (l0, g0), (l1, g1) = value_and_grad(config), value_and_grad(scanned)
     np.testing.assert_allclose(l1, l0, rtol=1e-6)
     assert_trees_close(g1, g0, rtol=1e-5)
-    if remat == "none":  # generation has no backward pass: one policy suffices
-        cache = transformer.init_cache(scanned, B, 8)
-        assert cache[0].shape == (3, B, 8, config.kv_heads, config.head_dim)  # stacked [L, ...]
-        a, b = generate(config, params, batch), generate(scanned, params, batch)
-        np.testing.assert_allclose(b["trajectory"], a["trajectory"], rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose(b["key_points"], a["key_points"], rtol=1e-5, atol=1e-5)
+    cache = transformer.init_cache(scanned, B, 8)
+    assert cache[0].shape == (3, B, 8, config.kv_heads, config.head_dim)  # stacked [L, ...]
+    a, b = generate(config, params, batch), generate(scanned, params, batch)
+    np.testing.assert_allclose(b["trajectory"], a["trajectory"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(b["key_points"], a["key_points"], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("scan", [False, True])
+@pytest.mark.parametrize("remat", ["dots", "full"])
+def test_remat_recomputes_the_same_gradients(remat, scan):
+    """Each remat policy, unrolled and scanned: the backbone's value and gradients unchanged."""
+    config = dataclasses.replace(TINY, layers=3)
+    params = layers.unbox(transformer.init(config, jax.random.key(2)))
+    x, w = jax.random.normal(jax.random.key(3), (2, B, 40, config.d_model))
+
+    def value_and_grad(c):
+        # a random projection: the final RMSNorm makes sum(h ** 2) a constant with ~0 gradients
+        f = lambda p: jnp.sum(transformer.apply(p, x, c)[0] * w)  # noqa: E731
+        return jax.jit(jax.value_and_grad(f))(params)
+
+    (l0, g0) = value_and_grad(config)
+    (l1, g1) = value_and_grad(dataclasses.replace(config, scan_layers=scan, remat=remat))
+    np.testing.assert_allclose(l1, l0, rtol=1e-6)
+    assert_trees_close(g1, g0, rtol=1e-5)
