@@ -493,15 +493,11 @@ class Log:
     def _agents(self, frames: np.ndarray, record: str, origin: np.ndarray) -> dict:
         """Tracks [A] on the grid: x, y, yaw, vx, vy, length, width [A, T], valid, types, ids."""
         T = len(frames)
-        rows = self._query(
-            "SELECT lidar_pc_token, track_token, x, y, yaw, length, width, vx, vy FROM lidar_box "
-            f"WHERE lidar_pc_token IN ({','.join('?' * len(set(frames)))})",
-            [bytes.fromhex(t) for t in sorted(set(frames))],
+        rows, steps_of = self._rows_of_frames(
+            "SELECT lidar_pc_token, track_token, x, y, yaw, length, width, vx, vy FROM lidar_box",
+            frames,
         )
         # one (row, step) pair per box and grid step (a frame serves two steps only at a gap)
-        steps_of: dict[bytes, list[int]] = {}
-        for k, t in enumerate(frames):
-            steps_of.setdefault(bytes.fromhex(t), []).append(k)
         pairs = [(n, k) for n, r in enumerate(rows) for k in steps_of[r[0]]]
         row, step = (
             (np.array(c, np.int64).reshape(-1) for c in zip(*pairs, strict=True))
@@ -551,23 +547,32 @@ class Log:
         tracks = [t.hex() for t in track_tokens]
         return {**out, "valid": valid, "types": types, "ids": tracks}
 
-    def _lights(self, frames: np.ndarray, cropped: nuplan_map.CroppedMap) -> TrafficLights:
+    def _rows_of_frames(
+        self, select: str, frames: np.ndarray
+    ) -> tuple[list[tuple], dict[bytes, list[int]]]:
+        """The rows of `select` (whose first column is lidar_pc_token) at the grid's frames [T]
+        (hex), and the grid steps of each frame token."""
+        steps_of: dict[bytes, list[int]] = {}
+        for k, t in enumerate(frames):
+            steps_of.setdefault(bytes.fromhex(t), []).append(k)
         rows = self._query(
-            "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status "
-            f"WHERE lidar_pc_token IN ({','.join('?' * len(set(frames)))})",
-            [bytes.fromhex(t) for t in sorted(set(frames))],
+            f"{select} WHERE lidar_pc_token IN ({','.join('?' * len(steps_of))})",
+            sorted(steps_of),
+        )
+        return rows, steps_of
+
+    def _lights(self, frames: np.ndarray, cropped: nuplan_map.CroppedMap) -> TrafficLights:
+        rows, steps_of = self._rows_of_frames(
+            "SELECT lidar_pc_token, lane_connector_id, status FROM traffic_light_status", frames
         )
         element = cropped.element
         lanes = sorted({int(r[1]) for r in rows if ("lane_connector", int(r[1])) in element})
         column = {c: k for k, c in enumerate(lanes)}
         states = np.full((len(frames), len(lanes)), TrafficLight.UNKNOWN, np.int8)
-        steps_of: dict[str, list[int]] = {}
-        for k, t in enumerate(frames):
-            steps_of.setdefault(t, []).append(k)
         for token, connector, status in rows:
             if int(connector) in column:
                 state = LIGHTS.get(str(status), TrafficLight.UNKNOWN)
-                for k in steps_of[_hex(token)]:
+                for k in steps_of[token]:
                     states[k, column[int(connector)]] = state
         return TrafficLights(
             lanes=np.array([element[("lane_connector", c)] for c in lanes], np.int32), states=states
