@@ -49,6 +49,17 @@ def _gather_host(x: np.ndarray) -> np.ndarray:
     return np.concatenate(list(np.asarray(multihost_utils.process_allgather(x))))
 
 
+def evaluate_batch(
+    model: str2.ModelConfig, inference: str2.ModelConfig, params, batch, proposals
+) -> tuple[dict, dict]:
+    """(generate's outputs under `inference`, the teacher-forced loss parts under `model`) of one
+    batch, from one ViT pass: the context does not depend on the MoE strategy, the only field
+    the two configs may differ in."""
+    ctx = str2.context(model, params, batch)
+    out = str2.generate(inference, params, batch, proposals=proposals, context=ctx)
+    return out, str2.loss(model, params, batch, proposals=proposals, context=ctx)[1]
+
+
 class Evaluator:
     """Jitted `generate` and loss for one model config on one mesh; `__call__` runs a split."""
 
@@ -66,11 +77,8 @@ class Evaluator:
                 f"with moe_strategy={inference.moe_strategy!r} (the same parameters, no drops)",
                 file=sys.stderr,
             )
-        self._generate = parallel.on_mesh(
-            jax.jit(lambda p, b, props: str2.generate(inference, p, b, proposals=props)), mesh
-        )
-        self._loss = parallel.on_mesh(
-            jax.jit(lambda p, b, props: str2.loss(model, p, b, proposals=props)[1]), mesh
+        self._batch = parallel.on_mesh(
+            jax.jit(lambda p, b, props: evaluate_batch(model, inference, p, b, props)), mesh
         )
 
     def __call__(
@@ -83,8 +91,7 @@ class Evaluator:
         for batch in batches:
             batch, real = _pad(batch, self.batch_size)
             x = pipeline.model_inputs(batch, self.sharding)
-            out = self._generate(params, x, self.proposals)
-            parts = self._loss(params, x, self.proposals)
+            out, parts = self._batch(params, x, self.proposals)
             losses.append({k: float(v) for k, v in parts.items() if np.ndim(v) == 0})
             for k in ("load_max_over_uniform", "load_entropy"):  # per layer [L]
                 losses[-1].update({f"{k}/{i}": float(v) for i, v in enumerate(parts[k])})

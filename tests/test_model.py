@@ -386,3 +386,22 @@ def test_remat_recomputes_the_same_gradients(remat, scan):
     (l1, g1) = value_and_grad(dataclasses.replace(config, scan_layers=scan, remat=remat))
     np.testing.assert_allclose(l1, l0, rtol=1e-6)
     assert_trees_close(g1, g0, rtol=1e-5)
+
+
+def test_evaluation_shares_one_context_pass():
+    """The evaluator's batch (one ViT pass for generate and the teacher-forced loss) equals the two
+    run on their own, for a capacity-trained model generated dropless (the configs differ)."""
+    from str2_jax.evaluate import evaluate_batch
+
+    model = dataclasses.replace(TINY, moe_strategy="capacity", capacity_factor=1.0)
+    inference = str2.dropless_for_inference(model)
+    params = str2.init(model, jax.random.key(8))
+    batch = make_batch(model, seed=9)
+
+    def both(p, b):
+        shared = evaluate_batch(model, inference, p, b, None)
+        alone = (str2.generate(inference, p, b), str2.loss(model, p, b)[1])
+        return shared, alone
+
+    shared, alone = jax.jit(both)(params, batch)
+    assert_trees_close(shared, alone, rtol=1e-6)

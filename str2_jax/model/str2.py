@@ -92,6 +92,12 @@ def abstract_params(config: ModelConfig, mesh: jax.sharding.Mesh) -> dict:
 
 
 # ---------------------------------------------------------------------- sequence pieces
+def context(config: ModelConfig, params: dict, batch: dict) -> jax.Array:
+    """The context tokens [B, 788, d] (4 frames x (196 patches + the ego state)) of a batch: what
+    `apply`, `loss` and `generate` start from, to compute once where two of them run on a batch."""
+    return _context(params, batch, config, jnp.dtype(config.dtype))
+
+
 def _context(params: dict, batch: dict, config: ModelConfig, dtype) -> jax.Array:
     """[B, F (P + 1), d]: per frame, the patch tokens then the ego-state token.
 
@@ -169,16 +175,18 @@ def apply(
     proposals: jax.Array | None = None,
     key_points: jax.Array | None = None,
     proposal_choice: jax.Array | None = None,
+    context: jax.Array | None = None,
 ) -> dict[str, jax.Array]:
     """One pass over the whole sequence.
 
     Feeds `key_points` [B, 5, 2] (default: the target's, teacher forcing) and, for CPKS, the
     proposal `proposal_choice` [B] (default: the target-nearest) from `proposals` [K, 80, 3].
+    `context` [B, 788, d] is `context(config, params, batch)` when the caller has it already.
     Returns trajectory [B, 80, 3], key_points [B, 5, 2], proposal_logits [B, K] (CPKS) and the MoE
     metrics.
     """
     dtype = jnp.dtype(config.dtype)
-    ctx = _context(params, batch, config, dtype)
+    ctx = _context(params, batch, config, dtype) if context is None else context
     B = ctx.shape[0]
     pieces = [ctx]
     out: dict[str, Any] = {}
@@ -224,7 +232,12 @@ def apply(
 
 # ---------------------------------------------------------------------- loss
 def loss(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
+    config: ModelConfig,
+    params: dict,
+    batch: dict,
+    *,
+    proposals: jax.Array | None = None,
+    context: jax.Array | None = None,
 ) -> tuple[jax.Array, dict]:
     """Total loss and its parts (each weight 1, as the original):
     trajectory = MSE of x, y (per coordinate) + mean squared wrapped yaw error, over valid steps;
@@ -232,7 +245,7 @@ def loss(
     cross-entropy against softmax(-ADE) with proposals farther than `proposal_mask_m` masked;
     + balance_coef x load-balancing loss (HF Mixtral's, pooled over layers) + z_coef x router z-loss.
     A masked target step never enters a term, whatever it holds (NaN included)."""
-    out = apply(config, params, batch, proposals=proposals)
+    out = apply(config, params, batch, proposals=proposals, context=context)
     target, valid = _masked_target(batch)
     w = valid.astype(jnp.float32)
     n = jnp.maximum(w.sum(), 1.0)
@@ -303,7 +316,12 @@ def _masked_target(batch: dict) -> tuple[jax.Array, jax.Array]:
 
 # ---------------------------------------------------------------------- generate (KV cache)
 def generate(
-    config: ModelConfig, params: dict, batch: dict, *, proposals: jax.Array | None = None
+    config: ModelConfig,
+    params: dict,
+    batch: dict,
+    *,
+    proposals: jax.Array | None = None,
+    context: jax.Array | None = None,
 ) -> dict[str, jax.Array]:
     """Inference: one prefill over the context (and candidates), then the chosen proposal and the 5
     key points decoded with a KV cache, then the trajectory head over the 80 state positions.
@@ -311,7 +329,7 @@ def generate(
     proposal_logits [B, K]. Refuses `moe_strategy="capacity"` (see `check_generates`)."""
     check_generates(config)
     dtype = jnp.dtype(config.dtype)
-    ctx = _context(params, batch, config, dtype)
+    ctx = _context(params, batch, config, dtype) if context is None else context
     B = ctx.shape[0]
     cache = transformer.init_cache(config, B, config.seq_len, dtype)
     out: dict[str, Any] = {}
