@@ -26,6 +26,7 @@ from typing import Any
 
 import ml_collections
 
+from str2_jax import optim
 from str2_jax.data.pipeline import PipelineConfig
 from str2_jax.data.sample import SampleConfig
 from str2_jax.model import sizes
@@ -71,7 +72,10 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
     c.optimizer.b2 = 0.999
     c.optimizer.eps = 1e-8
     c.optimizer.warmup_steps = 50
+    c.optimizer.schedule = "cosine_restarts"  # the original's; or "wsd" (optim.py)
     c.optimizer.restart_period = 0  # cosine cycle length in steps (0: one cycle to the end)
+    c.optimizer.cooldown_fraction = 0.2  # wsd: the last fraction of the steps, decaying
+    c.optimizer.cooldown_shape = "linear"  # wsd: "linear" or "1-sqrt"
     c.optimizer.end_lr_ratio = 0.0  # lr at the end of each cycle / peak
     c.optimizer.grad_clip = 1.0  # global-norm clipping (0: off)
     c.optimizer.accumulation = 1  # micro-batches per step (the batch is split, gradients averaged)
@@ -226,6 +230,19 @@ def validate(config: ml_collections.ConfigDict) -> None:
     _check(config.optimizer.lr > 0, "optimizer.lr", "> 0")
     _check(config.optimizer.warmup_steps >= 0, "optimizer.warmup_steps", ">= 0")
     _check(config.optimizer.restart_period >= 0, "optimizer.restart_period", ">= 0")
+    _check(
+        config.optimizer.schedule in optim.SCHEDULES,
+        "optimizer.schedule",
+        " or ".join(map(repr, optim.SCHEDULES)),
+    )
+    _check(
+        0.0 < config.optimizer.cooldown_fraction <= 1.0, "optimizer.cooldown_fraction", "in (0, 1]"
+    )
+    _check(
+        config.optimizer.cooldown_shape in optim.COOLDOWN_SHAPES,
+        "optimizer.cooldown_shape",
+        " or ".join(map(repr, optim.COOLDOWN_SHAPES)),
+    )
     _check(config.checkpoint.every > 0, "checkpoint.every", "> 0")
     _check(config.checkpoint.keep >= 1, "checkpoint.keep", ">= 1")
     _check(config.log.every > 0, "log.every", "> 0")

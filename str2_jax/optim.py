@@ -1,9 +1,16 @@
-"""The optimizer: optax AdamW on a warm-up + cosine-with-hard-restarts schedule, global-norm clipping.
+"""The optimizer: optax AdamW on a warm-up + cosine-with-hard-restarts schedule (or warmup-stable-decay),
+global-norm clipping.
 
-The original trains with Hugging Face's `cosine_with_restarts`: a linear warm-up from 0 to the peak,
-then cosine cycles from the peak to `end_lr_ratio` x peak, each restarting at the peak. Here the
-warm-up is `optax.linear_schedule` and the cycles are `optax.sgdr_schedule`, joined at the end of the
-warm-up. Gradient accumulation is done inside the train step (train.py), not here: one optimizer step
+The original trains with Hugging Face's `cosine_with_restarts` (`optimizer.schedule =
+"cosine_restarts"`, the default): a linear warm-up from 0 to the peak, then cosine cycles from the
+peak to `end_lr_ratio` x peak, each restarting at the peak. Here the warm-up is
+`optax.linear_schedule` and the cycles are `optax.sgdr_schedule`, joined at the end of the warm-up.
+
+`optimizer.schedule = "wsd"` is warmup-stable-decay (Hägele et al. 2024, for scaling sweeps): the same
+warm-up, the peak held, then a cooldown over the last `cooldown_fraction` of the steps to
+`end_lr_ratio` x peak, linear or "1-sqrt" (lr x (1 - (1 - end) sqrt(s)), s the cooldown's progress).
+Up to the cooldown the lr does not depend on the run's length, so runs of several lengths share
+their stable phase. Gradient accumulation is done inside the train step (train.py), not here: one optimizer step
 is one call of the step, whatever the number of micro-batches.
 """
 
@@ -12,12 +19,18 @@ from __future__ import annotations
 import math
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import optax
+
+SCHEDULES = ("cosine_restarts", "wsd")
+COOLDOWN_SHAPES = ("linear", "1-sqrt")
 
 
 def schedule(opt: ml_collections.ConfigDict, total_steps: int) -> optax.Schedule:
     """lr(step) for `total_steps` optimizer steps."""
+    if opt.get("schedule", "cosine_restarts") == "wsd":
+        return wsd(opt, total_steps)
     warmup = min(int(opt.warmup_steps), total_steps)
     rest = max(total_steps - warmup, 1)
     period = int(opt.restart_period) or rest
@@ -32,6 +45,25 @@ def schedule(opt: ml_collections.ConfigDict, total_steps: int) -> optax.Schedule
     if warmup == 0:
         return cycles
     return optax.join_schedules([optax.linear_schedule(0.0, opt.lr, warmup), cycles], [warmup])
+
+
+def wsd(opt: ml_collections.ConfigDict, total_steps: int) -> optax.Schedule:
+    """Warmup-stable-decay: lr(step) rises linearly over `warmup_steps`, stays at `lr`, and from
+    step t0 = total - round(cooldown_fraction x total) falls to end_lr_ratio x lr at `total_steps`."""
+    warmup = min(int(opt.warmup_steps), total_steps)
+    t0 = max(total_steps - round(float(opt.cooldown_fraction) * total_steps), warmup)
+    length = max(total_steps - t0, 1)
+    end, sqrt = float(opt.end_lr_ratio), opt.cooldown_shape == "1-sqrt"
+
+    def cooldown(count):  # count: steps since t0
+        s = jnp.clip(count / length, 0.0, 1.0)
+        return opt.lr * (1.0 - (1.0 - end) * (jnp.sqrt(s) if sqrt else s))
+
+    stable = optax.constant_schedule(opt.lr)
+    parts, bounds = [stable, cooldown], [t0]
+    if warmup:
+        parts, bounds = [optax.linear_schedule(0.0, opt.lr, warmup), *parts], [warmup, t0]
+    return optax.join_schedules(parts, bounds)
 
 
 def make(opt: ml_collections.ConfigDict, total_steps: int) -> optax.GradientTransformation:

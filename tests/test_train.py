@@ -397,6 +397,26 @@ def test_gradient_accumulation_matches_one_batch():
     np.testing.assert_allclose(out[1][1]["total"], out[4][1]["total"], rtol=1e-4)
 
 
+@pytest.mark.parametrize("shape", ["linear", "1-sqrt"])
+def test_wsd_schedule_by_hand(shape):
+    opt = ml_collections.ConfigDict(cfg.base().optimizer.to_dict())
+    opt.schedule, opt.cooldown_shape, opt.lr, opt.end_lr_ratio = "wsd", shape, 2.0, 0.0
+    opt.warmup_steps, opt.cooldown_fraction = 2, 0.2
+    s = optim.schedule(opt, 20)  # warm-up 0..2, stable 2..16, cooldown 16..20
+    assert [float(s(t)) for t in (0, 1, 2, 10, 16)] == pytest.approx([0.0, 1.0, 2.0, 2.0, 2.0])
+    down = {
+        "linear": [1.5, 1.0, 0.5, 0.0],
+        "1-sqrt": [2 * (1 - np.sqrt(k / 4)) for k in (1, 2, 3, 4)],
+    }
+    assert [float(s(t)) for t in (17, 18, 19, 20)] == pytest.approx(down[shape], abs=1e-6)
+    # the stable phase does not depend on the run's length: a 40-step run has the same lr to 32
+    longer = optim.schedule(opt, 40)
+    assert [float(longer(t)) for t in range(17)] == [float(s(t)) for t in range(17)]
+    assert float(longer(31)) == 2.0 and float(longer(36)) == pytest.approx(
+        1.0 if shape == "linear" else 2 * (1 - np.sqrt(0.5))
+    )
+
+
 def test_schedule_warmup_and_restarts():
     opt = ml_collections.ConfigDict(cfg.base().optimizer.to_dict())
     opt.lr, opt.warmup_steps, opt.restart_period, opt.end_lr_ratio = 1.0, 10, 20, 0.1
