@@ -110,3 +110,22 @@ def test_a_sweep_of_a_capacity_moe_is_refused():
     c.overrides.model__moe_strategy = "capacity"
     with pytest.raises(SystemExit, match=r"ladder-0: model\.moe_strategy='capacity' drops tokens"):
         sweep.check_dropless(c)
+
+
+def test_a_sample_budget_and_wsd_set_every_points_steps_and_schedule():
+    from str2_jax.scaling import sweep
+
+    c = sweep.base()
+    c.sizes, c.data_sizes, c.batch_size = ("ladder-0",), (100, 1000, 100_000), 8
+    c.budget_samples, c.schedule = 40_000, "wsd"
+    pts = sweep.points(c)
+    assert {p.steps for p in pts} == {5000}  # 40k samples / 8, whatever D
+    cmd = sweep.train_command(c, pts[0])
+    assert "--config.optimizer.schedule=wsd" in cmd and "--config.optimizer.restart_period=0" in cmd
+    assert "--config.optimizer.warmup_steps=250" in cmd  # 5 % of 5000
+    c.warmup_cap = 100
+    assert "--config.optimizer.warmup_steps=100" in sweep.train_command(c, pts[0])  # capped
+    c.budget_samples, c.schedule = 0, ""  # the epochs rule and the train config's schedule
+    pts = sweep.points(c)
+    assert [p.steps for p in pts] == [100, 500, 2000]
+    assert not any("optimizer.schedule" in a for a in sweep.train_command(c, pts[0]))

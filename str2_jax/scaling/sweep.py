@@ -6,10 +6,13 @@ data sizes D (training windows = samples; tokens = D x sequence length), the see
 the overrides shared by every point. Each point (size, D, seed) is one run of the train CLI in
 `<directory>/runs/<run_id>`, with the stable id `<size>_d<D>_s<seed>`.
 
-"Converged" loss: every run trains `steps = clip(epochs x D / batch, min_steps, max_steps)` steps,
-evaluates on the validation split every `eval_points`-th of them, and reports the minimum of its
+"Converged" loss: every run trains `steps = clip(epochs x D / batch, min_steps, max_steps)` steps
+(or, with `budget_samples` > 0, `budget_samples / batch` steps whatever its D: the budget is set by
+the samples, not by D), evaluates on the validation split every `eval_points`-th of them, and reports the minimum of its
 validation curve of the trajectory L2 loss (the MSE of x, y in m^2: the paper's test loss), i.e.
 early stopping on validation; `val_ade` / `val_fde` are the 8 s ADE / FDE of that same evaluation.
+With `schedule = "wsd"` every point trains on warmup-stable-decay with no restarts and a warm-up of
+`warmup_fraction` of its steps, at most `warmup_cap` (optim.wsd); "" keeps the train config's.
 
 Backends:
 - `local`: the points one after another, or `parallel` at a time, each pinned to its share of the
@@ -69,7 +72,13 @@ def base() -> ml_collections.ConfigDict:
     c.epochs = 4.0  # passes over D per run ...
     c.min_steps = 100  # ... but at least this many steps
     c.max_steps = 2000  # ... and at most this many
+    c.budget_samples = (
+        0  # > 0: every point trains budget_samples / batch_size steps, whatever its D
+    )
     c.eval_points = 4  # evaluations per run (the minimum is the reported loss)
+    c.schedule = ""  # "wsd": warmup-stable-decay for every point; "": the train config's schedule
+    c.warmup_fraction = 0.05  # wsd: warm-up steps as a fraction of the point's steps ...
+    c.warmup_cap = 500  # ... and at most this many
     c.overrides = ml_collections.ConfigDict()  # train-config keys for every point; "__" for "."
     c.backend = "local"
     c.parallel = 1
@@ -87,7 +96,12 @@ def points(sweep: ml_collections.ConfigDict) -> list[Point]:
     )
     out = []
     for size, d in pairs:
-        steps = int(min(max(sweep.epochs * d / sweep.batch_size, sweep.min_steps), sweep.max_steps))
+        if sweep.get("budget_samples", 0) > 0:
+            steps = max(int(sweep.budget_samples // sweep.batch_size), 1)
+        else:
+            steps = int(
+                min(max(sweep.epochs * d / sweep.batch_size, sweep.min_steps), sweep.max_steps)
+            )
         every = max(steps // sweep.eval_points, 1)
         out += [Point(size, int(d), int(seed), steps, every) for seed in sweep.seeds]
     return out
@@ -103,6 +117,7 @@ def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
         "eval.every": p.eval_every,
         "checkpoint.every": p.eval_every,
         "log.progress": False,
+        **schedule_overrides(sweep, p.steps),
         **sweep.overrides.to_dict(),
     }
     return [
@@ -115,6 +130,22 @@ def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
         str(workdir),
         *[f"--config.{k.replace('__', '.')}={v}" for k, v in over.items()],
     ]
+
+
+def schedule_overrides(sweep: ml_collections.ConfigDict, steps: int) -> dict[str, Any]:
+    """The optimizer keys a point of `steps` steps trains with: for `schedule = "wsd"`, WSD with no
+    restarts and min(warmup_cap, round(warmup_fraction x steps)) warm-up steps; else none."""
+    kind = sweep.get("schedule", "")
+    if not kind:
+        return {}
+    if kind != "wsd":
+        raise SystemExit(f"error: sweep schedule {kind!r}: '' or 'wsd'")
+    warmup = min(int(sweep.warmup_cap), round(float(sweep.warmup_fraction) * steps))
+    return {
+        "optimizer.schedule": "wsd",
+        "optimizer.warmup_steps": warmup,
+        "optimizer.restart_period": 0,
+    }
 
 
 def check_dropless(sweep: ml_collections.ConfigDict) -> None:
