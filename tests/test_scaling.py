@@ -226,3 +226,51 @@ def test_law_gradients_equal_finite_differences(name, offset, theta):
         ]
     )
     np.testing.assert_allclose(lw.jac(theta, logN, logD), numeric, rtol=1e-5, atol=1e-7)
+
+
+def test_isoflop_profiles_recover_a_planted_frontier():
+    """Profiles built from a planted N* = 0.1 C^0.5 and loss = L* + 0.3 (ln N - ln N*)^2: the
+    parabola vertices are N* and L*, the frontier's exponent and coefficient the planted ones."""
+    from str2_jax.scaling import isoflop
+
+    budgets = np.array([1e12, 1e13, 1e14, 1e15])
+    c, n, loss = [], [], []
+    for b in budgets:
+        n_star = 0.1 * b**0.5
+        for f in (0.25, 0.5, 1.0, 2.0, 4.0):
+            c.append(b)
+            n.append(n_star * f)
+            loss.append(2.0 - 0.1 * np.log10(b) + 0.3 * np.log(f) ** 2)
+    fr = isoflop.frontier(np.array(c), np.array(n), np.array(loss))
+    assert fr.alpha == pytest.approx(0.5, abs=1e-9) and fr.k == pytest.approx(0.1, rel=1e-6)
+    for b, m in zip(budgets, fr.minima, strict=True):
+        assert m.convex and m.interior
+        assert m.n == pytest.approx(0.1 * b**0.5, rel=1e-9)
+        assert m.loss == pytest.approx(2.0 - 0.1 * np.log10(b), abs=1e-9)
+    # a profile whose sizes all lie on one side of its optimum: flagged, and left out of the fit
+    edge = isoflop.minimum(np.array([1.0, 2.0, 4.0]), np.array([3.0, 2.0, 1.5]))
+    assert edge.convex and not edge.interior
+    assert not isoflop.minimum(np.array([1.0, 2.0, 4.0]), np.array([1.0, 2.0, 1.0])).convex
+    with pytest.raises(ValueError, match="3 or more distinct sizes"):
+        isoflop.minimum(np.array([1.0, 2.0]), np.array([1.0, 0.5]))
+
+
+def test_isoflop_plan_spends_each_budget():
+    from str2_jax.model import counting, sizes
+    from str2_jax.scaling import isoflop
+
+    per_sample = {
+        s: counting.flops_per_sample(sizes.get(s))["forward_backward"]
+        for s in ("ladder-0", "ladder-2")
+    }
+    pts = isoflop.plan([1e15, 4e15], ["ladder-0", "ladder-2"], per_sample.__getitem__)
+    assert [(s, c) for s, _, c in pts] == [
+        ("ladder-0", 1e15),
+        ("ladder-2", 1e15),
+        ("ladder-0", 4e15),
+        ("ladder-2", 4e15),
+    ]
+    for s, d, c in pts:
+        assert abs(d * per_sample[s] - c) <= per_sample[s] / 2  # D rounds C / (FLOPs per sample)
+    with pytest.raises(ValueError, match="less than one sample"):
+        isoflop.plan([1.0], ["ladder-0"], per_sample.__getitem__)
