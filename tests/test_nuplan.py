@@ -167,6 +167,13 @@ def _damage(kind: str, db: Path, maps: Path, out: Path) -> tuple[Path, Path]:
     if kind == "truncated":
         copy.write_bytes(db.read_bytes()[:3000])
         return copy, maps
+    if kind == "map table":
+        maps = Path(shutil.copytree(maps, out / "maps"))
+        con = sqlite3.connect(next(maps.rglob("map.gpkg")))
+        con.execute("DROP TABLE lane_connectors")
+        con.commit()
+        con.close()
+        return copy, maps
     con = sqlite3.connect(copy)
     if kind == "missing table":
         con.execute("DROP TABLE ego_pose")
@@ -188,6 +195,7 @@ def _damage(kind: str, db: Path, maps: Path, out: Path) -> tuple[Path, Path]:
         ("map absent", "log.map_version", "no map for location 'sg-one-north'"),
         ("timestamps", "lidar_pc.timestamp", "not increasing"),
         ("truncated", "<database>", "not a readable nuPlan log"),
+        ("map table", "table lane_connectors", "missing table"),
     ],
 )
 def test_bad_input_names_file_table_and_row(world, tmp_path, kind, field, text):
@@ -195,7 +203,8 @@ def test_bad_input_names_file_table_and_row(world, tmp_path, kind, field, text):
     bad, maps = _damage(kind, db, maps, tmp_path)
     (_, error), *_ = list(nuplan.read_log(bad, maps))
     assert isinstance(error, ScenarioError)
-    assert error.file == str(bad) and error.field == field and text in error.problem
+    named = next(maps.rglob("map.gpkg")) if kind == "map table" else bad
+    assert error.file == str(named) and error.field == field and text in error.problem
     if kind == "timestamps":
         assert error.record == f"lidar_pc {nf.token(1, 7, 101).hex()}"
 

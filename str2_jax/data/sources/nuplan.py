@@ -43,6 +43,7 @@ The per-scenario queries select boxes and lights by `lidar_pc_token`; a log with
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import re
@@ -185,39 +186,51 @@ def read_log(
     that cannot be read at all gives one (db, error)."""
     db = str(db)
     try:
-        log = Log(db)
+        log, nmap, selected = _open(db, maps_root, scenario_filter or ScenarioFilter())
     except ScenarioError as e:
         yield db, e
         return
-    except MALFORMED as e:
-        yield db, _malformed(db, "-", "log", e)
-        return
     try:
-        try:
-            where = (db, f"log {log.token}")
-            map_file = str(nuplan_map.find_map(maps_root, log.location, where))
-            try:
-                nmap = nuplan_map.load_map(map_file, log.location)
-            except MALFORMED as e:
-                raise _malformed(map_file, "-", "map", e) from e
-            selected = log.select(scenario_filter or ScenarioFilter())
-        except ScenarioError as e:
-            yield db, e
-            return
-        except MALFORMED as e:
-            yield db, _malformed(db, "-", "log", e)
-            return
         for frame, scenario_type in selected:
             token = log.frames.token[frame]
             try:
-                scenario: Scenario | ScenarioError = log.scenario(frame, scenario_type, nmap)
+                with _named(db, "log", f"lidar_pc {token}"):
+                    scenario: Scenario | ScenarioError = log.scenario(frame, scenario_type, nmap)
             except ScenarioError as e:
                 scenario = e
-            except MALFORMED as e:
-                scenario = _malformed(db, f"lidar_pc {token}", "log", e)
             yield f"{db}:{token}", scenario
     finally:
         log.close()
+
+
+def _open(
+    db: str, maps_root: str | Path, scenario_filter: ScenarioFilter
+) -> tuple[Log, nuplan_map.NuPlanMap, list[tuple[int, str]]]:
+    """(the open log, its map, its selected (frame, type)); a ScenarioError naming the log or the
+    map for anything that refuses it."""
+    with _named(db, "log"):
+        log = Log(db)
+    try:
+        map_file = str(nuplan_map.find_map(maps_root, log.location, (db, f"log {log.token}")))
+        with _named(map_file, "map"):
+            nmap = nuplan_map.load_map(map_file, log.location)
+        with _named(db, "log"):
+            selected = log.select(scenario_filter)
+    except BaseException:
+        log.close()
+        raise
+    return log, nmap, selected
+
+
+@contextlib.contextmanager
+def _named(file: str, what: str, record: str = "-") -> Iterator[None]:
+    """A ScenarioError passes; any other `MALFORMED` error becomes one naming `file`."""
+    try:
+        yield
+    except ScenarioError:
+        raise
+    except MALFORMED as e:
+        raise _malformed(file, record, what, e) from e
 
 
 #: what a damaged file can raise past the checks (a value of the wrong type in a column, a broken
@@ -586,14 +599,10 @@ class Log:
         if text is None:
             raise ScenarioError(self.db, record, "lidar_pc.scene_token", f"no scene {scene}")
         element, blocks = cropped.element, []
-        known = {
-            layer: set(nmap.layers[layer].fids.tolist())
-            for layer in ("lane_groups_polygons", "lane_group_connectors")
-        }
         for rid in str(text).split():
             if not rid.lstrip("-").isdigit():
                 raise ScenarioError(self.db, where, "scene.roadblock_ids", f"{rid!r} is not an id")
-            layer = next((lay for lay in known if int(rid) in known[lay]), None)
+            layer = nmap.roadblock_layer.get(int(rid))
             if layer is None:
                 raise ScenarioError(
                     self.db,

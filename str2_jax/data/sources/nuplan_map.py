@@ -117,15 +117,34 @@ class Layer:
         """Sorted row indices whose geometries meet the shapely box."""
         return np.sort(self.tree.query(box, predicate="intersects"))
 
-    def row_of(self) -> dict[int, int]:
-        return {int(f): i for i, f in enumerate(self.fids)}
-
 
 @dataclasses.dataclass(frozen=True)
 class NuPlanMap:
+    """The layers of one map, and the lookups every scenario's crop and route use (made once)."""
+
     location: str
     file: str
     layers: dict[str, Layer]
+    lane_baseline: dict[int, int]  # lane fid -> its row in baseline_paths
+    connector_baseline: dict[int, int]  # lane connector fid -> its row in baseline_paths
+    boundary_row: dict[int, int]  # boundary fid -> its row in boundaries
+    roadblock_layer: dict[int, str]  # roadblock (connector) fid -> its layer
+
+    @classmethod
+    def indexed(cls, location: str, file: str, layers: dict[str, Layer]) -> NuPlanMap:
+        baselines = layers["baseline_paths"]
+        roadblock_layer = {}
+        for layer in ("lane_group_connectors", "lane_groups_polygons"):  # a roadblock wins a tie
+            roadblock_layer.update({int(f): layer for f in layers[layer].fids})
+        return cls(
+            location,
+            file,
+            layers,
+            lane_baseline=_first_row_by(baselines, "lane_fid"),
+            connector_baseline=_first_row_by(baselines, "lane_connector_fid"),
+            boundary_row={int(f): i for i, f in enumerate(layers["boundaries"].fids)},
+            roadblock_layer=roadblock_layer,
+        )
 
 
 def find_map(maps_root: str | Path, location: str, where: tuple[str, str]) -> Path:
@@ -212,7 +231,7 @@ def load_map(file: str, location: str) -> NuPlanMap:
         raise ScenarioError(file, "-", "<database>", f"not a readable GeoPackage: {e}") from e
     finally:
         con.close()
-    return NuPlanMap(location, file, layers)
+    return NuPlanMap.indexed(location, file, layers)
 
 
 def _number(v) -> float:
@@ -316,9 +335,8 @@ def crop(nmap: NuPlanMap, box, origin: np.ndarray) -> CroppedMap:
                     )
 
     baselines = L["baseline_paths"]
-    lane_baseline = _first_row_by(baselines, "lane_fid")
-    connector_baseline = _first_row_by(baselines, "lane_connector_fid")
-    boundaries, boundary_row = L["boundaries"], L["boundaries"].row_of()
+    lane_baseline, connector_baseline = nmap.lane_baseline, nmap.connector_baseline
+    boundaries, boundary_row = L["boundaries"], nmap.boundary_row
     lanes, connectors = L["lanes_polygons"], L["lane_connectors"]
 
     def line(geom) -> np.ndarray:
