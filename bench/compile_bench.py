@@ -21,20 +21,14 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 import jax  # noqa: E402
 from machine import describe  # noqa: E402
+from train_bench import train_step_setup  # noqa: E402
 
-from str2_jax import config as cfg  # noqa: E402
-from str2_jax import optim, parallel, train  # noqa: E402
 from str2_jax.model import sizes, str2  # noqa: E402
 
 
 def measure(model: str2.ModelConfig, batch_size: int) -> tuple[float, float]:
     """(compile seconds, seconds per step) of the train step of `model`."""
-    opt = cfg.base().optimizer
-    tx = optim.make(opt, 1000)
-    mesh = parallel.make_mesh(parallel.MeshConfig(), devices=jax.devices()[:1])
-    state = train.init_state(model, tx, 0, mesh)
-    step = train.make_train_step(model, tx, optim.schedule(opt, 1000), mesh)
-    batch = str2.example_batch(model, batch_size)
+    state, step, batch = train_step_setup(model, batch_size)
     start = time.perf_counter()
     state, scalars = step(state, batch, None)  # compiles, then runs once
     jax.block_until_ready(scalars)

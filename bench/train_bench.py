@@ -45,15 +45,20 @@ def peak(device) -> float | None:
     return next((v for k, v in PEAK_FLOPS.items() if k in kind), None)
 
 
-def step_rate(name: str, steps: int) -> dict:
-    model = sizes.get(name)
-    B = BATCH.get(name, 8)
+def train_step_setup(model: str2.ModelConfig, batch_size: int) -> tuple[dict, object, dict]:
+    """(state, jitted train step, random batch) of str2_jax.train's step on one device."""
     opt = cfg.base().optimizer
     tx = optim.make(opt, 1000)
     mesh = parallel.make_mesh(parallel.MeshConfig(), devices=jax.devices()[:1])
     state = train.init_state(model, tx, 0, mesh)
     step = train.make_train_step(model, tx, optim.schedule(opt, 1000), mesh)
-    batch = str2.example_batch(model, B)
+    return state, step, str2.example_batch(model, batch_size)
+
+
+def step_rate(name: str, steps: int) -> dict:
+    model = sizes.get(name)
+    B = BATCH.get(name, 8)
+    state, step, batch = train_step_setup(model, B)
     holder = {"state": state}
 
     def one():

@@ -214,7 +214,7 @@ def _pickle_damage(rng: np.random.Generator, sd: dict) -> str:
 def cases(seed: int, per_target: int) -> Iterator[Case]:
     """`per_target` cases for each of the 7 targets, drawn from `seed`."""
     makers = (_forecasting_case, _sensor_case, _map_case, _pickle_case, _record_case)
-    makers += (_nuplan_log_case, _nuplan_map_case)
+    makers += (_nuplan_case("log"), _nuplan_case("map"))
     for i in range(per_target):
         for j, make in enumerate(makers):  # each case its own generator: reproducible alone
             yield make(np.random.default_rng([seed, i, j]), i)
@@ -376,39 +376,36 @@ def _read_nuplan(db: Path) -> Scenario:
     raise ScenarioError(str(db), "-", "<log>", "no scenario selected")
 
 
-def _nuplan_log_case(r: np.random.Generator, i: int) -> Case:
-    kind = r.choice(["truncate", "bits", "sql"])
-
-    def prepare(workdir: Path) -> tuple[Path, str]:
-        db, _ = _nuplan_files(workdir)
-        if kind == "truncate":
-            _truncate(r, db)
-        elif kind == "bits":
-            _flip_bits(r, db)
-        else:
-            _sql_damage(r, db, nuplan.TABLES)
-        return db, str(db)
-
-    return Case("nuplan log db", kind, prepare, _read_nuplan)
-
-
-def _nuplan_map_case(r: np.random.Generator, i: int) -> Case:
-    kind = r.choice(["truncate", "bits", "sql"])
+def _nuplan_case(which: str) -> Callable[[np.random.Generator, int], Case]:
+    """Cases that damage a made nuPlan log (`which` = "log") or its map ("map")."""
     from str2_jax.data.sources import nuplan_map
 
-    def prepare(workdir: Path) -> tuple[Path, str]:
-        db, maps = _nuplan_files(workdir)
-        gpkg = next(maps.rglob("map.gpkg"))
-        if kind == "truncate":
-            _truncate(r, gpkg)
-        elif kind == "bits":
-            _flip_bits(r, gpkg)
-        else:
-            _sql_damage(r, gpkg, {k: ("fid", "geom", *v) for k, v in nuplan_map.LAYERS.items()})
-        nuplan_map.load_map.cache_clear()  # each case reads its own map file
-        return db, str(gpkg)
+    tables = (
+        nuplan.TABLES
+        if which == "log"
+        else {k: ("fid", "geom", *v) for k, v in nuplan_map.LAYERS.items()}
+    )
 
-    return Case("nuplan map gpkg", kind, prepare, _read_nuplan)
+    def make(r: np.random.Generator, i: int) -> Case:
+        kind = r.choice(["truncate", "bits", "sql"])
+
+        def prepare(workdir: Path) -> tuple[Path, str]:
+            db, maps = _nuplan_files(workdir)
+            f = db if which == "log" else next(maps.rglob("map.gpkg"))
+            if kind == "truncate":
+                _truncate(r, f)
+            elif kind == "bits":
+                _flip_bits(r, f)
+            else:
+                _sql_damage(r, f, tables)
+            nuplan_map.load_map.cache_clear()  # each case reads its own map file
+            return db, str(f)
+
+        return Case(
+            f"nuplan {which} {'db' if which == 'log' else 'gpkg'}", kind, prepare, _read_nuplan
+        )
+
+    return make
 
 
 def run(
