@@ -1,0 +1,454 @@
+"""Scene arrays: one `Scenario` as padded, fixed-shape arrays for the jitted simulator.
+
+Built on the host once per scenario (`scene_arrays`), in float64 numpy; `jnp.asarray` casts them to
+the default float type (float32, or float64 under `jax_enable_x64`). Every ragged collection is
+flattened and padded to a cap of its `Bucket`, so that all scenarios of a bucket share one compiled
+program:
+
+- the log: the ego [T] and the other agents [A, T] (box centres, yaw, velocity, size, valid);
+- lanes (LANE and LANE_CONNECTOR elements) as segments [S] owned by a lane, with the arc length
+  at each segment's start, and lane polygons as edges [E] owned by a lane;
+- the drivable area as ring edges [D] (with the Scenario's fill rule);
+- per lane: speed limit (NaN = unknown), roadblock, successors, on-route, light state per step;
+- the route's centreline [C] (the path the centreline planners follow, `route.py`) and every
+  agent's lane path [A, P] (the path an IDM agent follows, `agents.py`).
+
+A scenario that does not fit the largest bucket is refused (`SceneError`) with the cap it exceeds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+from str2_jax.data import geometry
+from str2_jax.data.scenario import (
+    HISTORY_STEPS,
+    AgentType,
+    DrivableRule,
+    MapType,
+    Scenario,
+)
+
+SIM_STEPS = 150  # 15 s at 10 Hz after the 2 s of history (nuPlan's closed-loop horizon)
+START = HISTORY_STEPS  # the first simulated step: 2 s of log history come before it
+LANE_HALF_WIDTH = (
+    1.75  # m: a lane without boundaries gets a polygon of its baseline buffered by this
+)
+PATH_SPACING = 2.0  # m between the points of an IDM agent's lane path
+MAX_SUCCESSORS = 4  # successors kept per lane (more are refused)
+NO_LIGHT = -1  # lane_light of a lane that no traffic light controls
+
+
+class SceneError(ValueError):
+    """A scenario the simulator cannot take (too large for every bucket, or without a route)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Bucket:
+    """The caps of one shape bucket."""
+
+    name: str
+    agents: int  # other road users (the ego excluded)
+    steps: int  # log steps
+    lanes: int
+    lane_segments: int
+    lane_edges: int  # lane-polygon edges
+    drivable_edges: int
+    centreline_points: int
+    path_points: int  # per agent lane path
+
+    def caps(self) -> dict[str, int]:
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "name"}
+
+
+BUCKETS = (
+    Bucket("small", 64, 208, 128, 1024, 2048, 2048, 512, 128),
+    Bucket("medium", 256, 208, 512, 4096, 8192, 8192, 1024, 256),
+    Bucket("large", 1024, 208, 2048, 16384, 32768, 32768, 2048, 512),
+)
+
+
+class Scene(NamedTuple):
+    """One scenario's arrays (a pytree; batched scenes carry a leading [B] axis). Shapes per scene."""
+
+    # the log
+    ego_xy: np.ndarray  # [T, 2] m, box centre
+    ego_yaw: np.ndarray  # [T] rad
+    ego_vel: np.ndarray  # [T, 2] m/s, world frame
+    agent_xy: np.ndarray  # [A, T, 2] m
+    agent_yaw: np.ndarray  # [A, T] rad
+    agent_vel: np.ndarray  # [A, T, 2] m/s
+    agent_size: np.ndarray  # [A, T, 2] m (length, width)
+    agent_valid: np.ndarray  # [A, T] bool
+    agent_type: np.ndarray  # [A] int32 AgentType, -1 for padding
+    num_steps: np.ndarray  # [] int32, the log's steps
+    horizon: np.ndarray  # [] int32, simulated steps: min(SIM_STEPS, num_steps - 1 - START)
+    # lanes
+    seg_a: np.ndarray  # [S, 2] m, segment starts
+    seg_b: np.ndarray  # [S, 2] m, segment ends
+    seg_lane: np.ndarray  # [S] int32, owning lane, -1 for padding
+    seg_s: np.ndarray  # [S] m, arc length of the segment start along its lane
+    lane_length: np.ndarray  # [L] m
+    lane_speed: np.ndarray  # [L] m/s, NaN where unknown (and for padding)
+    lane_roadblock: np.ndarray  # [L] int32, the lane's roadblock (map element), -1 if none
+    lane_successors: np.ndarray  # [L, MAX_SUCCESSORS] int32 lane indices, -1 for none
+    lane_on_route: np.ndarray  # [L] bool, the lane's roadblock is on the route
+    lane_is_connector: np.ndarray  # [L] bool
+    lane_valid: np.ndarray  # [L] bool
+    lane_light: np.ndarray  # [T, L] int32 TrafficLight, NO_LIGHT where uncontrolled
+    edge_a: np.ndarray  # [E, 2] m, lane-polygon edges
+    edge_b: np.ndarray  # [E, 2] m
+    edge_lane: np.ndarray  # [E] int32, -1 for padding
+    # the drivable area
+    drive_a: np.ndarray  # [D, 2] m, ring edges
+    drive_b: np.ndarray  # [D, 2] m
+    drive_ring: np.ndarray  # [D] int32, the ring of each edge, -1 for padding
+    drive_even_odd: np.ndarray  # [] bool, DrivableRule.EVEN_ODD (else UNION)
+    # paths
+    centreline: np.ndarray  # [C, 3] m, m, rad: the route centreline (x, y, heading), 1 m apart
+    centreline_s: np.ndarray  # [C] m, arc length
+    centreline_speed: np.ndarray  # [C] m/s, the speed limit along it (NaN unknown)
+    centreline_lane: np.ndarray  # [C] int32, the lane under each point
+    centreline_valid: np.ndarray  # [C] bool
+    path: np.ndarray  # [A, P, 3] each agent's lane path (x, y, heading), PATH_SPACING apart
+    path_s: np.ndarray  # [A, P] m
+    path_lane: np.ndarray  # [A, P] int32, the lane under each path point
+    path_valid: np.ndarray  # [A, P] bool
+
+
+def _pad(a: np.ndarray, n: int, fill) -> np.ndarray:
+    out = np.full((n, *a.shape[1:]), fill, dtype=a.dtype)
+    out[: len(a)] = a
+    return out
+
+
+def _ring_edges(rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Edges (starts [E, 2], ends [E, 2]) of closed rings (the last point joins the first)."""
+    a, b = [], []
+    for r in rings:
+        r = np.asarray(r, np.float64)
+        if len(r) >= 2 and np.allclose(r[0], r[-1]):
+            r = r[:-1]
+        if len(r) < 3:
+            continue
+        a.append(r)
+        b.append(np.roll(r, -1, axis=0))
+    if not a:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return np.concatenate(a), np.concatenate(b)
+
+
+def lane_polygon(scenario: Scenario, element: int) -> np.ndarray:
+    """The ring [n, 2] of a lane: its left boundary then its right boundary reversed, or, without
+    both boundaries, its baseline buffered by LANE_HALF_WIDTH."""
+    m = scenario.map
+    left, right = int(m.left_boundary[element]), int(m.right_boundary[element])
+    if left >= 0 and right >= 0:
+        return np.concatenate([m.element(left), m.element(right)[::-1]]).astype(np.float64)
+    base = m.element(element).astype(np.float64)
+    return geometry.buffer_polyline(base, LANE_HALF_WIDTH)
+
+
+def choose_bucket(needs: dict[str, int], where: str) -> Bucket:
+    """The smallest bucket whose every cap holds `needs`; else a SceneError naming the cap."""
+    for b in BUCKETS:
+        if all(needs[k] <= v for k, v in b.caps().items()):
+            return b
+    largest = BUCKETS[-1].caps()
+    over = ", ".join(f"{k} {needs[k]} > cap {largest[k]}" for k in largest if needs[k] > largest[k])
+    raise SceneError(f"{where}: too large for the simulator's largest bucket: {over}")
+
+
+# ---------------------------------------------------------------------- host-side builders
+def _polyline_pose(points: np.ndarray) -> np.ndarray:
+    """(x, y, heading) [n, 3] of a polyline [n, 2]: each point takes the direction to the next (the
+    last the one before it), as nuPlan's `compute_linestring_heading`."""
+    d = np.diff(points, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    h = np.r_[h, h[-1:]] if len(h) else np.zeros(len(points))
+    return np.c_[points, h]
+
+
+def _lane_curvature_at_start(points: np.ndarray) -> float:
+    """|Menger curvature| (1/m) of the points at arc lengths 0, 2 and 4 m (0, L/2, L when shorter),
+    as the devkit's `get_curvature_at_arc_length(0.0)`: how IDM agents prefer the straightest
+    successor."""
+    length = geometry.polyline_length(points)
+    if length <= 0:
+        return 0.0
+    s = np.array([0.0, 2.0, 4.0]) if length >= 4.0 else np.array([0.0, length / 2, length])
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=-1))]
+    p = np.stack([np.interp(s, cum, points[:, 0]), np.interp(s, cum, points[:, 1])], -1)
+    a, b, c = (
+        np.linalg.norm(p[1] - p[0]),
+        np.linalg.norm(p[2] - p[1]),
+        np.linalg.norm(p[2] - p[0]),
+    )
+    cross = (p[1, 0] - p[0, 0]) * (p[2, 1] - p[0, 1]) - (p[1, 1] - p[0, 1]) * (p[2, 0] - p[0, 0])
+    if abs(cross) < 1e-6 or a * b * c == 0:
+        return 0.0
+    return abs(2.0 * cross / (a * b * c))
+
+
+def _chain_path(
+    scenario: Scenario, start_lane: int, start_s: float, length: float, spacing: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """An IDM agent's path from arc length `start_s` on lane element `start_lane`, extended through
+    the straightest successor (ties: the first) until `length` m: points [n, 2] `spacing` apart,
+    and the lane element under each point [n]."""
+    m = scenario.map
+    pieces, owners, total, lane, seen = [], [], 0.0, start_lane, set()
+    base = m.element(lane).astype(np.float64)
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(base, axis=0), axis=-1))]
+    keep = cum > start_s
+    start = np.array([np.interp(start_s, cum, base[:, 0]), np.interp(start_s, cum, base[:, 1])])
+    piece = np.r_[start[None], base[keep]]
+    while True:
+        pieces.append(piece)
+        owners.append(np.full(len(piece), lane))
+        total += geometry.polyline_length(piece)
+        seen.add(lane)
+        succ = [int(s) for s in m.successors_of(lane) if int(s) not in seen]
+        if total >= length or not succ:
+            break
+        lane = min(succ, key=lambda s: _lane_curvature_at_start(m.element(s).astype(np.float64)))
+        piece = m.element(lane).astype(np.float64)
+    pts, own = np.concatenate(pieces), np.concatenate(owners)
+    step = np.linalg.norm(np.diff(pts, axis=0), axis=-1)
+    pts, own = pts[np.r_[True, step > 1e-6]], own[np.r_[True, step > 1e-6]]
+    if len(pts) < 2:
+        return pts[:1].repeat(2, 0), own[:1].repeat(2)
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
+    s = np.arange(0.0, min(cum[-1], length) + 1e-9, spacing)
+    if s[-1] < min(cum[-1], length) - 1e-6:
+        s = np.r_[s, min(cum[-1], length)]
+    res = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1)
+    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(own) - 1)
+    return res, own[idx]
+
+
+def _start_lane(scenario, polygons, lanes, xy, yaw) -> tuple[int, float] | None:
+    """The lane (element) an agent starts on and its arc length there: among the lane polygons that
+    hold its centre, the one whose nearest baseline heading is closest to its yaw (nuPlan's
+    `get_starting_segment`; it compares unwrapped headings, this wraps them). None: on no lane."""
+    import shapely
+
+    point = shapely.Point(xy)
+    best, best_cost = None, np.inf
+    for e, poly in zip(lanes, polygons, strict=True):
+        if poly is None or not poly.contains(point):
+            continue
+        base = scenario.map.element(int(e)).astype(np.float64)
+        line = shapely.LineString(base)
+        s = line.project(point)
+        cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(base, axis=0), axis=-1))]
+        k = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(base) - 2))
+        d = base[k + 1] - base[k]
+        cost = abs((np.arctan2(d[1], d[0]) - yaw + np.pi) % (2 * np.pi) - np.pi)
+        if cost < best_cost:
+            best, best_cost = (int(e), float(s)), cost
+    return best
+
+
+def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scene, Bucket]:
+    """The scene arrays of a validated scenario, in the smallest bucket that holds it (or `bucket`)."""
+    import shapely
+
+    where = f"{scenario.metadata.source_file}: record {scenario.metadata.scenario_id!r}"
+    m, a, T = scenario.map, scenario.agents, scenario.num_steps
+    iterations = min(SIM_STEPS, T - START)
+    if iterations < 2:
+        raise SceneError(
+            f"{where}: {T} steps leave no closed-loop horizon after {START} of history"
+        )
+    lanes = m.of_type(MapType.LANE, MapType.LANE_CONNECTOR)
+    lane_of = {int(e): i for i, e in enumerate(lanes)}
+    if len(scenario.route.lanes) == 0:
+        raise SceneError(
+            f"{where}: the scenario has no route (the simulator scores progress on it)"
+        )
+
+    # lanes: baseline segments and polygon edges
+    seg_a, seg_b, seg_lane, seg_s, lane_length = [], [], [], [], []
+    rings, polygons = [], []
+    for i, e in enumerate(lanes):
+        base = m.element(int(e)).astype(np.float64)
+        step = np.linalg.norm(np.diff(base, axis=0), axis=-1)
+        seg_a.append(base[:-1])
+        seg_b.append(base[1:])
+        seg_lane.append(np.full(len(step), i))
+        seg_s.append(np.r_[0.0, np.cumsum(step)[:-1]] if len(step) else np.zeros(0))
+        lane_length.append(step.sum())
+        ring = lane_polygon(scenario, int(e))
+        rings.append(ring)
+        poly = shapely.Polygon(ring) if len(ring) >= 3 else None
+        polygons.append(poly if poly is not None and poly.is_valid else shapely.make_valid(poly))
+    cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)  # noqa: E731
+    seg_a, seg_b = cat(seg_a, (0, 2)), cat(seg_b, (0, 2))
+    seg_lane, seg_s = cat(seg_lane, (0,)).astype(np.int32), cat(seg_s, (0,))
+    edge_a, edge_b, edge_lane = [], [], []
+    for i, ring in enumerate(rings):
+        ea, eb = _ring_edges([ring])
+        edge_a.append(ea)
+        edge_b.append(eb)
+        edge_lane.append(np.full(len(ea), i))
+    edge_a, edge_b = cat(edge_a, (0, 2)), cat(edge_b, (0, 2))
+    edge_lane = cat(edge_lane, (0,)).astype(np.int32)
+    drive_a, drive_b, drive_ring = [], [], []
+    for r, e in enumerate(m.of_type(MapType.DRIVABLE_AREA)):
+        ea, eb = _ring_edges([m.element(int(e))])
+        drive_a.append(ea)
+        drive_b.append(eb)
+        drive_ring.append(np.full(len(ea), r))
+    drive_a, drive_b = cat(drive_a, (0, 2)), cat(drive_b, (0, 2))
+    drive_ring = cat(drive_ring, (0,)).astype(np.int32)
+
+    # lane attributes
+    L = len(lanes)
+    successors = np.full((L, MAX_SUCCESSORS), -1, np.int32)
+    for i, e in enumerate(lanes):
+        succ = [lane_of[int(s)] for s in m.successors_of(int(e)) if int(s) in lane_of]
+        if len(succ) > MAX_SUCCESSORS:
+            raise SceneError(
+                f"{where}: lane {m.ids[e]!r} has {len(succ)} successors > cap {MAX_SUCCESSORS}"
+            )
+        successors[i, : len(succ)] = succ
+    route_blocks = set(int(b) for b in scenario.route.roadblocks)
+    route_lanes = set(int(e) for e in scenario.route.lanes)
+    on_route = np.array(
+        [int(e) in route_lanes or int(m.parent[e]) in route_blocks for e in lanes], bool
+    )
+    lane_light = np.full((T, L), NO_LIGHT, np.int32)
+    for k, e in enumerate(scenario.traffic_lights.lanes):
+        if int(e) in lane_of:
+            lane_light[:, lane_of[int(e)]] = scenario.traffic_lights.states[:, k]
+
+    # the route centreline (the centreline planners follow it), 1 m apart
+    chain = [m.element(int(e)).astype(np.float64) for e in scenario.route.lanes]
+    owner = np.concatenate(
+        [np.full(len(c), lane_of[int(e)]) for c, e in zip(chain, scenario.route.lanes, strict=True)]
+    )
+    pts = np.concatenate(chain)
+    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=-1) > 1e-6]
+    pts, owner = pts[keep], owner[keep]
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
+    s = np.arange(0.0, cum[-1] + 1e-9, 1.0)
+    centre = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1)
+    centre_owner = owner[np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(owner) - 1)]
+    centre_speed = m.speed_limit[lanes[centre_owner]].astype(np.float64)
+
+    # the other agents' log and IDM paths
+    others = np.array([k for k in range(a.num) if k != a.ego], np.int64)
+    A = len(others)
+    e = a.ego
+    needs = {
+        "agents": A,
+        "steps": T,
+        "lanes": L,
+        "lane_segments": len(seg_a),
+        "lane_edges": len(edge_a),
+        "drivable_edges": len(drive_a),
+        "centreline_points": len(centre),
+        "path_points": 0,
+    }
+    bucket = bucket or choose_bucket(needs, where)
+    for k, v in bucket.caps().items():
+        if needs[k] > v:
+            raise SceneError(f"{where}: {k} {needs[k]} > cap {v} of bucket {bucket.name!r}")
+    P = bucket.path_points
+    path = np.zeros((bucket.agents, P, 3))
+    path_s = np.zeros((bucket.agents, P))
+    path_lane = np.full((bucket.agents, P), -1, np.int32)
+    path_valid = np.zeros((bucket.agents, P), bool)
+    for j, k in enumerate(others):
+        if a.types[k] != AgentType.VEHICLE or not a.valid[k, START]:
+            continue
+        xy = np.array([a.x[k, START], a.y[k, START]], np.float64)
+        start = _start_lane(scenario, polygons, lanes, xy, float(a.yaw[k, START]))
+        if start is None:
+            continue
+        pts, own = _chain_path(scenario, start[0], start[1], PATH_SPACING * (P - 1), PATH_SPACING)
+        n = len(pts)
+        path[j, :n] = _polyline_pose(pts)
+        path_s[j, :n] = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
+        path_lane[j, :n] = [lane_of[int(o)] for o in own]
+        path_s[j, n:] = path_s[j, n - 1]  # sorted, for searchsorted
+        path_valid[j, :n] = True
+
+    def log(x):
+        return np.asarray(x, np.float64)
+
+    Ac, Tc = bucket.agents, bucket.steps
+    pad_at = lambda x, fill=0.0: _pad(_pad(x.T, Tc, fill).T, Ac, fill) if x.ndim == 2 else x  # noqa: E731
+    scene = Scene(
+        ego_xy=_pad(np.stack([log(a.x[e]), log(a.y[e])], -1), Tc, 0.0),
+        ego_yaw=_pad(log(a.yaw[e]), Tc, 0.0),
+        ego_vel=_pad(np.stack([log(a.vx[e]), log(a.vy[e])], -1), Tc, 0.0),
+        agent_xy=np.stack([pad_at(log(a.x[others])), pad_at(log(a.y[others]))], -1),
+        agent_yaw=pad_at(log(a.yaw[others])),
+        agent_vel=np.stack([pad_at(log(a.vx[others])), pad_at(log(a.vy[others]))], -1),
+        agent_size=np.stack([pad_at(log(a.length[others])), pad_at(log(a.width[others]))], -1),
+        agent_valid=pad_at(a.valid[others], False),
+        agent_type=_pad(a.types[others].astype(np.int32), Ac, -1),
+        num_steps=np.int32(T),
+        horizon=np.int32(iterations),
+        seg_a=_pad(seg_a, bucket.lane_segments, 0.0),
+        seg_b=_pad(seg_b, bucket.lane_segments, 0.0),
+        seg_lane=_pad(seg_lane, bucket.lane_segments, -1),
+        seg_s=_pad(seg_s, bucket.lane_segments, 0.0),
+        lane_length=_pad(np.asarray(lane_length, np.float64), bucket.lanes, 0.0),
+        lane_speed=_pad(_metric_speed_limits(scenario, lanes, lane_of), bucket.lanes, np.nan),
+        lane_roadblock=_pad(m.parent[lanes].astype(np.int32), bucket.lanes, -1),
+        lane_successors=_pad(successors, bucket.lanes, -1),
+        lane_on_route=_pad(on_route, bucket.lanes, False),
+        lane_is_connector=_pad(m.types[lanes] == MapType.LANE_CONNECTOR, bucket.lanes, False),
+        lane_valid=_pad(np.ones(L, bool), bucket.lanes, False),
+        lane_light=_pad(_pad(lane_light.T, bucket.lanes, NO_LIGHT).T, Tc, NO_LIGHT),
+        edge_a=_pad(edge_a, bucket.lane_edges, 0.0),
+        edge_b=_pad(edge_b, bucket.lane_edges, 0.0),
+        edge_lane=_pad(edge_lane, bucket.lane_edges, -1),
+        drive_a=_pad(drive_a, bucket.drivable_edges, 0.0),
+        drive_b=_pad(drive_b, bucket.drivable_edges, 0.0),
+        drive_ring=_pad(drive_ring, bucket.drivable_edges, -1),
+        drive_even_odd=np.bool_(m.drivable_rule == DrivableRule.EVEN_ODD),
+        centreline=_pad(_polyline_pose(centre), bucket.centreline_points, 0.0),
+        centreline_s=_pad(s, bucket.centreline_points, s[-1]),
+        centreline_speed=_pad(centre_speed, bucket.centreline_points, np.nan),
+        centreline_lane=_pad(centre_owner.astype(np.int32), bucket.centreline_points, -1),
+        centreline_valid=_pad(np.ones(len(centre), bool), bucket.centreline_points, False),
+        path=path,
+        path_s=path_s,
+        path_lane=path_lane,
+        path_valid=path_valid,
+    )
+    return scene, bucket
+
+
+def _metric_speed_limits(scenario: Scenario, lanes: np.ndarray, lane_of: dict) -> np.ndarray:
+    """The limit [L] (m/s) speed compliance holds a lane to: a lane's own; for a lane connector the
+    largest of the lanes entering and leaving it (nuPlan's rule), NaN if one of those is unknown."""
+    m = scenario.map
+    own = m.speed_limit[lanes].astype(np.float64)
+    incoming: dict[int, list[int]] = {}
+    for i, e in enumerate(lanes):
+        for s in m.successors_of(int(e)):
+            if int(s) in lane_of:
+                incoming.setdefault(lane_of[int(s)], []).append(i)
+    out = own.copy()
+    for i, e in enumerate(lanes):
+        if m.types[e] != MapType.LANE_CONNECTOR:
+            continue
+        near = incoming.get(i, []) + [
+            lane_of[int(s)] for s in m.successors_of(int(e)) if int(s) in lane_of
+        ]
+        limits = own[near] if near else np.array([np.nan])
+        out[i] = np.nan if (np.isnan(limits).any() or (limits == 0).any()) else limits.max()
+    return out
+
+
+def stack(scenes: list[Scene]) -> Scene:
+    """Scenes of one bucket as one batched Scene [B, ...]."""
+    return Scene(*(np.stack(xs) for xs in zip(*scenes, strict=True)))

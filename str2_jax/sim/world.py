@@ -1,0 +1,192 @@
+"""What the planner sees and what moves: observations of the other road users, the simulated step
+and the rollout over a whole scenario (one `lax.scan`, vmapped over a batch of scenes).
+
+Time: sample i is log step START + i. A scenario of N = `scene.horizon` iterations yields N - 1
+history samples (nuPlan's history: its last iteration is never recorded), the first the logged
+state; the expert (the log) has N.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from str2_jax.data.scenario import DT, AgentType
+from str2_jax.sim import dynamics, idm
+from str2_jax.sim.scene import SIM_STEPS, START, Scene
+
+#: road users nuPlan's reactive mode replays from the log (IDM drives the vehicles; bicycles leave)
+OPEN_LOOP_TYPES = (
+    AgentType.PEDESTRIAN,
+    AgentType.CONE,
+    AgentType.BARRIER,
+    AgentType.CONSTRUCTION_ZONE,
+    AgentType.GENERIC_STATIC,
+)
+STATIC_TYPES = (
+    AgentType.CONE,
+    AgentType.BARRIER,
+    AgentType.CONSTRUCTION_ZONE,
+    AgentType.GENERIC_STATIC,
+)
+PLAN_STEPS = 80  # a plan is 8 s of rear-axle poses every DT after the current one
+
+
+class Boxes(NamedTuple):
+    """The other road users at one step, [A] each (one slot per log agent)."""
+
+    xy: jax.Array  # [A, 2] m, box centres
+    yaw: jax.Array  # [A] rad
+    velocity: jax.Array  # [A, 2] m/s, world frame
+    length: jax.Array  # [A] m
+    width: jax.Array  # [A] m
+    valid: jax.Array  # [A] bool: present at this step
+    static: jax.Array  # [A] bool: an object nuPlan gives no velocity (cones, barriers, ...)
+
+
+class Trajectory(NamedTuple):
+    """A plan: rear-axle poses [PLAN_STEPS + 1, 3] (x, y, heading) every DT from now, of which the
+    first `num_valid` count (a log ending early)."""
+
+    poses: jax.Array
+    num_valid: jax.Array
+
+
+class View(NamedTuple):
+    """What a planner gets at one step (the `planner(scene, view) -> Trajectory` interface)."""
+
+    t: jax.Array  # [] int32, the log step
+    ego: dynamics.EgoState
+    agents: Boxes
+
+
+Planner = Callable[[Scene, View], Trajectory]
+
+
+class SimState(NamedTuple):
+    t: jax.Array  # [] int32, the log step of this sample
+    ego: dynamics.EgoState
+    agents: idm.AgentsState  # reactive mode only (inactive in log replay)
+
+
+class Sample(NamedTuple):
+    """One history sample (the scan's output: [S, ...] per scene)."""
+
+    ego: dynamics.EgoState
+    agents: Boxes
+    plan: jax.Array  # [PLAN_STEPS + 1, 3] the plan made at this step (rear axle)
+
+
+def _is(types: jax.Array, options) -> jax.Array:
+    return jnp.isin(types, jnp.asarray([int(o) for o in options]))
+
+
+def log_boxes(scene: Scene, t: jax.Array) -> Boxes:
+    """Every logged road user at log step t."""
+    static = _is(scene.agent_type, STATIC_TYPES)
+    return Boxes(
+        xy=scene.agent_xy[:, t],
+        yaw=scene.agent_yaw[:, t],
+        velocity=jnp.where(static[:, None], 0.0, scene.agent_vel[:, t]),
+        length=scene.agent_size[:, t, 0],
+        width=scene.agent_size[:, t, 1],
+        valid=scene.agent_valid[:, t] & (t < scene.num_steps),
+        static=static,
+    )
+
+
+def observe(scene: Scene, state: SimState, reactive: bool) -> Boxes:
+    """The road users at the state's step: the log (non-reactive), or the IDM agents plus the
+    open-loop objects of the log (reactive; other vehicles and bicycles are absent)."""
+    logged = log_boxes(scene, state.t)
+    if not reactive:
+        return logged
+    pose = idm.agent_poses(scene, state.agents)
+    heading = jnp.stack([jnp.cos(pose[:, 2]), jnp.sin(pose[:, 2])], -1)
+    t0 = jnp.asarray(START)
+    size = scene.agent_size[:, t0]
+    open_loop = _is(scene.agent_type, OPEN_LOOP_TYPES) & logged.valid
+    on = state.agents.active
+    pick = lambda a, b: jnp.where(on.reshape(on.shape + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+    return Boxes(
+        xy=pick(pose[:, :2], logged.xy),
+        yaw=pick(pose[:, 2], logged.yaw),
+        velocity=pick(heading * state.agents.velocity[:, None], logged.velocity),
+        length=pick(size[:, 0], logged.length),
+        width=pick(size[:, 1], logged.width),
+        valid=on | open_loop,
+        static=logged.static,
+    )
+
+
+def initial_state(scene: Scene) -> SimState:
+    """The logged ego at START as nuPlan's initial state (speed along its heading, acceleration by
+    central differences of the logged speed) and the IDM agents there."""
+    t = jnp.asarray(START)
+    yaw = scene.ego_yaw[t]
+    heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+    speed = lambda k: scene.ego_vel[k] @ heading  # noqa: E731
+    accel = (speed(t + 1) - speed(t - 1)) / (2 * DT)
+    ego = dynamics.ego_from_centre(scene.ego_xy[t], yaw, speed(t), accel)
+    return SimState(t=t, ego=ego, agents=idm.init_agents(scene, t))
+
+
+def _obstacles(boxes: Boxes) -> idm.Obstacles:
+    speed = jnp.linalg.norm(boxes.velocity, axis=-1)
+    return idm.Obstacles(boxes.xy, boxes.yaw, speed, boxes.length, boxes.width, boxes.valid)
+
+
+def ego_obstacle(ego: dynamics.EgoState) -> idm.Obstacles:
+    c = ego.centre()
+    one = lambda x: jnp.reshape(x, (1,))  # noqa: E731
+    return idm.Obstacles(
+        c[None, :2],
+        one(c[2]),
+        one(jnp.abs(ego.velocity)),
+        one(jnp.asarray(dynamics.EGO_LENGTH, c.dtype)),
+        one(jnp.asarray(dynamics.EGO_WIDTH, c.dtype)),
+        one(jnp.asarray(True)),
+    )
+
+
+def step(
+    scene: Scene, state: SimState, plan: Trajectory, reactive: bool, sequential: bool = True
+) -> SimState:
+    """One tick: the ego tracks the plan (LQR + bicycle), the IDM agents react to the ego as it was,
+    the step advances."""
+    ego = dynamics.track_and_propagate(state.ego, plan.poses, plan.num_valid)
+    agents = state.agents
+    if reactive:
+        nxt = jnp.minimum(state.t + 1, scene.agent_xy.shape[1] - 1)
+        logged = log_boxes(scene, nxt)
+        open_loop = _obstacles(logged)._replace(
+            valid=logged.valid & _is(scene.agent_type, OPEN_LOOP_TYPES),
+            speed=jnp.zeros_like(logged.yaw),  # nuPlan's leader speed of an open-loop object
+        )
+        agents = idm.agents_step(
+            scene, agents, state.t, ego_obstacle(state.ego), open_loop, DT, sequential
+        )
+    return SimState(t=state.t + 1, ego=ego, agents=agents)
+
+
+def rollout(
+    scene: Scene,
+    planner: Planner,
+    reactive: bool,
+    sequential: bool = True,
+    steps: int = SIM_STEPS - 1,
+) -> Sample:
+    """The whole closed loop of one scene: `steps` history samples [S, ...] (those at or past
+    `scene.horizon - 1` are computed but not scored)."""
+
+    def body(state: SimState, _):
+        view = View(t=state.t, ego=state.ego, agents=observe(scene, state, reactive))
+        plan = planner(scene, view)
+        record = Sample(ego=state.ego, agents=view.agents, plan=plan.poses)
+        return step(scene, state, plan, reactive, sequential), record
+
+    _, samples = jax.lax.scan(body, initial_state(scene), None, length=steps)
+    return samples
