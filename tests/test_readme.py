@@ -6,7 +6,7 @@ with these rewrites to keep them short; each keeps the command's modules, flags 
 - `.venv/bin/python` -> this interpreter; the install commands run only their last part;
 - training: 1 step and no evaluation (evaluate runs next), any ladder size -> ladder-0;
 - evaluate: one batch; proposals: k 8; the sweep: `--backend print`; the fit: 20 bootstrap
-  samples; the world report: 8 scenarios;
+  samples; the world report: 8 scenarios; simulate: 1 scenario, no baselines;
 - the placeholder inputs `path/to/argoverse2` and `path/to/scenarionet` -> the real fixtures;
   `$NUPLAN_DATA_ROOT` and `$NUPLAN_MAPS_ROOT` -> a log and a map the test makes
   (tests/helpers/nuplan_fixture.py; none of its frames is in Val14, so that cache holds none);
@@ -68,6 +68,7 @@ def rewrite(command: str, made: dict[str, str] | None = None) -> list[str] | Non
         "str2_jax.evaluate": ["--batches", "1"],
         "str2_jax.scaling.sweep": ["--backend", "print"],
         "str2_jax.scaling.fit": ["--bootstrap", "20", "--quiet"],
+        "str2_jax.simulate": ["--limit", "1", "--no-baselines"],
     }.get(module, [])
     if module in ("str2_jax.train", "str2_jax.evaluate"):
         extra += ["--config.data.synthetic_scenarios=200"]

@@ -47,6 +47,7 @@ CURVATURE_RATE_PENALTY = 1e-2
 INITIAL_CURVATURE_PENALTY = 1e-10
 STOPPING_GAIN = 0.5
 STOPPING_VELOCITY = 0.2  # m/s
+MASKED_RIDGE = 1e-12  # on the profile unknowns past a trajectory's valid poses
 
 
 class EgoState(NamedTuple):
@@ -156,7 +157,10 @@ def fit_profiles(poses: jax.Array, num_valid: jax.Array, dt: float = DT):
     diff = jnp.zeros((m - 2, m), poses.dtype)
     i = jnp.arange(m - 2)
     diff = diff.at[i, i + 1].set(-1.0).at[i, i + 2].set(1.0)
-    h = ax.T @ ax + ay.T @ ay + JERK_PENALTY * diff.T @ diff
+    # a tiny ridge on the unknowns no valid displacement reaches keeps the system regular when only
+    # 2 poses count (the smoothness penalties alone leave a constant free); they are 0 otherwise
+    unmeasured = (jnp.arange(m) >= num_valid - 1).astype(poses.dtype) * MASKED_RIDGE
+    h = ax.T @ ax + ay.T @ ay + JERK_PENALTY * diff.T @ diff + jnp.diag(unmeasured)
     z = jnp.linalg.solve(h, ax.T @ dx + ay.T @ dy)
     v = z[0] + jnp.concatenate([jnp.zeros(1, poses.dtype), jnp.cumsum(z[1:] * dt)])
 
@@ -178,21 +182,36 @@ def track(state: EgoState, poses: jax.Array, num_valid: jax.Array, dt: float = D
     STOPPING_VELOCITY (both now and in the reference) a proportional brake takes over.
     """
     v_profile, kappa_profile = fit_profiles(poses, num_valid, dt)
-    last = num_valid - 2  # the last profile entry the valid poses define
-    ref_x, ref_y, ref_h = poses[0, 0], poses[0, 1], poses[0, 2]
+    return commands(state, poses[0], v_profile, kappa_profile, jnp.asarray(0), num_valid - 2, dt)
+
+
+def commands(
+    state: EgoState,
+    ref_pose: jax.Array,
+    v_profile: jax.Array,
+    kappa_profile: jax.Array,
+    k: jax.Array,
+    last: jax.Array,
+    dt: float = DT,
+):
+    """The LQR's (acceleration, steering rate) at reference index k of fitted profiles [M] (valid to
+    index `last`), against the reference pose [3] of that index. `track` calls it at k = 0 on a
+    fresh fit; PDM's proposal simulator fits once and steps k (tuplan_garage's BatchLQRTracker)."""
+    dtype = v_profile.dtype
+    ref_x, ref_y, ref_h = ref_pose[0], ref_pose[1], ref_pose[2]
     ex, ey = state.x - ref_x, state.y - ref_y
     lateral = -ex * jnp.sin(ref_h) + ey * jnp.cos(ref_h)
     heading_error = wrap(state.heading - ref_h)
     v0 = state.velocity
-    v_ref = v_profile[jnp.minimum(TRACKING_HORIZON, last)]
-    kappa_ref = kappa_profile[jnp.minimum(jnp.arange(TRACKING_HORIZON), last)]
+    v_ref = v_profile[jnp.minimum(k + TRACKING_HORIZON, last)]
+    kappa_ref = kappa_profile[jnp.minimum(k + jnp.arange(TRACKING_HORIZON), last)]
 
     horizon_s = TRACKING_HORIZON * dt
     gain = Q_LONGITUDINAL * horizon_s / (Q_LONGITUDINAL * horizon_s**2 + R_LONGITUDINAL)
     accel = -gain * (v0 - v_ref)
 
     v_lin = v0 + jnp.concatenate(
-        [jnp.zeros(1, poses.dtype), jnp.cumsum(jnp.full(TRACKING_HORIZON - 1, accel * dt))]
+        [jnp.zeros(1, dtype), jnp.cumsum(jnp.full(TRACKING_HORIZON - 1, accel * dt))]
     )
 
     def compose(carry, vk_kappa):
@@ -200,19 +219,19 @@ def track(state: EgoState, poses: jax.Array, num_valid: jax.Array, dt: float = D
         vk, kk = vk_kappa
         phi = jnp.array(
             [[1.0, vk * dt, 0.0], [0.0, 1.0, vk * dt / WHEEL_BASE], [0.0, 0.0, 1.0]],
-            poses.dtype,
+            dtype,
         )
-        b = jnp.array([0.0, 0.0, dt], poses.dtype)
-        g = jnp.array([0.0, -vk * kk * dt, 0.0], poses.dtype)
+        b = jnp.array([0.0, 0.0, dt], dtype)
+        g = jnp.array([0.0, -vk * kk * dt, 0.0], dtype)
         return (phi @ a_mat, phi @ b_vec + b, phi @ g_vec + g), None
 
-    eye = jnp.eye(3, dtype=poses.dtype)
-    zero3 = jnp.zeros(3, poses.dtype)
+    eye = jnp.eye(3, dtype=dtype)
+    zero3 = jnp.zeros(3, dtype)
     (a_mat, b_vec, g_vec), _ = jax.lax.scan(compose, (eye, zero3, zero3), (v_lin, kappa_ref))
-    x0 = jnp.stack([lateral, heading_error, state.steering_angle]).astype(poses.dtype)
+    x0 = jnp.stack([lateral, heading_error, state.steering_angle]).astype(dtype)
     e = a_mat @ x0 + g_vec
     e = e.at[1].set(wrap(e[1])).at[2].set(wrap(e[2]))
-    q = jnp.asarray(Q_LATERAL, poses.dtype)
+    q = jnp.asarray(Q_LATERAL, dtype)
     steering_rate = -(b_vec * q) @ e / ((b_vec * q) @ b_vec + R_LATERAL)
 
     stop = (v_ref <= STOPPING_VELOCITY) & (v0 <= STOPPING_VELOCITY)

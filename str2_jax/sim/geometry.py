@@ -53,20 +53,26 @@ def crossings(p: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
     return straddles & (px < x_at)
 
 
-def inside_polygons(p: jax.Array, a: jax.Array, b: jax.Array, owner: jax.Array, n: int):
-    """Which of n polygons (edges a, b [E, 2], owner [E], -1 = padding) hold each point p [..., 2]
-    strictly (a point on an edge is outside, as shapely's `contains`). [..., n] bool."""
+def inside_polygons(
+    p: jax.Array, a: jax.Array, b: jax.Array, owner: jax.Array, n: int, strict: bool = True
+):
+    """Which of n polygons (edges a, b [E, 2], owner [E], -1 = padding) hold each point p [..., 2]:
+    strictly (a point on an edge is outside, as shapely's `contains`), or, with `strict=False`, by
+    the crossing count alone (edge points either way; half the work). [..., n] bool."""
     cross = crossings(p, a, b) & (owner >= 0)
     counts = jax.ops.segment_sum(
         jnp.moveaxis(cross.astype(jnp.int32), -1, 0), jnp.maximum(owner, 0), num_segments=n
     )
-    on_edge = segment_distance(p, a, b) <= 1e-9
-    touching = jax.ops.segment_max(
-        jnp.moveaxis((on_edge & (owner >= 0)).astype(jnp.int32), -1, 0),
-        jnp.maximum(owner, 0),
-        num_segments=n,
-    )
-    return jnp.moveaxis((counts % 2 == 1) & (touching <= 0), 0, -1)
+    inside = counts % 2 == 1
+    if strict:
+        on_edge = segment_distance(p, a, b) <= 1e-9
+        touching = jax.ops.segment_max(
+            jnp.moveaxis((on_edge & (owner >= 0)).astype(jnp.int32), -1, 0),
+            jnp.maximum(owner, 0),
+            num_segments=n,
+        )
+        inside = inside & (touching <= 0)
+    return jnp.moveaxis(inside, 0, -1)
 
 
 def inside_area(p: jax.Array, a: jax.Array, b: jax.Array, ring: jax.Array, even_odd: jax.Array):

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from str2_jax.data.scenario import AgentType, TrafficLight
 from str2_jax.sim import geometry
-from str2_jax.sim.scene import NO_LIGHT, Scene
+from str2_jax.sim.scene import NO_LIGHT, START, Scene
 
 
 class IDMParams(NamedTuple):
@@ -75,20 +75,24 @@ def leader_on_path(
     width: jax.Array,
     obstacles: Obstacles,
     skip: jax.Array,
+    projected: tuple[jax.Array, jax.Array] | None = None,
 ):
-    """(gap m, leader speed m/s along the path) for a follower at arc length s on a path [P, 3]
-    (arc lengths [P], valid [P], per-point lane light [P], NO_LIGHT where uncontrolled). Obstacles
-    with `skip` [K] are ignored (the follower itself)."""
-    o_s, o_d = geometry.project_on_path(obstacles.xy, path[:, :2], path_s, path_valid)
+    """(gap m, leader speed m/s along the follower's heading) for a follower at arc length s on a
+    path [P, 3] (arc lengths [P], valid [P], per-point lane light [P], NO_LIGHT where uncontrolled).
+    Obstacles with `skip` [K] are ignored (the follower itself). `projected`: the obstacles' (arc
+    length, distance) on the path [K] each, when the caller has them already."""
+    if projected is None:
+        projected = geometry.project_on_path(obstacles.xy, path[:, :2], path_s, path_valid)
+    o_s, o_d = projected
     n = jnp.maximum(path_valid.sum(), 1)
     end = path_s[n - 1]
-    heading_there = geometry.interpolate_path(path, path_s, path_valid, o_s)[..., 2]
+    heading_here = geometry.interpolate_path(path, path_s, path_valid, s)[..., 2]
     on_path = (o_d <= 0.5 * (width + obstacles.width)) & (o_s > s) & (o_s < end) & ~skip
     gaps = jnp.where(
         on_path & obstacles.valid, o_s - s - 0.5 * length - 0.5 * obstacles.length, jnp.inf
     )
     k = jnp.argmin(gaps)
-    v_lead = obstacles.speed[k] * jnp.cos(obstacles.yaw[k] - heading_there[k])
+    v_lead = obstacles.speed[k] * jnp.cos(obstacles.yaw[k] - heading_here)  # the follower's heading
     # a stop at the start of the first controlled lane ahead whose light is not green
     stop_here = (path_light != NO_LIGHT) & (path_light != TrafficLight.GREEN) & path_valid
     ahead = path_s > s + 0.5 * length
@@ -142,15 +146,17 @@ def agents_step(
     """The IDM agents one tick on, from log step t to t + 1: each follows its leader among the other
     agents, the ego (its state at t: agents react to the previous ego), the open-loop objects at
     t + 1, red lights at t + 1 and its path's end. Agents farther than AGENT_RADIUS from the ego
-    leave for good."""
-    size = scene.agent_size[:, jnp.minimum(t, scene.agent_size.shape[1] - 1)]
+    leave for good (tested before they move, as nuPlan does)."""
+    size = scene.agent_size[:, START]  # an IDM agent keeps its size at the start
     length, width = size[:, 0], size[:, 1]
     lights = scene.lane_light[jnp.minimum(t + 1, scene.lane_light.shape[0] - 1)]
     path_light = jnp.where(scene.path_lane >= 0, lights[jnp.maximum(scene.path_lane, 0)], NO_LIGHT)
     seg_limit = jnp.where(
-        scene.path_lane >= 0, scene.lane_speed[jnp.maximum(scene.path_lane, 0)], jnp.nan
+        scene.path_lane >= 0, scene.lane_limit[jnp.maximum(scene.path_lane, 0)], jnp.nan
     )
     A = state.progress.shape[0]
+    near = jnp.linalg.norm(agent_poses(scene, state)[:, :2] - ego_obstacle.xy[0], axis=-1)
+    state = state._replace(active=state.active & (near <= AGENT_RADIUS))
 
     def obstacles_of(st: AgentsState) -> Obstacles:
         pose = agent_poses(scene, st)
@@ -171,22 +177,35 @@ def agents_step(
             skip,
         )
         # the limit of the lane under the agent (nuPlan reads its route's last segment)
-        k = jnp.clip(jnp.searchsorted(scene.path_s[i], st.progress[i], side="right") - 1, 0, None)
+        last = jnp.maximum(scene.path_valid[i].sum() - 1, 0)
+        k = jnp.clip(jnp.searchsorted(scene.path_s[i], st.progress[i], side="right") - 1, 0, last)
         limit = seg_limit[i, k]
         v_target = jnp.where(jnp.isfinite(limit) & (limit > 0), limit, p.target_velocity)
         return idm_step(st.progress[i], st.velocity[i], v_target, gap, v_lead, p, dt)
 
     if sequential:
 
-        def body(i, st):
-            prog, vel = move(st, i, obstacles_of(st))
+        def body(i, carry):
+            st, obstacles = carry
+            prog, vel = move(st, i, obstacles)
             keep = st.active[i]
-            return st._replace(
-                progress=st.progress.at[i].set(jnp.where(keep, prog, st.progress[i])),
-                velocity=st.velocity.at[i].set(jnp.where(keep, vel, st.velocity[i])),
+            prog = jnp.where(keep, prog, st.progress[i])
+            vel = jnp.where(keep, vel, st.velocity[i])
+            st = st._replace(
+                progress=st.progress.at[i].set(prog), velocity=st.velocity.at[i].set(vel)
             )
+            # only agent i moved: its slot of the obstacles is all that changes
+            pose = geometry.interpolate_path(
+                scene.path[i], scene.path_s[i], scene.path_valid[i], prog
+            )
+            obstacles = obstacles._replace(
+                xy=obstacles.xy.at[i].set(pose[:2]),
+                yaw=obstacles.yaw.at[i].set(pose[2]),
+                speed=obstacles.speed.at[i].set(vel),
+            )
+            return st, obstacles
 
-        new = jax.lax.fori_loop(0, A, body, state)
+        new, _ = jax.lax.fori_loop(0, A, body, (state, obstacles_of(state)))
     else:
         obstacles = obstacles_of(state)
         prog, vel = jax.vmap(lambda i: move(state, i, obstacles))(jnp.arange(A))
@@ -194,6 +213,4 @@ def agents_step(
             progress=jnp.where(state.active, prog, state.progress),
             velocity=jnp.where(state.active, vel, state.velocity),
         )
-    pose = agent_poses(scene, new)
-    near = jnp.linalg.norm(pose[:, :2] - ego_obstacle.xy[0], axis=-1) <= AGENT_RADIUS
-    return new._replace(active=new.active & near)
+    return new

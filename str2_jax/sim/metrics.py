@@ -191,9 +191,8 @@ def score(scene: Scene, samples: Sample) -> Scores:
     """Every CLS metric of one scene's history."""
     ego, boxes = samples.ego, samples.agents
     S = ego.x.shape[0]
-    n = scene.horizon - 1  # history samples
+    n = jnp.minimum(scene.horizon - 1, S)  # history samples (a shorter rollout: all of them)
     live = jnp.arange(S) < n
-    L = scene.lane_valid.shape[0]
     c = ego.centre()
     length = jnp.full((S,), dynamics.EGO_LENGTH, c.dtype)
     width = jnp.full((S,), dynamics.EGO_WIDTH, c.dtype)
@@ -309,8 +308,13 @@ def score(scene: Scene, samples: Sample) -> Scores:
         )
         > 0
     )
+    rear_axle = jnp.stack([ego.x, ego.y], -1)
+    in_junction = geometry.inside_area(
+        rear_axle, scene.inter_a, scene.inter_b, scene.inter_ring, jnp.asarray(False)
+    )
+    lateral_ok = ~in_lanes | in_junction
     candidates = (
-        boxes.valid & ~collided_by & ((angle < AHEAD) | (~in_lanes[:, None] & ~(angle > BEHIND)))
+        boxes.valid & ~collided_by & ((angle < AHEAD) | (lateral_ok[:, None] & ~(angle > BEHIND)))
     )
     steps_t = DT * jnp.arange(1, TTC_STEPS + 1)  # [K]
     ego_dir = jnp.stack([jnp.cos(c[:, 2]), jnp.sin(c[:, 2])], -1)
@@ -356,6 +360,16 @@ def score(scene: Scene, samples: Sample) -> Scores:
     )
     comfort = jnp.where(ok.all(), 1.0, 0.0)
 
+    parts = (no_collisions, drivable_area, driving_direction, making_progress, progress, ttc,
+             speed_limit, comfort)  # fmt: skip
+    return Scores(*parts, combine(*parts), n)
+
+
+def combine(
+    no_collisions, drivable_area, driving_direction, making_progress, progress, ttc, speed_limit,
+    comfort,
+):  # fmt: skip
+    """CLS of one scenario: the product of the multipliers times the weighted mean of the rest."""
     multipliers = no_collisions * drivable_area * driving_direction * making_progress
     weighted = (
         WEIGHTS["progress"] * progress
@@ -363,15 +377,4 @@ def score(scene: Scene, samples: Sample) -> Scores:
         + WEIGHTS["speed_limit"] * speed_limit
         + WEIGHTS["comfort"] * comfort
     ) / sum(WEIGHTS.values())
-    return Scores(
-        no_collisions,
-        drivable_area,
-        driving_direction,
-        making_progress,
-        progress,
-        ttc,
-        speed_limit,
-        comfort,
-        multipliers * weighted,
-        n,
-    )
+    return multipliers * weighted

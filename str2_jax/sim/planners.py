@@ -81,7 +81,7 @@ def idm_planner(scene: Scene, view: View) -> Trajectory:
         s, v = idm.idm_step(s, v, v_target, gap, v_lead, IDM_PLANNER, IDM_PLANNER_STEP)
         return (s, v), s
 
-    n_coarse = int(round(PLAN_STEPS * DT / IDM_PLANNER_STEP))
+    n_coarse = round(PLAN_STEPS * DT / IDM_PLANNER_STEP)
     _, s_coarse = jax.lax.scan(
         tick, (s0, jnp.maximum(view.ego.velocity, 0.0)), None, length=n_coarse
     )
@@ -92,4 +92,15 @@ def idm_planner(scene: Scene, view: View) -> Trajectory:
     return Trajectory(_rear_axle(poses), jnp.asarray(PLAN_STEPS + 1))
 
 
-PLANNERS = {"log_replay": log_replay, "constant_velocity": constant_velocity, "idm": idm_planner}
+def _pdm_closed(scene: Scene, view: View) -> Trajectory:
+    from str2_jax.sim.pdm import pdm_closed
+
+    return pdm_closed(scene, view)
+
+
+PLANNERS = {
+    "log_replay": log_replay,
+    "constant_velocity": constant_velocity,
+    "idm": idm_planner,
+    "pdm_closed": _pdm_closed,
+}

@@ -40,6 +40,14 @@ LANE_HALF_WIDTH = (
 PATH_SPACING = 2.0  # m between the points of an IDM agent's lane path
 MAX_SUCCESSORS = 4  # successors kept per lane (more are refused)
 NO_LIGHT = -1  # lane_light of a lane that no traffic light controls
+#: road users nuPlan's reactive mode replays from the log (IDM drives the vehicles; bicycles leave)
+OPEN_LOOP = (
+    AgentType.PEDESTRIAN,
+    AgentType.CONE,
+    AgentType.BARRIER,
+    AgentType.CONSTRUCTION_ZONE,
+    AgentType.GENERIC_STATIC,
+)
 
 
 class SceneError(ValueError):
@@ -59,15 +67,16 @@ class Bucket:
     drivable_edges: int
     centreline_points: int
     path_points: int  # per agent lane path
+    intersection_edges: int
 
     def caps(self) -> dict[str, int]:
         return {k: v for k, v in dataclasses.asdict(self).items() if k != "name"}
 
 
 BUCKETS = (
-    Bucket("small", 64, 208, 128, 1024, 2048, 2048, 512, 128),
-    Bucket("medium", 256, 208, 512, 4096, 8192, 8192, 1024, 256),
-    Bucket("large", 1024, 208, 2048, 16384, 32768, 32768, 2048, 512),
+    Bucket("small", 64, 208, 128, 1024, 2048, 2048, 512, 128, 512),
+    Bucket("medium", 256, 208, 512, 4096, 8192, 8192, 1024, 256, 2048),
+    Bucket("large", 1024, 208, 2048, 16384, 32768, 32768, 2048, 512, 8192),
 )
 
 
@@ -85,14 +94,15 @@ class Scene(NamedTuple):
     agent_valid: np.ndarray  # [A, T] bool
     agent_type: np.ndarray  # [A] int32 AgentType, -1 for padding
     num_steps: np.ndarray  # [] int32, the log's steps
-    horizon: np.ndarray  # [] int32, simulated steps: min(SIM_STEPS, num_steps - 1 - START)
+    horizon: np.ndarray  # [] int32, iterations N = min(SIM_STEPS, num_steps - START): N - 1 samples
     # lanes
     seg_a: np.ndarray  # [S, 2] m, segment starts
     seg_b: np.ndarray  # [S, 2] m, segment ends
     seg_lane: np.ndarray  # [S] int32, owning lane, -1 for padding
     seg_s: np.ndarray  # [S] m, arc length of the segment start along its lane
     lane_length: np.ndarray  # [L] m
-    lane_speed: np.ndarray  # [L] m/s, NaN where unknown (and for padding)
+    lane_speed: np.ndarray  # [L] m/s, the limit speed compliance holds it to; NaN unknown / padding
+    lane_limit: np.ndarray  # [L] m/s, its own limit (IDM agents' target); NaN unknown / padding
     lane_roadblock: np.ndarray  # [L] int32, the lane's roadblock (map element), -1 if none
     lane_successors: np.ndarray  # [L, MAX_SUCCESSORS] int32 lane indices, -1 for none
     lane_on_route: np.ndarray  # [L] bool, the lane's roadblock is on the route
@@ -107,6 +117,9 @@ class Scene(NamedTuple):
     drive_b: np.ndarray  # [D, 2] m
     drive_ring: np.ndarray  # [D] int32, the ring of each edge, -1 for padding
     drive_even_odd: np.ndarray  # [] bool, DrivableRule.EVEN_ODD (else UNION)
+    inter_a: np.ndarray  # [I, 2] m, intersection polygon edges
+    inter_b: np.ndarray  # [I, 2] m
+    inter_ring: np.ndarray  # [I] int32, the polygon of each edge, -1 for padding
     # paths
     centreline: np.ndarray  # [C, 3] m, m, rad: the route centreline (x, y, heading), 1 m apart
     centreline_s: np.ndarray  # [C] m, arc length
@@ -226,7 +239,8 @@ def _chain_path(
     if s[-1] < min(cum[-1], length) - 1e-6:
         s = np.r_[s, min(cum[-1], length)]
     res = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1)
-    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(own) - 1)
+    # a point belongs to the lane of the segment it lies on: the lane of that segment's end
+    idx = np.clip(np.searchsorted(cum, s, side="right"), 1, len(own) - 1)
     return res, own[idx]
 
 
@@ -305,6 +319,14 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         drive_ring.append(np.full(len(ea), r))
     drive_a, drive_b = cat(drive_a, (0, 2)), cat(drive_b, (0, 2))
     drive_ring = cat(drive_ring, (0,)).astype(np.int32)
+    inter_a, inter_b, inter_ring = [], [], []
+    for r, e in enumerate(m.of_type(MapType.INTERSECTION)):
+        ea, eb = _ring_edges([m.element(int(e))])
+        inter_a.append(ea)
+        inter_b.append(eb)
+        inter_ring.append(np.full(len(ea), r))
+    inter_a, inter_b = cat(inter_a, (0, 2)), cat(inter_b, (0, 2))
+    inter_ring = cat(inter_ring, (0,)).astype(np.int32)
 
     # lane attributes
     L = len(lanes)
@@ -337,7 +359,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
     cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
     s = np.arange(0.0, cum[-1] + 1e-9, 1.0)
     centre = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1)
-    centre_owner = owner[np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(owner) - 1)]
+    centre_owner = owner[np.clip(np.searchsorted(cum, s, side="right"), 1, len(owner) - 1)]
     centre_speed = m.speed_limit[lanes[centre_owner]].astype(np.float64)
 
     # the other agents' log and IDM paths
@@ -353,6 +375,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         "drivable_edges": len(drive_a),
         "centreline_points": len(centre),
         "path_points": 0,
+        "intersection_edges": len(inter_a),
     }
     bucket = bucket or choose_bucket(needs, where)
     for k, v in bucket.caps().items():
@@ -363,6 +386,29 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
     path_s = np.zeros((bucket.agents, P))
     path_lane = np.full((bucket.agents, P), -1, np.int32)
     path_valid = np.zeros((bucket.agents, P), bool)
+
+    def box(x, y, yaw, length, width):
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        u, v = np.array([c, s_]) * length / 2, np.array([-s_, c]) * width / 2
+        p = np.array([x, y])
+        return shapely.Polygon([p + u + v, p - u + v, p - u - v, p + u - v])
+
+    # nuPlan builds IDM agents in log order and drops a vehicle whose box, snapped to its lane,
+    # overlaps the ego, an open-loop object or a vehicle accepted before it
+    occupied = [
+        box(a.x[e, START], a.y[e, START], a.yaw[e, START], a.length[e, START], a.width[e, START])
+    ]
+    for k in others:
+        if a.valid[k, START] and a.types[k] in OPEN_LOOP:
+            occupied.append(
+                box(
+                    a.x[k, START],
+                    a.y[k, START],
+                    a.yaw[k, START],
+                    a.length[k, START],
+                    a.width[k, START],
+                )
+            )
     for j, k in enumerate(others):
         if a.types[k] != AgentType.VEHICLE or not a.valid[k, START]:
             continue
@@ -372,6 +418,11 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
             continue
         pts, own = _chain_path(scenario, start[0], start[1], PATH_SPACING * (P - 1), PATH_SPACING)
         n = len(pts)
+        pose = _polyline_pose(pts)[0]
+        snapped = box(pose[0], pose[1], pose[2], a.length[k, START], a.width[k, START])
+        if any(snapped.intersects(o) for o in occupied):
+            continue
+        occupied.append(snapped)
         path[j, :n] = _polyline_pose(pts)
         path_s[j, :n] = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
         path_lane[j, :n] = [lane_of[int(o)] for o in own]
@@ -401,6 +452,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         seg_s=_pad(seg_s, bucket.lane_segments, 0.0),
         lane_length=_pad(np.asarray(lane_length, np.float64), bucket.lanes, 0.0),
         lane_speed=_pad(_metric_speed_limits(scenario, lanes, lane_of), bucket.lanes, np.nan),
+        lane_limit=_pad(m.speed_limit[lanes].astype(np.float64), bucket.lanes, np.nan),
         lane_roadblock=_pad(m.parent[lanes].astype(np.int32), bucket.lanes, -1),
         lane_successors=_pad(successors, bucket.lanes, -1),
         lane_on_route=_pad(on_route, bucket.lanes, False),
@@ -414,6 +466,9 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         drive_b=_pad(drive_b, bucket.drivable_edges, 0.0),
         drive_ring=_pad(drive_ring, bucket.drivable_edges, -1),
         drive_even_odd=np.bool_(m.drivable_rule == DrivableRule.EVEN_ODD),
+        inter_a=_pad(inter_a, bucket.intersection_edges, 0.0),
+        inter_b=_pad(inter_b, bucket.intersection_edges, 0.0),
+        inter_ring=_pad(inter_ring, bucket.intersection_edges, -1),
         centreline=_pad(_polyline_pose(centre), bucket.centreline_points, 0.0),
         centreline_s=_pad(s, bucket.centreline_points, s[-1]),
         centreline_speed=_pad(centre_speed, bucket.centreline_points, np.nan),
@@ -432,6 +487,7 @@ def _metric_speed_limits(scenario: Scenario, lanes: np.ndarray, lane_of: dict) -
     largest of the lanes entering and leaving it (nuPlan's rule), NaN if one of those is unknown."""
     m = scenario.map
     own = m.speed_limit[lanes].astype(np.float64)
+    own[own == 0] = np.nan  # nuPlan's `if all(speed_limits)`: a 0 limit is no limit
     incoming: dict[int, list[int]] = {}
     for i, e in enumerate(lanes):
         for s in m.successors_of(int(e)):

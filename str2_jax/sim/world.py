@@ -16,16 +16,10 @@ import jax.numpy as jnp
 
 from str2_jax.data.scenario import DT, AgentType
 from str2_jax.sim import dynamics, idm
-from str2_jax.sim.scene import SIM_STEPS, START, Scene
+from str2_jax.sim.scene import OPEN_LOOP, SIM_STEPS, START, Scene
 
-#: road users nuPlan's reactive mode replays from the log (IDM drives the vehicles; bicycles leave)
-OPEN_LOOP_TYPES = (
-    AgentType.PEDESTRIAN,
-    AgentType.CONE,
-    AgentType.BARRIER,
-    AgentType.CONSTRUCTION_ZONE,
-    AgentType.GENERIC_STATIC,
-)
+OPEN_LOOP_TYPES = OPEN_LOOP
+
 STATIC_TYPES = (
     AgentType.CONE,
     AgentType.BARRIER,

@@ -1,0 +1,388 @@
+"""PDM-Closed (tuplan_garage, Dauner et al. 2023): proposals around the route centreline, each
+simulated with the LQR and bicycle and scored, and the best one's path as the plan.
+
+The pieces are separate functions because STR2's closed-loop planner reuses them:
+`proposal_paths` (the centreline and its lateral offsets), `unroll_idm` (IDM speeds along a path
+behind constant-velocity forecasts), `simulate_proposals` (the tracker and bicycle, one fit per
+proposal as the garage's BatchLQRTracker), `score_proposals` (the PDM scorer) and `emergency_brake`.
+
+Defaults from `pdm_closed_planner.yaml`: 3 paths (0, -1, +1 m) x 5 speeds (0.2 .. 1.0 of the
+current lane's limit, 15 m/s unknown) = 15 proposals of 4 s; IDM with a 1.5 m/s^2, b 3 m/s^2,
+exponent 10; scorer weights progress 5, TTC 5, comfort 2; emergency brake when the best proposal
+collides at fault within 2 s at an ego speed of at most 5 m/s. Where this port differs from the
+garage (the README lists each): the leader is the nearest forecast box centred within half widths
+of the path (the garage: polygon distance to boxes touching a square-capped corridor), its first
+0.1 s step and the lead fields shared between proposals are not reproduced, and collided tracks
+are not remembered across planning steps.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from str2_jax.data.scenario import DT, TrafficLight
+from str2_jax.sim import dynamics, geometry, idm
+from str2_jax.sim.scene import NO_LIGHT, Scene
+from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View
+
+LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # m, positive to the left; proposal = lateral * 5 + speed
+SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+FALLBACK_SPEED = 15.0  # m/s, a lane without a limit
+PROPOSAL_STEPS = 40  # 4 s
+PROPOSAL_IDM = idm.IDMParams(accel_max=1.5, decel_max=3.0, exponent=10.0)
+WINDOW = 256  # centreline points (1 m apart) from just behind the ego: 8 s at 30 m/s
+WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
+PROGRESS_DISTANCE = 0.1  # m: below this best progress, progress is not normalised
+TTC_OFFSETS = (0, 3, 6, 9)  # steps: the ego projected 0, 0.3, 0.6, 0.9 s ahead
+BRAKE_TIME = 2.0  # s
+BRAKE_MAX_SPEED = 5.0  # m/s
+ACCEL_BOUNDS = (-4.05, 2.40)
+
+
+class Forecast(NamedTuple):
+    """Road users forecast at constant velocity: [F, K] over F times DT apart (box centres)."""
+
+    xy: jax.Array  # [F, K, 2]
+    yaw: jax.Array  # [K] (constant)
+    speed: jax.Array  # [K] m/s along yaw (0 for static)
+    length: jax.Array  # [K]
+    width: jax.Array  # [K]
+    valid: jax.Array  # [K]
+    static: jax.Array  # [K]
+
+
+def forecast(boxes: Boxes, steps: int) -> Forecast:
+    """Constant-velocity forecasts of the observed road users over `steps` + 1 times (the garage's
+    PDMObservation: heading flipped for a track moving backwards, static objects still)."""
+    speed = jnp.where(boxes.static, 0.0, jnp.linalg.norm(boxes.velocity, axis=-1))
+    moving_dir = jnp.arctan2(boxes.velocity[:, 1], boxes.velocity[:, 0])
+    backwards = jnp.abs(dynamics.wrap(boxes.yaw - moving_dir)) >= jnp.pi / 2
+    heading = jnp.where(backwards & (speed > 0), dynamics.wrap(boxes.yaw + jnp.pi), boxes.yaw)
+    step = jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1) * speed[:, None]
+    t = DT * jnp.arange(steps + 1)
+    xy = boxes.xy[None] + t[:, None, None] * step[None]
+    return Forecast(xy, boxes.yaw, speed, boxes.length, boxes.width, boxes.valid, boxes.static)
+
+
+def proposal_paths(scene: Scene, ego: dynamics.EgoState):
+    """The route centreline from just behind the ego and its lateral offsets: paths [3, W, 3]
+    (x, y, heading), arc lengths [3, W], valid [W], the lane under each point [W]."""
+    c, cs, cv = scene.centreline, scene.centreline_s, scene.centreline_valid
+    s_ego, _ = geometry.project_on_path(jnp.stack([ego.x, ego.y]), c[:, :2], cs, cv)
+    C = c.shape[0]
+    W = min(WINDOW, C)
+    start = jnp.clip(jnp.searchsorted(cs, s_ego) - 8, 0, C - W)
+    win = lambda a: jax.lax.dynamic_slice_in_dim(a, start, W)  # noqa: E731
+    centre, valid, lane = win(c), win(cv), win(scene.centreline_lane)
+    offsets = jnp.asarray(LATERAL_OFFSETS, c.dtype)
+    normal = jnp.stack([-jnp.sin(centre[:, 2]), jnp.cos(centre[:, 2])], -1)
+    xy = centre[None, :, :2] + offsets[:, None, None] * normal[None]
+    seg = jnp.linalg.norm(jnp.diff(xy, axis=1), axis=-1) * valid[None, 1:]
+    s = jnp.concatenate([jnp.zeros((3, 1), c.dtype), jnp.cumsum(seg, axis=1)], axis=1)
+    paths = jnp.concatenate([xy, jnp.broadcast_to(centre[None, :, 2:], (3, W, 1))], -1)
+    return paths, s, valid, lane
+
+
+def unroll_idm(
+    path, path_s, valid, path_light, s0, v0, v_target, fc: Forecast, steps: int, p=PROPOSAL_IDM,
+    projected=None,
+):  # fmt: skip
+    """IDM progress [steps + 1] along one path from (s0, v0), behind the forecast road users (the
+    forecast of step k, even steps as the garage samples them), a red light, and the path's end.
+    The garage's BatchIDMPolicy does not clamp the speed at 0; neither does this. `projected`: the
+    forecasts' (arc length, distance) on the path [F, K] each (`project_forecast`)."""
+    length = jnp.asarray(dynamics.EGO_LENGTH, path.dtype)
+    width = jnp.asarray(dynamics.EGO_WIDTH, path.dtype)
+    skip = jnp.zeros(fc.valid.shape, bool)
+    if projected is None:
+        projected = project_forecast(path, path_s, valid, fc)
+    o_s, o_d = projected
+
+    def tick(carry, k):
+        s, v = carry
+        f = jnp.minimum(k - k % 2, fc.xy.shape[0] - 1)
+        obstacles = idm.Obstacles(fc.xy[f], fc.yaw, fc.speed, fc.length, fc.width, fc.valid)
+        gap, v_lead = idm.leader_on_path(
+            path, path_s, valid, path_light, s, length, width, obstacles, skip, (o_s[f], o_d[f])
+        )
+        acc = jnp.clip(idm.idm_acceleration(v, v_target, gap, v_lead, p), -p.decel_max, p.accel_max)
+        s, v = s + DT * v, v + DT * acc
+        return (s, v), s
+
+    _, s = jax.lax.scan(tick, (s0, v0), jnp.arange(1, steps + 1))
+    return jnp.concatenate([s0[None], s])
+
+
+def project_forecast(path, path_s, valid, fc: Forecast):
+    """The forecast road users' (arc length, distance) on a path, [F, K] each; only the even steps
+    the IDM reads are computed (odd ones repeat them)."""
+    even = fc.xy[::2]
+    o_s, o_d = geometry.project_on_path(even, path[:, :2], path_s, valid)
+    rep = lambda a: jnp.repeat(a, 2, axis=0)[: fc.xy.shape[0]]  # noqa: E731
+    return rep(o_s), rep(o_d)
+
+
+def simulate_proposals(ego: dynamics.EgoState, poses: jax.Array) -> dynamics.EgoState:
+    """The ego tracking each proposal [P, N, 3] (rear axle): states [P, N] (the first the ego now),
+    with one velocity and curvature fit per proposal, stepped by index (BatchLQRTracker)."""
+    N = poses.shape[1]
+
+    def one(ref):
+        v_prof, k_prof = dynamics.fit_profiles(ref, jnp.asarray(N))
+
+        def tick(state, k):
+            acc, rate = dynamics.commands(state, ref[k], v_prof, k_prof, k, jnp.asarray(N - 2))
+            nxt = dynamics.propagate(state, acc, rate)
+            return nxt, nxt
+
+        _, states = jax.lax.scan(tick, ego, jnp.arange(N - 1))
+        return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), ego, states)
+
+    return jax.vmap(one)(poses)
+
+
+class ProposalScores(NamedTuple):
+    score: jax.Array  # [P]
+    multiplier: jax.Array  # [P]
+    progress: jax.Array  # [P] m
+    ttc: jax.Array  # [P]
+    comfort: jax.Array  # [P]
+    collision_step: jax.Array  # [P] int32, the first at-fault collision's step (large if none)
+
+
+def _first(mask):
+    """(any, first index) along axis 0."""
+    return mask.any(0), jnp.argmax(mask, axis=0)
+
+
+def _pdm_comfort(states: dynamics.EgoState) -> jax.Array:
+    """ego_is_comfortable of PDM's comfort metrics over N states: 1 or 0."""
+    from str2_jax.sim.metrics import COMFORT_BOUNDS, savgol
+
+    n = states.x.shape[0]
+    nn = jnp.asarray(n)
+    r8 = lambda x: jnp.round(x, 8)  # noqa: E731
+    ax = states.acceleration
+    mag = jnp.abs(ax)
+    heading = states.heading
+    jumps = jnp.round(jnp.diff(heading) / (2 * jnp.pi))
+    unwrapped = heading - 2 * jnp.pi * jnp.concatenate(
+        [jnp.zeros(1, heading.dtype), jnp.cumsum(jumps)]
+    )
+    signals = {
+        "lon_acceleration": r8(savgol(ax, nn, n, 2)),
+        "lat_acceleration": r8(savgol(jnp.zeros_like(ax), nn, n, 2)),
+        "jerk": r8(savgol(savgol(mag, nn, 8, 2), nn, n, 2, 1)),
+        "lon_jerk": r8(savgol(savgol(ax, nn, 8, 2), nn, n, 2, 1)),
+        "yaw_rate": r8(savgol(unwrapped, nn, 5, 2, 1)),
+        "yaw_acceleration": r8(savgol(unwrapped, nn, 5, 3, 2)),
+    }
+    ok = [
+        ((v > COMFORT_BOUNDS[k][0]) & (v < COMFORT_BOUNDS[k][1])).all() for k, v in signals.items()
+    ]
+    return jnp.where(jnp.stack(ok).all(), 1.0, 0.0)
+
+
+def score_proposals(
+    scene: Scene, states: dynamics.EgoState, fc: Forecast, centreline
+) -> ProposalScores:
+    """The PDM scorer over simulated proposals [P, N]: multipliers (no at-fault collision: 0 with an
+    agent, 0.5 with an object; all corners on lanes; not 2 m / 6 m against the route), times the
+    weighted mean of progress along the centreline (normalised by the best), TTC and comfort."""
+    from str2_jax.sim.metrics import AHEAD, BEHIND, STOPPED_SPEED, TTC_STOPPED_SPEED
+
+    P, N = states.x.shape
+    L = scene.lane_valid.shape[0]
+    c = states.centre()  # [P, N, 3]
+    corners = geometry.box_corners(
+        c[..., :2],
+        c[..., 2],
+        jnp.full((P, N), dynamics.EGO_LENGTH),
+        jnp.full((P, N), dynamics.EGO_WIDTH),
+    )  # [P, N, 4, 2]
+    holding = geometry.inside_polygons(
+        corners, scene.edge_a, scene.edge_b, scene.edge_lane, L, strict=False
+    )
+    corner_on = holding.any(-1)  # [P, N, 4]
+    non_drivable = ~corner_on.all(-1)
+    multiple = (holding.any(-2).sum(-1) > 1) & ~holding.all(-2).any(-1)
+    centre_in = geometry.inside_polygons(
+        c[..., :2], scene.edge_a, scene.edge_b, scene.edge_lane, L, strict=False
+    )
+    oncoming = ~(centre_in & scene.lane_on_route).any(-1)  # [P, N]
+
+    # road users at each step (forecast index = step, even steps as the garage samples them)
+    F = fc.xy.shape[0]
+    idx = jnp.minimum(jnp.arange(N) - jnp.arange(N) % 2, F - 1)
+    o_xy = fc.xy[idx]  # [N, K, 2]
+    o_corners = geometry.box_corners(
+        o_xy, fc.yaw[None], fc.length[None], fc.width[None]
+    )  # [N, K, 4, 2]
+    hit = geometry.boxes_overlap(corners[:, :, None], o_corners[None]) & fc.valid  # [P, N, K]
+    any_hit, first = _first(jnp.moveaxis(hit, 1, 0))  # [P, K]
+    at_t = lambda x: jnp.take_along_axis(x, first, axis=1)  # noqa: E731  x [P, N] -> [P, K]
+    speed = jnp.abs(states.velocity)
+    ego_stopped = at_t(speed) <= STOPPED_SPEED
+    track_stopped = fc.static[None] | (fc.speed[None] <= STOPPED_SPEED)
+    rel = o_xy[None] - jnp.stack([states.x, states.y], -1)[:, :, None]  # [P, N, K, 2]
+    e = jnp.stack([jnp.cos(states.heading), jnp.sin(states.heading)], -1)[:, :, None]
+    norm = jnp.linalg.norm(rel, axis=-1)
+    angle = jnp.where(
+        norm > 0,
+        jnp.arccos(jnp.clip(jnp.sum(rel * e, -1) / jnp.where(norm > 0, norm, 1), -1, 1)),
+        jnp.nan,
+    )
+    angle_t = jnp.take_along_axis(angle, first[:, None], axis=1)[:, 0]  # [P, K]
+    front_edge = corners[:, :, jnp.array([0, 0, 3, 3])]
+    front = geometry.boxes_overlap(front_edge[:, :, None], o_corners[None])
+    front_t = jnp.take_along_axis(front, first[:, None], axis=1)[:, 0]
+    lateral_fault = at_t(multiple | non_drivable)
+    at_fault = (
+        any_hit & ~ego_stopped & (track_stopped | (~(angle_t > BEHIND) & (front_t | lateral_fault)))
+    )
+    collision = jnp.where(
+        (at_fault & ~fc.static[None]).any(-1), 0.0, jnp.where(at_fault.any(-1), 0.5, 1.0)
+    )
+    collision_step = jnp.min(jnp.where(at_fault, first, N + 1000), axis=-1)
+
+    drivable = jnp.where(non_drivable.any(-1), 0.0, 1.0)
+    step_len = jnp.concatenate(
+        [jnp.zeros((P, 1)), jnp.linalg.norm(jnp.diff(c[..., :2], axis=1), axis=-1)], 1
+    )
+    step_len = jnp.where(oncoming, step_len, 0.0)
+
+    def run_max(carry, x):
+        run, best = carry
+        d, on = x
+        run = jnp.where(on, run + d, 0.0)
+        return (run, jnp.maximum(best, run)), None
+
+    (_, worst), _ = jax.lax.scan(run_max, (jnp.zeros(P), jnp.zeros(P)), (step_len.T, oncoming.T))
+    direction = jnp.where(worst < 2.0, 1.0, jnp.where(worst < 6.0, 0.5, 0.0))
+    multiplier = collision * drivable * direction
+
+    path, path_s, path_valid = centreline
+    s0, _ = geometry.project_on_path(c[:, 0, :2], path[:, :2], path_s, path_valid)
+    s1, _ = geometry.project_on_path(c[:, -1, :2], path[:, :2], path_s, path_valid)
+    raw = jnp.maximum(s1 - s0, 0.0) * multiplier
+    best = raw.max()
+    progress = jnp.where(
+        best > PROGRESS_DISTANCE,
+        raw / jnp.where(best > 0, best, 1.0),
+        jnp.where(multiplier > 0, 1.0, 0.0),
+    )
+
+    # TTC: the ego moved 0 .. 0.9 s ahead at its speed against the road users then
+    ttc_fail = jnp.zeros((P, fc.valid.shape[0]), bool)
+    seen = jnp.zeros_like(ttc_fail)
+    for f in TTC_OFFSETS:
+        shift = (speed * f * DT)[..., None] * jnp.stack(
+            [jnp.cos(states.heading), jnp.sin(states.heading)], -1
+        )
+        moved = corners + shift[:, :, None]
+        j = jnp.minimum(jnp.arange(N) + f, F - 1)
+        j = j - j % 2
+        oc = geometry.box_corners(fc.xy[j], fc.yaw[None], fc.length[None], fc.width[None])
+        meet = (
+            geometry.boxes_overlap(moved[:, :, None], oc[None])
+            & fc.valid
+            & (speed > TTC_STOPPED_SPEED)[..., None]
+        )
+        qualifies = (angle < AHEAD) | ((multiple | non_drivable)[..., None] & ~(angle > BEHIND))
+        met, when = _first(jnp.moveaxis(meet, 1, 0))
+        q = jnp.take_along_axis(qualifies, when[:, None], axis=1)[:, 0]
+        # the first encounter of each road user decides (offsets in order at equal steps: approx.)
+        ttc_fail = ttc_fail | (met & ~seen & q)
+        seen = seen | met
+    ttc = jnp.where(ttc_fail.any(-1), 0.0, 1.0)
+    comfort = jax.vmap(_pdm_comfort)(states)
+    weighted = (
+        WEIGHTS["progress"] * progress + WEIGHTS["ttc"] * ttc + WEIGHTS["comfort"] * comfort
+    ) / sum(WEIGHTS.values())
+    return ProposalScores(multiplier * weighted, multiplier, raw, ttc, comfort, collision_step)
+
+
+def emergency_brake(ego: dynamics.EgoState) -> jax.Array:
+    """The garage's brake trajectory: 81 rear-axle poses straight along the heading from the box
+    centre, spaced by the commanded speed (negative for 0.2 < v < 4.05 m/s, as the garage's)."""
+    v = ego.velocity
+    a = ego.acceleration + dynamics.REAR_AXLE_TO_CENTRE * (ego.yaw_rate**2 + ego.yaw_acceleration)
+    u = jnp.clip(-10.0 * v, *ACCEL_BOUNDS)
+    cv = jnp.where(v > 0.2, 1.1 * (v + u), jnp.clip(4.0 * (-v) - a, *ACCEL_BOUNDS))
+    c = ego.centre()
+    d = cv * DT * jnp.arange(PLAN_STEPS + 1)
+    centre = jnp.stack(
+        [c[0] + d * jnp.cos(c[2]), c[1] + d * jnp.sin(c[2]), jnp.full_like(d, c[2])], -1
+    )
+    r = dynamics.REAR_AXLE_TO_CENTRE
+    return jnp.stack(
+        [
+            centre[:, 0] - r * jnp.cos(centre[:, 2]),
+            centre[:, 1] - r * jnp.sin(centre[:, 2]),
+            centre[:, 2],
+        ],
+        -1,
+    )
+
+
+def pdm_closed(scene: Scene, view: View) -> Trajectory:
+    """PDM-Closed: 15 IDM proposals along the centreline and its +-1 m offsets, simulated and
+    scored; the best one's 8 s path (its IDM continued to 8 s), or the emergency brake."""
+    ego = view.ego
+    paths, path_s, valid, lane = proposal_paths(scene, ego)
+    lights = scene.lane_light[jnp.minimum(view.t, scene.lane_light.shape[0] - 1)]
+    path_light = jnp.where(lane >= 0, lights[jnp.maximum(lane, 0)], NO_LIGHT)
+    path_light = jnp.where(
+        path_light == TrafficLight.RED, path_light, NO_LIGHT
+    )  # the garage: red only
+    fc = forecast(view.agents, PLAN_STEPS)
+    rear = jnp.stack([ego.x, ego.y])
+    s0 = jax.vmap(lambda p, s: geometry.project_on_path(rear, p[:, :2], s, valid)[0])(paths, path_s)
+    limit = scene.lane_speed[jnp.maximum(lane[jnp.argmin(jnp.abs(path_s[0] - s0[0]))], 0)]
+    limit = jnp.where(jnp.isfinite(limit) & (limit > 0), limit, FALLBACK_SPEED)
+    targets = limit * jnp.asarray(SPEED_FRACTIONS, paths.dtype)
+    lat = jnp.repeat(jnp.arange(3), 5)
+    lon = jnp.tile(jnp.arange(5), 3)
+    projected = jax.vmap(lambda p, s: project_forecast(p, s, valid, fc))(paths, path_s)  # [3, F, K]
+    progress = jax.vmap(
+        lambda li, vt: unroll_idm(
+            paths[li],
+            path_s[li],
+            valid,
+            path_light,
+            s0[li],
+            ego.velocity,
+            vt,
+            fc,
+            PLAN_STEPS,
+            projected=(projected[0][li], projected[1][li]),
+        )
+    )(lat, targets[lon])  # [15, 81]
+    poses = jax.vmap(lambda li, s: geometry.interpolate_path(paths[li], path_s[li], valid, s))(
+        lat, progress
+    )
+    states = simulate_proposals(ego, poses[:, : PROPOSAL_STEPS + 1])
+    centreline = (paths[0], path_s[0], valid)
+    scores = score_proposals(scene, states, fc, centreline)
+    best = jnp.argmax(scores.score)
+    brake = (scores.collision_step[best] * DT <= BRAKE_TIME) & (
+        jnp.abs(ego.velocity) <= BRAKE_MAX_SPEED
+    )
+    out = jnp.where(brake, emergency_brake(ego), poses[best])
+    return Trajectory(out, jnp.asarray(PLAN_STEPS + 1))
+
+
+__all__ = [
+    "emergency_brake",
+    "forecast",
+    "np",
+    "pdm_closed",
+    "proposal_paths",
+    "score_proposals",
+    "simulate_proposals",
+    "unroll_idm",
+]

@@ -1,0 +1,975 @@
+"""A slow, per-step numpy float64 + shapely reference of the closed loop and its score.
+
+The batched JAX simulator (`world`, `dynamics`, `idm`, `planners`, `metrics`) is checked against
+this module (`tests/test_sim_reference.py`). It is written from nuplan-devkit's definitions, as
+modified by the documented deviations (`simulate.DEVIATIONS` and the sim modules' docstrings), with
+plain Python loops over steps, agents and samples, and with its own geometry: shapely polygons,
+`contains`, `intersects`, `distance` and `line_locate_point` where the JAX code uses edge lists,
+crossing counts and separating axes. It imports no JAX and no JAX module of the simulator; the host
+preprocessing (`scene.scene_arrays`: the IDM agents' lane paths and nuPlan's filter of the vehicles
+whose snapped box overlaps another at START, the route centreline, the per-lane speed limits,
+successors and lights; `scene.lane_polygon`) is shared on purpose.
+
+Where the JAX code knowingly departs from the devkit, or departs from it without saying so, this
+reference follows the JAX code and says so in a comment marked "JAX:", so that the two agree; the
+devkit transcription is kept where they agree (the tracker is the devkit's float64 code with its
+`np.linalg.pinv`, the step exactly DT).
+
+    history = rollout(scenario, "idm", reactive=True)
+    scores = score(scenario, history)          # or simulate(scenario, "idm", True)
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import shapely
+from scipy.signal import savgol_filter
+
+from str2_jax.data.scenario import DT, AgentType, MapType, Scenario, TrafficLight
+from str2_jax.sim.scene import NO_LIGHT, START, lane_polygon, scene_arrays
+
+# ---------------------------------------------------------------------- constants (the devkit's)
+# Pacifica (get_pacifica_parameters)
+EGO_WIDTH = 2.297
+FRONT_LENGTH, REAR_LENGTH = 4.049, 1.127
+EGO_LENGTH = FRONT_LENGTH + REAR_LENGTH
+WHEEL_BASE = 3.089
+REAR_AXLE_TO_CENTRE = EGO_LENGTH / 2 - REAR_LENGTH
+# kinematic_bicycle_model defaults
+MAX_STEERING_ANGLE = np.pi / 3
+ACCEL_TIME_CONSTANT, STEERING_TIME_CONSTANT = 0.2, 0.05
+# lqr_tracker.yaml
+Q_LONGITUDINAL, R_LONGITUDINAL = [10.0], [1.0]
+Q_LATERAL, R_LATERAL = [1.0, 10.0, 0.0], [1.0]
+DISCRETIZATION_TIME = 0.1
+TRACKING_HORIZON = 10
+JERK_PENALTY, CURVATURE_RATE_PENALTY, INITIAL_CURVATURE_PENALTY = 1e-4, 1e-2, 1e-10
+STOPPING_GAIN, STOPPING_VELOCITY = 0.5, 0.2
+# IDM (idm_agents_observation.yaml; idm_planner.yaml)
+AGENT_IDM = dict(target_velocity=10.0, min_gap=1.0, headway=1.5, accel_max=1.0, decel_max=2.0)
+PLANNER_IDM = dict(target_velocity=10.0, min_gap=1.0, headway=1.5, accel_max=1.0, decel_max=3.0)
+IDM_EXPONENT = 4.0
+AGENT_RADIUS = 100.0
+PLANNER_RADIUS = 40.0
+PLANNER_SAMPLES, PLANNER_INTERVAL = 16, 0.5
+PLAN_POSES = 81  # the plan: now and 80 poses every DT
+OPEN_LOOP = {
+    AgentType.PEDESTRIAN,
+    AgentType.CONE,
+    AgentType.BARRIER,
+    AgentType.CONSTRUCTION_ZONE,
+    AgentType.GENERIC_STATIC,
+}
+STATIC = {AgentType.CONE, AgentType.BARRIER, AgentType.CONSTRUCTION_ZONE, AgentType.GENERIC_STATIC}
+# metrics
+VRU = {AgentType.PEDESTRIAN, AgentType.BICYCLE}
+OBJECTS = STATIC
+COMFORT_BOUNDS = {
+    "lon_acceleration": (-4.05, 2.40),
+    "lat_acceleration": (-4.89, 4.89),
+    "lon_jerk": (-4.13, 4.13),
+    "jerk": (-8.37, 8.37),
+    "yaw_rate": (-0.95, 0.95),
+    "yaw_acceleration": (-1.93, 1.93),
+}
+PLANNER_NAMES = ("log_replay", "constant_velocity", "idm")
+EGO_FIELDS = (
+    "x",
+    "y",
+    "heading",
+    "velocity",
+    "acceleration",
+    "steering_angle",
+    "steering_rate",
+    "yaw_rate",
+    "yaw_acceleration",
+)
+
+
+def principal_value(a):
+    """The devkit's angle wrap to [-pi, pi): ((a + pi) % 2 pi) - pi."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def box_corners(cx: float, cy: float, yaw: float, length: float, width: float) -> np.ndarray:
+    """[4, 2] corners FL, RL, RR, FR (OrientedBox.all_corners)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    hl, hw = length / 2, width / 2
+    u, n = np.array([c, s]) * hl, np.array([-s, c]) * hw
+    p = np.array([cx, cy])
+    return np.stack([p + u + n, p - u + n, p - u - n, p + u - n])
+
+
+def box(cx, cy, yaw, length, width) -> shapely.Polygon:
+    return shapely.Polygon(box_corners(cx, cy, yaw, length, width))
+
+
+def in_collision(a: tuple, b: tuple) -> bool:
+    """`in_collision` of two boxes (cx, cy, yaw, length, width): the centres nearer than the sum
+    of the half-diagonals, then shapely's `intersects` (touching counts)."""
+    radius = (math.hypot(a[3], a[4]) + math.hypot(b[3], b[4])) / 2
+    if not math.hypot(a[0] - b[0], a[1] - b[1]) < radius:
+        return False
+    return bool(box(*a).intersects(box(*b)))
+
+
+# ---------------------------------------------------------------------- paths
+class Path:
+    """A polyline of points [n, 2] with an arc length per point `s` [n] (nominal: the route
+    centreline's points are 1 m apart along the lanes they were sampled from, their chords slightly
+    less). Positions between points are linear in s; a pose's heading is its segment's."""
+
+    def __init__(self, xy: np.ndarray, s: np.ndarray, lane: np.ndarray | None = None):
+        self.xy = np.asarray(xy, np.float64)
+        self.s = np.asarray(s, np.float64)
+        self.lane = lane  # the lane under each point (IDM agent paths)
+        self.line = shapely.LineString(self.xy)
+        d = np.diff(self.xy, axis=0)
+        self.heading = np.arctan2(d[:, 1], d[:, 0])  # [n - 1]
+        self.chord = np.r_[0.0, np.cumsum(np.hypot(d[:, 0], d[:, 1]))]  # shapely's arc length
+
+    @property
+    def end(self) -> float:
+        return float(self.s[-1])
+
+    def segment(self, s: float) -> int:
+        """The segment holding arc length s (a point on a vertex takes the segment after it)."""
+        return min(max(int(np.searchsorted(self.s, s, side="right")) - 1, 0), len(self.s) - 2)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(arc length, distance) [K] of points [K, 2] at their nearest point on the path."""
+        pts = shapely.points(np.asarray(points, np.float64).reshape(-1, 2))
+        along = shapely.line_locate_point(self.line, pts)  # chord arc length
+        dist = shapely.distance(self.line, pts)
+        k = np.clip(np.searchsorted(self.chord, along, side="right") - 1, 0, len(self.s) - 2)
+        return self.s[k] + (along - self.chord[k]), dist
+
+    def pose(self, s: float) -> tuple[float, float, float]:
+        """(x, y, heading) at arc length s, clamped to the path."""
+        s = min(max(s, 0.0), self.end)
+        k = self.segment(s)
+        s0, s1 = self.s[k], self.s[k + 1]
+        w = (s - s0) / (s1 - s0) if s1 > s0 else 0.0
+        p = self.xy[k] + w * (self.xy[k + 1] - self.xy[k])
+        return float(p[0]), float(p[1]), float(self.heading[k])
+
+
+# ---------------------------------------------------------------------- the world
+class World:
+    """Everything the loop and the score read of one scenario, unpadded (host-side arrays from
+    `scene_arrays`, polygons with shapely)."""
+
+    def __init__(self, scenario: Scenario):
+        scene, bucket = scene_arrays(scenario)
+        self.scenario, self.scene, self.bucket = scenario, scene, bucket
+        m = scenario.map
+        self.A = scenario.agents.num - 1
+        self.T = int(scene.num_steps)
+        self.horizon = int(scene.horizon)
+        self.S = self.horizon - 1
+        A = self.A
+        f = lambda x: np.asarray(x, np.float64)  # noqa: E731
+        self.ego_xy, self.ego_yaw, self.ego_vel = (
+            f(scene.ego_xy),
+            f(scene.ego_yaw),
+            f(scene.ego_vel),
+        )
+        self.xy, self.yaw, self.vel = (
+            f(scene.agent_xy[:A]),
+            f(scene.agent_yaw[:A]),
+            f(scene.agent_vel[:A]),
+        )
+        self.size, self.valid = f(scene.agent_size[:A]), np.asarray(scene.agent_valid[:A], bool)
+        self.types = [AgentType(int(k)) for k in scene.agent_type[:A]]
+        self.static = np.array([k in STATIC for k in self.types], bool)
+        self.open_loop = np.array([k in OPEN_LOOP for k in self.types], bool)
+
+        # lanes (the scene's order)
+        self.lanes = m.of_type(MapType.LANE, MapType.LANE_CONNECTOR)
+        L = self.L = len(self.lanes)
+        self.polygons, self.rings, self.baselines = [], [], []
+        for e in self.lanes:
+            ring = lane_polygon(scenario, int(e))
+            poly = shapely.Polygon(ring)
+            if not poly.is_valid:
+                poly = shapely.make_valid(poly)
+            shapely.prepare(poly)
+            self.polygons.append(poly)
+            self.rings.append(shapely.LinearRing(ring))
+            self.baselines.append(shapely.LineString(m.element(int(e)).astype(np.float64)))
+        self.successors = [[int(j) for j in scene.lane_successors[i] if j >= 0] for i in range(L)]
+        self.predecessors = [[i for i in range(L) if j in self.successors[i]] for j in range(L)]
+        self.is_connector = [bool(c) for c in scene.lane_is_connector[:L]]
+        self.on_route = [bool(c) for c in scene.lane_on_route[:L]]
+        self.lane_speed = f(scene.lane_speed[:L])  # speed compliance's limits
+        self.lane_limit = f(scene.lane_limit[:L])  # the lanes' own (the IDM agents' targets)
+        self.lane_light = np.asarray(scene.lane_light)  # [T_bucket, L_bucket]
+
+        # the drivable area: its rings (as scene._ring_edges keeps them)
+        self.drivable = []
+        for e in m.of_type(MapType.DRIVABLE_AREA):
+            r = m.element(int(e)).astype(np.float64)
+            if len(r) >= 2 and np.allclose(r[0], r[-1]):
+                r = r[:-1]
+            if len(r) >= 3:
+                self.drivable.append(shapely.Polygon(r))
+        self.even_odd = bool(scene.drive_even_odd)
+        # the intersections (as polygons; a point strictly inside one of them is in a junction)
+        self.intersections = []
+        for e in m.of_type(MapType.INTERSECTION):
+            r = m.element(int(e)).astype(np.float64)
+            if len(r) >= 2 and np.allclose(r[0], r[-1]):
+                r = r[:-1]
+            if len(r) >= 3:
+                self.intersections.append(shapely.Polygon(r))
+
+        # paths
+        C = int(scene.centreline_valid.sum())
+        self.centreline = Path(scene.centreline[:C, :2], scene.centreline_s[:C])
+        self.centreline_lane = np.asarray(scene.centreline_lane[:C])
+        self.centreline_speed = f(scene.centreline_speed[:C])
+        self.paths: list[Path | None] = []
+        for j in range(A):
+            n = int(scene.path_valid[j].sum())
+            if n == 0:
+                self.paths.append(None)
+                continue
+            self.paths.append(
+                Path(scene.path[j, :n, :2], scene.path_s[j, :n], scene.path_lane[j, :n])
+            )
+
+    # -- map queries
+    def lanes_holding(self, points: np.ndarray) -> np.ndarray:
+        """[K, L] which lane polygons hold each point strictly (shapely `contains`)."""
+        points = np.asarray(points, np.float64).reshape(-1, 2)
+        out = np.zeros((len(points), self.L), bool)
+        for lane, poly in enumerate(self.polygons):
+            out[:, lane] = shapely.contains_xy(poly, points[:, 0], points[:, 1])
+        return out
+
+    def in_drivable(self, p) -> bool:
+        n = sum(bool(poly.contains(shapely.Point(p))) for poly in self.drivable)
+        return n % 2 == 1 if self.even_odd else n > 0
+
+    def in_intersection(self, p) -> bool:
+        pt = shapely.Point(p)
+        return any(bool(poly.contains(pt)) for poly in self.intersections)
+
+    def drivable_distance(self, p) -> float:
+        """Distance to the drivable area's boundary (a point outside it: to the area)."""
+        pt = shapely.Point(p)
+        return min((poly.exterior.distance(pt) for poly in self.drivable), default=np.inf)
+
+
+# ---------------------------------------------------------------------- the ego: tracker + bicycle
+class Ego(NamedTuple):
+    x: float
+    y: float
+    heading: float
+    velocity: float
+    acceleration: float
+    steering_angle: float
+    steering_rate: float
+    yaw_rate: float
+    yaw_acceleration: float
+
+    def centre(self) -> tuple[float, float, float]:
+        d = REAR_AXLE_TO_CENTRE
+        return (
+            self.x + d * math.cos(self.heading),
+            self.y + d * math.sin(self.heading),
+            self.heading,
+        )
+
+
+def rear_axle(cx: float, cy: float, h: float) -> tuple[float, float, float]:
+    d = REAR_AXLE_TO_CENTRE
+    return cx - d * math.cos(h), cy - d * math.sin(h), h
+
+
+def initial_ego(w: World) -> Ego:
+    """The logged ego at START (nuPlan's initial state: the logged speed along the heading, the
+    logged acceleration, steering and yaw rates 0). JAX: the record has no acceleration, it is the
+    central difference of the logged speed along the heading at START."""
+    yaw = float(w.ego_yaw[START])
+    u = np.array([math.cos(yaw), math.sin(yaw)])
+    speed = lambda k: float(w.ego_vel[k] @ u)  # noqa: E731
+    accel = (speed(START + 1) - speed(START - 1)) / (2 * DT)
+    x, y, h = rear_axle(float(w.ego_xy[START, 0]), float(w.ego_xy[START, 1]), yaw)
+    return Ego(x, y, h, speed(START), accel, 0.0, 0.0, 0.0, 0.0)
+
+
+def _banded_difference_matrix(number_rows: int) -> np.ndarray:
+    banded = -1.0 * np.eye(number_rows + 1, dtype=np.float64)[:-1, :]
+    for ind in range(len(banded)):
+        banded[ind, ind + 1] = 1.0
+    return banded
+
+
+def velocity_curvature_profiles(poses: np.ndarray, dt: float = DISCRETIZATION_TIME):
+    """(velocity [N - 1], curvature [N - 1]) of rear-axle poses [N, 3]
+    (`get_velocity_curvature_profiles_with_derivatives_from_poses`, transcribed)."""
+    diff = np.diff(poses, axis=0)
+    xy_displacements = diff[:, :2]
+    heading_displacements = principal_value(diff[:, 2])
+    heading_profile = poses[:-1, 2]
+    M = len(xy_displacements)
+
+    y = xy_displacements.flatten()
+    A = np.zeros((2 * M, M), dtype=np.float64)
+    for k, heading in enumerate(heading_profile):
+        r = 2 * k
+        A[r : r + 2, 0] = np.array([np.cos(heading) * dt, np.sin(heading) * dt])
+        if k > 0:
+            A[r : r + 2, 1 : 1 + k] = np.array(
+                [[np.cos(heading) * dt**2], [np.sin(heading) * dt**2]]
+            )
+    banded = _banded_difference_matrix(M - 2)
+    R = np.block([np.zeros((len(banded), 1)), banded])
+    z = np.linalg.pinv(A.T @ A + JERK_PENALTY * R.T @ R) @ A.T @ y
+    velocity = z[0] + np.insert(np.cumsum(z[1:] * dt), 0, 0.0)
+
+    A = np.tri(M, dtype=np.float64)
+    A[:, 0] = velocity * dt
+    for k, v in enumerate(velocity):
+        if k > 0:
+            A[k, 1:] *= v * dt**2
+    Q = CURVATURE_RATE_PENALTY * np.eye(M)
+    Q[0, 0] = INITIAL_CURVATURE_PENALTY
+    q = np.linalg.pinv(A.T @ A + Q) @ A.T @ heading_displacements
+    curvature = q[0] + np.insert(np.cumsum(q[1:] * dt), 0, 0.0)
+    return velocity, curvature
+
+
+def _one_step_lqr(x0, ref, Q, R, A, B, g, angle_indices=()) -> np.ndarray:
+    error = A @ x0 + g - ref
+    for i in angle_indices:
+        error[i] = principal_value(error[i])  # angle_diff(e, 0, 2 pi)
+    return -np.linalg.inv(B.T @ Q @ B + R) @ B.T @ Q @ error
+
+
+def track(ego: Ego, poses: np.ndarray) -> tuple[float, float]:
+    """The LQR tracker's (acceleration, steering rate) commands for a rear-axle plan [N, 3] that
+    starts now, every 0.1 s (`LQRTracker.track_trajectory`; times relative to now)."""
+    dt = DISCRETIZATION_TIME
+    times_s = np.arange(len(poses)) * 100000 / 1e6
+    velocity, curvature = velocity_curvature_profiles(poses)
+    ref = poses[0]
+    ex, ey, hr = ego.x - ref[0], ego.y - ref[1], ref[2]
+    lateral = -ex * np.sin(hr) + ey * np.cos(hr)
+    heading_error = principal_value(ego.heading - hr)
+    v0 = ego.velocity
+    x_lat = np.array([lateral, heading_error, ego.steering_angle], dtype=np.float64)
+    t0 = 0.0
+    v_ref = float(np.interp(t0 + TRACKING_HORIZON * dt, times_s[:-1], velocity))
+    k_ref = np.interp([t0 + x * dt for x in range(TRACKING_HORIZON)], times_s[:-1], curvature)
+
+    if v_ref <= STOPPING_VELOCITY and v0 <= STOPPING_VELOCITY:
+        return -STOPPING_GAIN * (v0 - v_ref), 0.0
+    accel = _one_step_lqr(
+        np.array([v0]),
+        np.array([v_ref]),
+        np.diag(Q_LONGITUDINAL),
+        np.diag(R_LONGITUDINAL),
+        np.array([1.0]),
+        np.array([TRACKING_HORIZON * dt]),
+        np.zeros(1),
+    )
+    accel = float(np.asarray(accel).reshape(-1)[0])
+    v_lin = (v0 + np.insert(np.cumsum(np.ones(TRACKING_HORIZON) * accel * dt), 0, 0.0))[
+        :TRACKING_HORIZON
+    ]
+    A, B, g = np.eye(3), np.zeros((3, 1)), np.zeros(3)
+    b = np.zeros((3, 1))
+    b[2] = dt
+    for v, k in zip(v_lin, k_ref, strict=True):
+        phi = np.eye(3)
+        phi[0, 1] = v * dt
+        phi[1, 2] = v * dt / WHEEL_BASE
+        affine = np.zeros(3)
+        affine[1] = -v * k * dt
+        A, B, g = phi @ A, phi @ B + b, phi @ g + affine
+    rate = _one_step_lqr(
+        x_lat, np.zeros(3), np.diag(Q_LATERAL), np.diag(R_LATERAL), A, B, g, angle_indices=(1, 2)
+    )
+    return accel, float(np.asarray(rate).reshape(-1)[0])
+
+
+def propagate(ego: Ego, accel_cmd: float, steering_rate_cmd: float, dt: float = DT) -> Ego:
+    """`KinematicBicycleModel.propagate_state` (the step exactly DT: a deviation)."""
+    a, delta = ego.acceleration, ego.steering_angle
+    ideal_steering = dt * steering_rate_cmd + delta
+    a_f = dt / (dt + ACCEL_TIME_CONSTANT) * (accel_cmd - a) + a
+    delta_f = dt / (dt + STEERING_TIME_CONSTANT) * (ideal_steering - delta) + delta
+    rate_f = (delta_f - delta) / dt
+    v, h = ego.velocity, ego.heading
+    x_dot, y_dot, h_dot = v * math.cos(h), v * math.sin(h), v * math.tan(delta) / WHEEL_BASE
+    new_v = v + a_f * dt
+    new_delta = float(np.clip(delta + rate_f * dt, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE))
+    new_yaw_rate = new_v * math.tan(new_delta) / WHEEL_BASE
+    return Ego(
+        x=ego.x + x_dot * dt,
+        y=ego.y + y_dot * dt,
+        heading=float(principal_value(h + h_dot * dt)),
+        velocity=new_v,
+        acceleration=a_f,
+        steering_angle=new_delta,
+        steering_rate=rate_f,
+        yaw_rate=new_yaw_rate,
+        yaw_acceleration=(new_yaw_rate - ego.yaw_rate) / dt,
+    )
+
+
+# ---------------------------------------------------------------------- IDM
+def idm_step(progress, v, v_target, gap, v_lead, p: dict, dt: float) -> tuple[float, float]:
+    """`IDMPolicy` + `solve_forward_euler_idm_policy`: one Euler step, speed never below 0."""
+    s_star = (
+        p["min_gap"]
+        + v * p["headway"]
+        + v * (v - v_lead) / (2.0 * math.sqrt(p["accel_max"] * p["decel_max"]))
+    )
+    s_alpha = max(gap, p["min_gap"])
+    acc = p["accel_max"] * (1.0 - (v / v_target) ** IDM_EXPONENT - (s_star / s_alpha) ** 2)
+    acc = min(max(acc, -p["decel_max"]), p["accel_max"])
+    return progress + dt * v, max(v + dt * acc, 0.0)
+
+
+class Obstacle(NamedTuple):
+    x: float
+    y: float
+    yaw: float
+    speed: float
+    length: float
+    width: float
+
+
+def stops_on(path: Path, lights: list[int]) -> np.ndarray:
+    """Arc lengths of the path points whose lane has a light that is not green."""
+    return np.array(
+        [
+            q
+            for q, x in zip(path.s, lights, strict=True)
+            if x != NO_LIGHT and x != TrafficLight.GREEN
+        ]
+    )
+
+
+def leader(path: Path, stops, s: float, length: float, width: float, obstacles, projected=None):
+    """(gap, leader speed) of a follower at arc length s on a path: the nearest obstacle whose
+    centre lies within half their widths of the path ahead of the follower's centre (JAX's rule, a
+    listed deviation), a stop at the first path point ahead of the follower's front whose lane's light
+    is not green, or the path's end; whichever is nearest (an obstacle wins ties). A leading
+    obstacle's speed counts along the path's heading at the follower. `projected`: the obstacles'
+    (arc lengths, distances) on the path, if known."""
+    end = path.end
+    best_gap, best = np.inf, None
+    if obstacles:
+        if projected is None:
+            projected = path.project(np.array([[o.x, o.y] for o in obstacles]))
+        for o, os_, od in zip(obstacles, *projected, strict=True):
+            if od <= 0.5 * (width + o.width) and s < os_ < end:
+                gap = os_ - s - 0.5 * length - 0.5 * o.length
+                if gap < best_gap:
+                    best_gap, best = gap, (o, os_)
+    ahead = [q for q in stops if q > s + 0.5 * length]
+    stop_gap = min(ahead) - s - 0.5 * length if ahead else np.inf
+    end_gap = end - s - 0.5 * length
+    if best is not None and best_gap <= min(stop_gap, end_gap):
+        o, _ = best
+        heading_here = path.pose(s)[2]  # the follower's own heading (as the devkit)
+        return best_gap, o.speed * math.cos(o.yaw - heading_here)
+    return min(stop_gap, end_gap), 0.0
+
+
+class Agents(NamedTuple):
+    progress: np.ndarray  # [A] m along each agent's path
+    velocity: np.ndarray  # [A] m/s
+    active: np.ndarray  # [A] bool
+
+
+def init_agents(w: World) -> Agents:
+    """The vehicles valid at START on a lane (with a path), at its start, with their logged speed.
+    nuPlan's filter (a vehicle whose box snapped to its lane path intersects the ego, an open-loop
+    object or an earlier accepted vehicle at START is dropped) is the host preprocessing's: such a
+    vehicle has no path (`scene.path_valid` all False)."""
+    active = np.array(
+        [
+            w.paths[j] is not None and w.valid[j, START] and w.types[j] == AgentType.VEHICLE
+            for j in range(w.A)
+        ],
+        bool,
+    )
+    speed = np.where(active, np.hypot(w.vel[:, START, 0], w.vel[:, START, 1]), 0.0)
+    return Agents(np.zeros(w.A), speed, active)
+
+
+def agent_pose(w: World, j: int, progress: float) -> tuple[float, float, float]:
+    return w.paths[j].pose(progress)
+
+
+def _path_lights(w: World, lanes: np.ndarray, t: int) -> list[int]:
+    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
+    return [int(row[lane]) if lane >= 0 else NO_LIGHT for lane in lanes]
+
+
+def _logged_valid(w: World, j: int, t: int) -> bool:
+    return bool(t < w.T and w.valid[j, min(t, w.valid.shape[1] - 1)])
+
+
+def agents_step(w: World, ag: Agents, t: int, ego: Ego, sequential: bool) -> Agents:
+    """The IDM agents from log step t to t + 1, reacting to the ego at t, the open-loop objects and
+    the lights at t + 1; one after another in the log's order (sequential: each sees those before
+    it moved) or all from step t."""
+    progress, velocity, active = ag.progress.copy(), ag.velocity.copy(), ag.active.copy()
+    # an IDM agent keeps its size at START (in the leader search as in its observed box)
+    length, width = w.size[:, START, 0], w.size[:, START, 1]
+    cx, cy, ch = ego.centre()
+    ego_obstacle = Obstacle(cx, cy, ch, abs(ego.velocity), EGO_LENGTH, EGO_WIDTH)
+    nxt = t + 1
+    open_loop = [
+        Obstacle(*w.xy[j, nxt], w.yaw[j, nxt], 0.0, w.size[j, nxt, 0], w.size[j, nxt, 1])
+        for j in range(w.A)
+        if w.open_loop[j] and _logged_valid(w, j, nxt)
+    ]
+    pose = {j: agent_pose(w, j, progress[j]) for j in range(w.A) if active[j]}
+    # agents farther than AGENT_RADIUS from the ego centre leave for good (before they move)
+    for j, (x, y, _) in pose.items():
+        if math.hypot(x - cx, y - cy) > AGENT_RADIUS:
+            active[j] = False
+    pose = {j: p for j, p in pose.items() if active[j]}
+    old_progress, old_velocity, old_pose = progress.copy(), velocity.copy(), dict(pose)
+    for i in range(w.A):
+        if not active[i]:
+            continue
+        src_prog, src_vel, src_pose = (
+            (progress, velocity, pose) if sequential else (old_progress, old_velocity, old_pose)
+        )
+        obstacles = [
+            Obstacle(*src_pose[j], src_vel[j], length[j], width[j]) for j in src_pose if j != i
+        ]
+        obstacles += [ego_obstacle, *open_loop]
+        path = w.paths[i]
+        s = src_prog[i]
+        stops = stops_on(path, _path_lights(w, path.lane, nxt))
+        gap, v_lead = leader(path, stops, s, length[i], width[i], obstacles)
+        # the own limit of the lane under the agent (that of the path point at or before it, the
+        # last one at or past the path's end). JAX: the devkit reads its route's last lane's
+        limit = w.lane_limit[path.lane[int(np.flatnonzero(path.s <= s)[-1])]]
+        v_target = limit if np.isfinite(limit) and limit > 0 else AGENT_IDM["target_velocity"]
+        progress[i], velocity[i] = idm_step(s, src_vel[i], v_target, gap, v_lead, AGENT_IDM, DT)
+        pose[i] = agent_pose(w, i, progress[i])
+    return Agents(progress, velocity, active)
+
+
+# ---------------------------------------------------------------------- observation and planners
+class Boxes(NamedTuple):
+    xy: np.ndarray  # [A, 2]
+    yaw: np.ndarray
+    velocity: np.ndarray  # [A, 2]
+    length: np.ndarray
+    width: np.ndarray
+    valid: np.ndarray  # bool
+    static: np.ndarray  # bool
+
+
+def log_boxes(w: World, t: int) -> Boxes:
+    vel = np.where(w.static[:, None], 0.0, w.vel[:, t])
+    valid = np.array([_logged_valid(w, j, t) for j in range(w.A)], bool)
+    return Boxes(
+        w.xy[:, t].copy(),
+        w.yaw[:, t].copy(),
+        vel,
+        w.size[:, t, 0].copy(),
+        w.size[:, t, 1].copy(),
+        valid,
+        w.static.copy(),
+    )
+
+
+def observe(w: World, t: int, ag: Agents, reactive: bool) -> Boxes:
+    """The log at t; reactive: the IDM agents (the box at START's size) and the logged open-loop
+    objects (other vehicles and bicycles are absent)."""
+    b = log_boxes(w, t)
+    if not reactive:
+        return b
+    valid = b.valid & w.open_loop
+    for j in range(w.A):
+        if ag.active[j]:
+            x, y, h = agent_pose(w, j, ag.progress[j])
+            b.xy[j] = (x, y)
+            b.yaw[j] = h
+            b.velocity[j] = (ag.velocity[j] * math.cos(h), ag.velocity[j] * math.sin(h))
+            b.length[j], b.width[j] = w.size[j, START]
+            valid[j] = True
+    return b._replace(valid=valid)
+
+
+def plan_log_replay(w: World, t: int) -> np.ndarray:
+    """The logged ego's rear axle from t, 8 s or to the log's end."""
+    n = min(PLAN_POSES, w.T - t)
+    return np.array([rear_axle(*w.ego_xy[k], w.ego_yaw[k]) for k in range(t, t + n)])
+
+
+def plan_constant_velocity(ego: Ego) -> np.ndarray:
+    out = []
+    for k in range(PLAN_POSES):
+        d = ego.velocity * DT * k
+        out.append(
+            (ego.x + d * math.cos(ego.heading), ego.y + d * math.sin(ego.heading), ego.heading)
+        )
+    return np.array(out)
+
+
+def plan_idm(w: World, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
+    """nuPlan's IDMPlanner on the route centreline (the listed leader rule; lights not green stop
+    it; target speed fixed: the first route lane's limit or 10 m/s, or the logged start speed if
+    higher); 16 steps of 0.5 s, linearly interpolated to DT."""
+    path = w.centreline
+    stops = stops_on(path, _path_lights(w, w.centreline_lane, t))
+    cx, cy, _ = ego.centre()
+    s0 = float(path.project(np.array([[cx, cy]]))[0][0])
+    limit = w.centreline_speed[0]
+    v_target = limit if np.isfinite(limit) and limit > 0 else PLANNER_IDM["target_velocity"]
+    v_target = max(v_target, float(np.hypot(*w.ego_vel[START])))
+    obstacles = [
+        Obstacle(
+            boxes.xy[j, 0],
+            boxes.xy[j, 1],
+            boxes.yaw[j],
+            float(np.hypot(*boxes.velocity[j])),
+            boxes.length[j],
+            boxes.width[j],
+        )
+        for j in range(w.A)
+        if boxes.valid[j] and math.hypot(boxes.xy[j, 0] - cx, boxes.xy[j, 1] - cy) < PLANNER_RADIUS
+    ]
+    projected = path.project(np.array([[o.x, o.y] for o in obstacles])) if obstacles else None
+    s, v = s0, max(ego.velocity, 0.0)
+    coarse = [s0]
+    for _ in range(PLANNER_SAMPLES):  # the obstacles stand still (not forecast)
+        gap, v_lead = leader(path, stops, s, EGO_LENGTH, EGO_WIDTH, obstacles, projected)
+        s, v = idm_step(s, v, v_target, gap, v_lead, PLANNER_IDM, PLANNER_INTERVAL)
+        coarse.append(s)
+    fine = np.interp(
+        np.arange(PLAN_POSES) * DT, np.arange(PLANNER_SAMPLES + 1) * PLANNER_INTERVAL, coarse
+    )
+    return np.array([rear_axle(*path.pose(float(q))) for q in fine])
+
+
+def plan(w: World, planner: str, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
+    if planner == "log_replay":
+        return plan_log_replay(w, t)
+    if planner == "constant_velocity":
+        return plan_constant_velocity(ego)
+    if planner == "idm":
+        return plan_idm(w, t, ego, boxes)
+    raise ValueError(f"unknown planner {planner!r} (one of {PLANNER_NAMES})")
+
+
+# ---------------------------------------------------------------------- the loop
+def rollout(scenario: Scenario, planner: str, reactive: bool, sequential: bool = True) -> dict:
+    """The closed loop, step by step: record the sample, plan, the ego tracks the plan, the IDM
+    agents (reactive) react to the ego as it was, the time advances. The history [S = horizon - 1]
+    (the scored samples: the scenario's last iteration is never one)."""
+    w = World(scenario)
+    ego, ag, t = initial_ego(w), init_agents(w), START
+    rows = []
+    for i in range(w.S):
+        boxes = observe(w, t, ag, reactive)
+        rows.append((ego, boxes))
+        if i == w.S - 1:
+            break
+        poses = plan(w, planner, t, ego, boxes)
+        accel, rate = track(ego, poses)
+        new_ego = propagate(ego, accel, rate)
+        if reactive:
+            ag = agents_step(w, ag, t, ego, sequential)
+        ego, t = new_ego, t + 1
+    history = {k: np.array([getattr(e, k) for e, _ in rows], np.float64) for k in EGO_FIELDS}
+    for key, field in (
+        ("agent_xy", "xy"),
+        ("agent_yaw", "yaw"),
+        ("agent_velocity", "velocity"),
+        ("agent_length", "length"),
+        ("agent_width", "width"),
+        ("agent_valid", "valid"),
+        ("agent_static", "static"),
+    ):
+        history[key] = np.array([getattr(b, field) for _, b in rows], np.float64)
+    return history
+
+
+# ---------------------------------------------------------------------- the score
+def centre_route(w: World, holding: np.ndarray) -> list[list[int]]:
+    """Per sample, the lanes assigned to the ego centre (`get_route`'s candidate rule: the previous
+    step's lanes that still hold it, or from a single lane its successors that do; else the lane
+    holding it, the lowest-numbered if several, else every connector holding it). JAX: without the
+    5 m connector stickiness and `remove_extra_lane_connectors` (a listed deviation)."""
+    route, cur = [], []
+    for h in holding:
+        inside = {int(k) for k in np.flatnonzero(h)}
+        if cur:
+            cand = [k for k in cur if k in inside]
+            if not cand and len(cur) == 1:
+                cand = [k for k in w.successors[cur[0]] if k in inside]
+            cur = cand
+        if not cur:
+            lanes = sorted(k for k in inside if not w.is_connector[k])
+            cur = lanes[:1] if lanes else sorted(k for k in inside if w.is_connector[k])
+        cur = sorted(cur)
+        route.append(cur)
+    return route
+
+
+def common_or_connected(w: World, corners: list[set[int]]) -> bool:
+    """`extract_common_or_connecting_route_objs` on the lanes holding FL, RL, RR, FR (all of them:
+    JAX drops the corner-candidate history of `extract_corners_route`)."""
+    fl, rl, rr, fr = corners
+    if not (fl and rl and rr and fr):
+        return False
+    if fl & rl & rr & fr:
+        return True
+    out = lambda s: {j for k in s for j in w.successors[k]}  # noqa: E731
+    inc = lambda s: {j for k in s for j in w.predecessors[k]}  # noqa: E731
+    rr_or_out, rl_or_out = rr | out(rr), rl | out(rl)
+    rear = (rl & rr_or_out) | (rr & rl_or_out)
+    if rear:
+        return bool(((fl | inc(fl)) & rr_or_out) & ((fr | inc(fr)) & rl_or_out))
+    return False
+
+
+def _angle(ego_x, ego_y, ego_h, px, py) -> float:
+    """`get_agent_relative_angle` from the rear axle (NaN on top of it; the cosine clipped)."""
+    v = np.array([px - ego_x, py - ego_y])
+    norm = np.hypot(*v)
+    if norm == 0:
+        return np.nan
+    return float(np.arccos(np.clip(np.dot([math.cos(ego_h), math.sin(ego_h)], v / norm), -1, 1)))
+
+
+def comfort_signals(h: dict) -> dict[str, np.ndarray]:
+    """nuPlan's state extractors on the stored states (delta exactly DT)."""
+    d = REAR_AXLE_TO_CENTRE
+    n = len(h["x"])
+    lon = h["acceleration"] + d * (h["yaw_rate"] ** 2 + h["yaw_acceleration"])
+    lat = np.zeros(n)
+    mag = np.abs(h["acceleration"])
+
+    def smooth(x):
+        return np.round(savgol_filter(x, polyorder=2, window_length=min(8, n)), 8)
+
+    def derive(x, window, order, deriv):
+        window = min(window, n)
+        return np.round(
+            savgol_filter(x, polyorder=order, window_length=window, deriv=deriv, delta=DT), 8
+        )
+
+    lon_s, lat_s, mag_s = smooth(lon), smooth(lat), smooth(mag)
+    heading = h["heading"]
+    adj = np.zeros(n)
+    adj[1:] = np.cumsum(np.round(np.diff(heading) / (2 * np.pi)))
+    unwrapped = heading - 2 * np.pi * adj
+    return {
+        "lon_acceleration": lon_s,
+        "lat_acceleration": lat_s,
+        "lon_jerk": derive(lon_s, 15, 2, 1),
+        "jerk": derive(mag_s, 15, 2, 1),
+        "yaw_rate": derive(unwrapped, 5, 2, 1),
+        "yaw_acceleration": derive(unwrapped, 5, 3, 2),
+    }
+
+
+def score(scenario: Scenario, history: dict) -> dict:
+    """nuPlan's closed-loop score of a history from `rollout` (the deviations as the JAX metrics)."""
+    w = World(scenario)
+    S = len(history["x"])
+    if S != w.S:
+        raise ValueError(f"a history of {S} samples; the scenario scores {w.S}")
+    A = w.A
+    ego = [Ego(*(float(history[k][i]) for k in EGO_FIELDS)) for i in range(S)]
+    centres = np.array([e.centre() for e in ego])
+    corners = np.array([box_corners(c[0], c[1], c[2], EGO_LENGTH, EGO_WIDTH) for c in centres])
+    ego_boxes = [(c[0], c[1], c[2], EGO_LENGTH, EGO_WIDTH) for c in centres]
+    speed = np.array([abs(e.velocity) for e in ego])
+    valid = history["agent_valid"] > 0.5
+    static = history["agent_static"] > 0.5
+    axy, ayaw = history["agent_xy"], history["agent_yaw"]
+    alen, awid, avel = history["agent_length"], history["agent_width"], history["agent_velocity"]
+
+    holding = w.lanes_holding(centres[:, :2])  # [S, L]
+    corner_holding = w.lanes_holding(corners.reshape(-1, 2)).reshape(S, 4, w.L)
+    route = centre_route(w, holding)
+    route_first = [r[0] if r else -1 for r in route]
+    in_lanes = [
+        common_or_connected(w, [set(np.flatnonzero(corner_holding[i, k])) for k in range(4)])
+        for i in range(S)
+    ]
+
+    def agent_box(i, j):
+        return (axy[i, j, 0], axy[i, j, 1], ayaw[i, j], alen[i, j], awid[i, j])
+
+    # -- collisions: each track at its first contact, typed there
+    first: dict[int, int] = {}
+    at_fault_samples: set[int] = set()
+    counts = {"vru": 0, "vehicle": 0, "object": 0}
+    for i in range(S):
+        e = ego[i]
+        front = shapely.LineString([corners[i, 0], corners[i, 3]])
+        for j in range(A):
+            if j in first or not valid[i, j]:
+                continue
+            if not in_collision(ego_boxes[i], agent_box(i, j)):
+                continue
+            other = box(*agent_box(i, j))
+            first[j] = i
+            if speed[i] <= 0.05:
+                fault = False  # stopped ego
+            elif static[i, j] or np.hypot(*avel[i, j]) <= 0.05:
+                fault = True  # stopped track
+            elif _angle(e.x, e.y, e.heading, *axy[i, j]) > np.deg2rad(150.0):
+                fault = False  # rear
+            elif front.intersects(other):
+                fault = True  # front
+            else:
+                fault = not in_lanes[i]  # lateral
+            if fault:
+                at_fault_samples.add(i)
+                kind = w.types[j]
+                if kind in VRU:
+                    counts["vru"] += 1
+                elif kind == AgentType.VEHICLE:
+                    counts["vehicle"] += 1
+                elif kind in OBJECTS:
+                    counts["object"] += 1
+    f = lambda k, thr: max(0.0, 1.0 - k / (thr + 1.0))  # noqa: E731
+    no_collisions = f(counts["vru"], 0) * f(counts["vehicle"], 0) * f(counts["object"], 1)
+
+    # -- drivable area: a corner in no lane, outside the area and 0.3 m or more from both the
+    # area and the centre's lanes
+    drivable_area = 1.0
+    for i in range(S):
+        for k in range(4):
+            c = corners[i, k]
+            if corner_holding[i, k].any() or w.in_drivable(c):
+                continue
+            pt = shapely.Point(c)
+            d_route = min((w.rings[lane].distance(pt) for lane in route[i]), default=np.inf)
+            if min(d_route, w.drivable_distance(c)) >= 0.3:
+                drivable_area = 0.0
+
+    # -- driving direction: progress along the centre's first lane, summed over 1 s windows
+    progress_steps, prev_id, prev_d = [], route_first[0], None
+    for i in range(S):
+        lane = route_first[i]
+        if lane < 0:
+            progress_steps.append(0.0)
+            continue
+        if lane == prev_id:
+            d = w.baselines[lane].project(shapely.Point(centres[i, :2]))
+            progress_steps.append(d - prev_d if (prev_d is not None and d) else 0.0)
+            prev_d = d
+        else:
+            prev_d = None
+            progress_steps.append(0.0)
+            prev_id = lane
+    windows = [sum(progress_steps[max(0, i - 10) : i + 1]) for i in range(S)]
+    worst = abs(min(windows))
+    driving_direction = 1.0 if worst < 2.0 else (0.5 if worst < 6.0 else 0.0)
+
+    # -- progress along the route centreline, counted on route lanes
+    def along(points, hold):
+        s, _ = w.centreline.project(points)
+        on = [any(w.on_route[k] for k in np.flatnonzero(h)) for h in hold]
+        return sum(s[i + 1] - s[i] for i in range(len(s) - 1) if on[i] and on[i + 1])
+
+    ego_progress = along(centres[:, :2], holding)
+    expert = w.ego_xy[START : START + w.horizon]
+    expert_progress = along(expert, w.lanes_holding(expert))
+    if ego_progress < -2.0:
+        progress = 0.0
+    else:
+        progress = min(1.0, max(ego_progress, 2.0) / max(expert_progress, 2.0))
+    making_progress = 1.0 if progress >= 0.2 else 0.0
+
+    # -- time to collision: at-fault contact, or a projected contact within 0.1 .. 0.9 s
+    ttc = 1.0
+    for i in range(S):
+        if i in at_fault_samples:
+            ttc = 0.0
+            break
+        if speed[i] <= 5e-3:
+            continue
+        e = ego[i]
+        cx, cy, ch = centres[i]
+        tracks = []
+        # lateral tracks count off the lanes, or with the rear axle in an intersection
+        lateral = not in_lanes[i] or w.in_intersection((e.x, e.y))
+        for j in range(A):
+            if not valid[i, j] or (j in first and first[j] <= i):
+                continue
+            angle = _angle(e.x, e.y, e.heading, *axy[i, j])
+            if angle < np.deg2rad(30.0) or (lateral and not angle > np.deg2rad(150.0)):
+                tracks.append(j)
+        for k in range(1, 10):
+            tk = DT * k
+            ego_k = (
+                cx + speed[i] * tk * math.cos(ch), cy + speed[i] * tk * math.sin(ch), ch,
+                EGO_LENGTH, EGO_WIDTH,
+            )  # fmt: skip
+            hit = False
+            for j in tracks:
+                v = 0.0 if static[i, j] else np.hypot(*avel[i, j])
+                h = ayaw[i, j]
+                other = (
+                    axy[i, j, 0] + v * tk * math.cos(h), axy[i, j, 1] + v * tk * math.sin(h), h,
+                    alen[i, j], awid[i, j],
+                )  # fmt: skip
+                if in_collision(ego_k, other):
+                    hit = True
+                    break
+            if hit:
+                ttc = 0.0
+                break
+        if ttc == 0.0:
+            break
+
+    # -- speed limit (the centre's first lane; a lane limit of 0 is none; a connector: the largest
+    # of its neighbours' limits, none if one is unknown or 0). JAX: of several connectors only the
+    # first counts (the devkit takes all their neighbours)
+    over = 0.0
+    for i in range(S):
+        if route_first[i] < 0:
+            continue
+        limit = w.lane_speed[route_first[i]]
+        if np.isfinite(limit):
+            over += max(speed[i] - limit, 0.0)
+    speed_limit = max(0.0, 1.0 - over / (2.23 * (S - 1))) if over > 0 else 1.0
+
+    # -- comfort
+    signals = comfort_signals(history)
+    comfort = float(
+        all(((x > lo) & (x < hi)).all() for x, (lo, hi) in
+            ((signals[k], b) for k, b in COMFORT_BOUNDS.items()))
+    )  # fmt: skip
+
+    multipliers = no_collisions * drivable_area * driving_direction * making_progress
+    weighted = (5.0 * progress + 5.0 * ttc + 4.0 * speed_limit + 2.0 * comfort) / 16.0
+    return {
+        "no_collisions": no_collisions,
+        "drivable_area": drivable_area,
+        "driving_direction": driving_direction,
+        "making_progress": making_progress,
+        "progress": progress,
+        "ttc": ttc,
+        "speed_limit": speed_limit,
+        "comfort": comfort,
+        "cls": multipliers * weighted,
+    }
+
+
+def simulate(scenario: Scenario, planner: str, reactive: bool, sequential: bool = True) -> dict:
+    """The closed-loop score of a planner on a scenario."""
+    return score(scenario, rollout(scenario, planner, reactive, sequential))

@@ -1,0 +1,236 @@
+"""Closed-loop simulation of a cache's scenarios, scored with nuPlan's closed-loop score (CLS).
+
+    python -m str2_jax.simulate --cache DIR --split val --planner idm --agents idm --out cls.json
+
+Every scenario becomes scene arrays (`sim.scene`, built once per scenario and run), grouped by
+shape bucket and run `--batch` at a time through one jitted, vmapped rollout + score. The planner's
+CLS is printed beside the log-replay and IDM baselines of the same scenarios and agents, with the
+scenario-steps per second (compilation apart). `--agents log_replay` gives nuPlan's NR-CLS,
+`--agents idm` its R-CLS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from str2_jax import cli
+
+AGENTS = ("log_replay", "idm")
+BASELINES = ("log_replay", "idm")
+
+
+def _scenes(cache_dir: str, split: str, limit: int | None):
+    """(scenario ids, scenes, buckets) of a cache split, in record order."""
+    from str2_jax.data.cache_source import SPLITS, ScenarioCache
+    from str2_jax.sim.scene import scene_arrays
+
+    cache = ScenarioCache(cache_dir)
+    want = SPLITS[split]
+    records = [r for r in range(len(cache)) if want is None or cache.split[r] == want]
+    if limit is not None:
+        records = records[:limit]
+    if not records:
+        raise ValueError(f"{cache_dir}: no scenarios in split {split!r}")
+    ids, scenes, buckets, scenarios = [], [], [], []
+    for r in records:
+        scenario = cache.scenario(r)
+        scene, bucket = scene_arrays(scenario)
+        ids.append(str(cache.scenario_ids[r]))
+        scenes.append(scene)
+        buckets.append(bucket)
+        scenarios.append(scenario)
+    return ids, scenes, buckets, scenarios
+
+
+def _runner(planner: str, reactive: bool, sequential: bool, steps: int | None = None):
+    """jit(vmap(scene -> (scores, samples)))."""
+    import jax
+
+    from str2_jax.sim import metrics, planners, world
+    from str2_jax.sim.scene import SIM_STEPS
+
+    def one(scene):
+        samples = world.rollout(
+            scene, planners.PLANNERS[planner], reactive, sequential, steps or SIM_STEPS - 1
+        )
+        return metrics.score(scene, samples), samples
+
+    return jax.jit(jax.vmap(one))
+
+
+def simulate(
+    scenes,
+    buckets,
+    planner: str,
+    reactive: bool,
+    batch: int,
+    sequential: bool = True,
+    keep_samples: set[int] | None = None,
+    steps: int | None = None,
+    compiler_options: dict | None = None,
+):
+    """Scores (dict of [N] arrays) of every scene, run `batch` at a time per bucket; the seconds
+    spent compiling and running; and the samples of the scenes in `keep_samples` (for videos)."""
+    import jax
+
+    from str2_jax.sim.scene import stack
+
+    run = _runner(planner, reactive, sequential, steps)
+    by_bucket: dict[str, list[int]] = defaultdict(list)
+    for i, b in enumerate(buckets):
+        by_bucket[b.name].append(i)
+    results: dict[int, dict] = {}
+    kept = {}
+    compile_s = run_s = 0.0
+    compiled = set()
+    for name, members in by_bucket.items():
+        for lo in range(0, len(members), batch):
+            chunk = members[lo : lo + batch]
+            padded = chunk + [chunk[0]] * (batch - len(chunk))  # a full batch: one program a bucket
+            arrays = stack([scenes[i] for i in padded])
+            if name not in compiled:
+                t = time.perf_counter()
+                lowered = run.lower(arrays).compile(compiler_options)
+                compile_s += time.perf_counter() - t
+                compiled.add(name)
+                run_bucket = lowered
+            t = time.perf_counter()
+            scores, samples = jax.block_until_ready(run_bucket(arrays))
+            run_s += time.perf_counter() - t
+            scores = jax.tree.map(np.asarray, scores._asdict())
+            for k, i in enumerate(chunk):
+                results[i] = {m: v[k] for m, v in scores.items()}
+                if keep_samples and i in keep_samples:
+                    kept[i] = jax.tree.map(lambda x, k=k: np.asarray(x[k]), samples)
+        compiled_for = name  # noqa: F841
+    order = sorted(results)
+    table = {m: np.array([results[i][m] for i in order]) for m in results[order[0]]}
+    return table, compile_s, run_s, kept
+
+
+def _summary(table: dict) -> dict:
+    return {m: float(np.mean(v)) for m, v in table.items() if m != "num_samples"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from str2_jax.sim.planners import PLANNERS
+
+    p = argparse.ArgumentParser(
+        prog="python -m str2_jax.simulate", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--cache", required=True, help="cache folder (python -m str2_jax.data.cache)")
+    p.add_argument("--split", default="val", choices=("val", "train", "all"))
+    p.add_argument("--planner", default="idm", choices=sorted(PLANNERS))
+    p.add_argument(
+        "--agents",
+        default="log_replay",
+        choices=AGENTS,
+        help="log_replay: non-reactive (NR-CLS); idm: nuPlan's IDM agents (R-CLS)",
+    )
+    p.add_argument(
+        "--parallel-agents",
+        action="store_true",
+        help="move the IDM agents all at once (nuPlan moves them one after another)",
+    )
+    p.add_argument(
+        "--batch", type=int, default=64, help="scenarios run together (scores do not depend on it)"
+    )
+    p.add_argument("--limit", type=int, help="only the first N scenarios of the split")
+    p.add_argument(
+        "--no-baselines", action="store_true", help="skip the log-replay and IDM baselines"
+    )
+    p.add_argument("--out", required=True, help="JSON report")
+    p.add_argument("--per-scenario", help="also write every scenario's scores to this parquet file")
+    p.add_argument("--video", help="folder for a GIF per scenario (the first --video-limit)")
+    p.add_argument("--video-limit", type=int, default=4)
+    p.add_argument("--verbose", action="store_true", help=cli.VERBOSE_HELP)
+    a = p.parse_args(argv)
+    if a.batch < 1:
+        return cli.bad_input("--batch must be at least 1", a.verbose)
+    try:
+        ids, scenes, buckets, scenarios = _scenes(a.cache, a.split, a.limit)
+    except (ValueError, OSError) as e:  # CacheError, ScenarioError, SceneError
+        return cli.bad_input(e, a.verbose)
+
+    reactive = a.agents == "idm"
+    mode = "R-CLS" if reactive else "NR-CLS"
+    videos = set(range(min(a.video_limit, len(scenes)))) if a.video else None
+    table, compile_s, run_s, kept = simulate(
+        scenes, buckets, a.planner, reactive, a.batch, not a.parallel_agents, videos
+    )
+    steps = int(table["num_samples"].sum())
+    report = {
+        "planner": a.planner,
+        "agents": a.agents,
+        "agent_update": "parallel" if a.parallel_agents else "sequential",
+        "score": mode,
+        "cls": float(table["cls"].mean()),
+        "metrics": _summary(table),
+        "scenarios": len(ids),
+        "batch": a.batch,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "scenario_steps_per_s": steps / max(run_s, 1e-9),
+        "baselines": {},
+        "per_scenario": [
+            {
+                "scenario_id": sid,
+                "bucket": b.name,
+                "horizon": int(s.horizon),
+                **{m: float(v[i]) for m, v in table.items()},
+            }
+            for i, (sid, b, s) in enumerate(zip(ids, buckets, scenes, strict=True))
+        ],
+        "deviations": DEVIATIONS,
+    }
+    lines = [f"{a.planner:>18s}  {mode} {report['cls']:.4f}"]
+    if not a.no_baselines:
+        for base in BASELINES:
+            if base == a.planner:
+                continue
+            t, _, _, _ = simulate(scenes, buckets, base, reactive, a.batch, not a.parallel_agents)
+            report["baselines"][base] = {"cls": float(t["cls"].mean()), "metrics": _summary(t)}
+            lines.append(f"{base:>18s}  {mode} {report['baselines'][base]['cls']:.4f}")
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(report, indent=1) + "\n")
+    if a.per_scenario:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        pq.write_table(pa.Table.from_pylist(report["per_scenario"]), a.per_scenario)
+    if a.video:
+        from str2_jax.sim.video import write_video
+
+        Path(a.video).mkdir(parents=True, exist_ok=True)
+        for i, samples in kept.items():
+            write_video(scenarios[i], scenes[i], samples, Path(a.video) / f"{ids[i]}.gif")
+    print(f"{len(ids)} scenarios ({a.split}), {a.agents} agents, batch {a.batch}:")
+    print("\n".join(lines))
+    print(
+        f"{report['scenario_steps_per_s']:.0f} scenario-steps/s (compile {compile_s:.1f} s apart); {a.out}"
+    )
+    return 0
+
+
+#: where the scores differ from nuplan-devkit's by construction (README "Closed loop: what differs")
+DEVIATIONS = [
+    "time step exactly 0.1 s (nuPlan: the log's microsecond timestamps)",
+    "lane polygons from the Scenario's boundaries, or baselines buffered by 1.75 m",
+    "progress along the Scenario's route centreline on route lanes (nuPlan: the expert's roadblocks)",
+    "the centre's lane: nuPlan's candidate rule without its 5 m connector stickiness and clean-up",
+    "IDM leaders: box centres within half-widths of the lane path (nuPlan: polygons touching the corridor)",
+    "IDM agent paths fixed at the start through the straightest successors; a light not green stops them",
+    "PDM-Closed on the route centreline, with the IDM leader rule and the devkit's tracker fit",
+    "initial ego: logged speed along the heading, central-difference acceleration, steering angle 0",
+]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""Crafted worlds and histories for the closed-loop tests: a straight road along +x and histories
+(`history`) written sample by sample, so that each metric meets a case one can score by hand."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from str2_jax.data.scenario import (
+    DT,
+    Agents,
+    AgentType,
+    MapType,
+    Metadata,
+    Route,
+    Scenario,
+    TrafficLights,
+    build_map,
+)
+from str2_jax.sim import dynamics
+from str2_jax.sim.world import PLAN_STEPS, Boxes, Sample
+
+HALF = 1.75  # m, half a lane
+
+
+def road(
+    ego_speed: float = 10.0,
+    others: list[dict] | None = None,
+    steps: int = 201,
+    speed_limit: float = 10.0,
+    lights: np.ndarray | None = None,
+    length: float = 500.0,
+) -> Scenario:
+    """One lane along +x from x = -100 (y in [-1.75, 1.75], limit `speed_limit`), then a lane
+    connector (x length-100 .. length, light states `lights` [T] if given), the drivable area exactly
+    the lane's; the ego drives it at `ego_speed` from x = 0. `others`: dicts of x [T] or float,
+    y, yaw, vx, length, width, type, valid [T]."""
+    T = steps
+    t = np.arange(T) * DT
+    x0, x1 = -100.0, length - 200.0
+    elements = [
+        (MapType.LANE, "lane", np.array([[x0, 0.0], [x1, 0.0]])),
+        (MapType.BOUNDARIES, "left", np.array([[x0, HALF], [x1, HALF]])),
+        (MapType.BOUNDARIES, "right", np.array([[x0, -HALF], [x1, -HALF]])),
+        (MapType.ROADBLOCK, "block", np.array([[x0, -HALF], [x1, -HALF], [x1, HALF], [x0, HALF]])),
+        (MapType.LANE_CONNECTOR, "conn", np.array([[x1, 0.0], [x1 + 100.0, 0.0]])),
+        (MapType.BOUNDARIES, "cleft", np.array([[x1, HALF], [x1 + 100.0, HALF]])),
+        (MapType.BOUNDARIES, "cright", np.array([[x1, -HALF], [x1 + 100.0, -HALF]])),
+        (MapType.ROADBLOCK_CONNECTOR, "cblock",
+         np.array([[x1, -HALF], [x1 + 100, -HALF], [x1 + 100, HALF], [x1, HALF]])),
+        (MapType.DRIVABLE_AREA, "road",
+         np.array([[x0, -HALF], [x1 + 100, -HALF], [x1 + 100, HALF], [x0, HALF]])),
+    ]  # fmt: skip
+    m = build_map(
+        elements,
+        speed_limit={0: speed_limit, 4: speed_limit},
+        left_boundary={0: 1, 4: 5},
+        right_boundary={0: 2, 4: 6},
+        parent={0: 3, 4: 7},
+        successors={0: [4]},
+    )
+    rows = [dict(x=ego_speed * t, y=0.0, yaw=0.0, vx=ego_speed, length=dynamics.EGO_LENGTH,
+                 width=dynamics.EGO_WIDTH, type=AgentType.VEHICLE)]  # fmt: skip
+    rows += others or []
+    A = len(rows)
+
+    def col(key, default=0.0):
+        return np.stack(
+            [np.broadcast_to(np.asarray(r.get(key, default), np.float32), (T,)) for r in rows]
+        ).astype(np.float32)
+
+    valid = np.stack([np.broadcast_to(np.asarray(r.get("valid", True)), (T,)) for r in rows])
+    x, y, vx = col("x"), col("y"), col("vx")
+    agents = Agents(
+        x=np.where(valid, x, 0).astype(np.float32), y=np.where(valid, y, 0).astype(np.float32),
+        yaw=np.where(valid, col("yaw"), 0).astype(np.float32),
+        vx=np.where(valid, vx, 0).astype(np.float32), vy=np.zeros((A, T), np.float32),
+        length=np.where(valid, col("length", 4.5), 0).astype(np.float32),
+        width=np.where(valid, col("width", 2.0), 0).astype(np.float32), valid=valid.copy(),
+        types=np.array([r["type"] for r in rows], np.int8), ids=np.array([f"a{i}" for i in range(A)]),
+        ego=0,
+    )  # fmt: skip
+    tl = TrafficLights(lanes=np.zeros(0, np.int32), states=np.zeros((T, 0), np.int8))
+    if lights is not None:
+        tl = TrafficLights(
+            lanes=np.array([4], np.int32), states=np.asarray(lights, np.int8)[:, None]
+        )
+    return Scenario(
+        timestamps=(t).astype(np.float32),
+        agents=agents,
+        map=m,
+        route=Route(lanes=np.array([0, 4], np.int32), roadblocks=np.array([3, 7], np.int32)),
+        traffic_lights=tl,
+        metadata=Metadata("test", "road", "road", "", "<test road>", (0.0, 0.0)),
+    ).validate()
+
+
+def history(
+    x,
+    y=0.0,
+    yaw=0.0,
+    speed=10.0,
+    acceleration=0.0,
+    yaw_rate=0.0,
+    yaw_acceleration=0.0,
+    agents: list[dict] | None = None,
+    num_agents: int = 64,
+) -> Sample:
+    """A history of S samples (S = len(x)) of the ego centre (x, y, yaw; speed etc. per sample or
+    constant) and boxes (dicts of x, y, yaw, vx, vy, length, width, valid, static per sample or
+    constant) padded to `num_agents` slots."""
+    x = np.asarray(x, np.float64)
+    S = len(x)
+    full = lambda v: np.broadcast_to(np.asarray(v, np.float64), (S,)).copy()  # noqa: E731
+    y, yaw = full(y), full(yaw)
+    d = dynamics.REAR_AXLE_TO_CENTRE
+    ego = dynamics.EgoState(
+        x=x - d * np.cos(yaw), y=y - d * np.sin(yaw), heading=yaw, velocity=full(speed),
+        acceleration=full(acceleration), steering_angle=full(0.0), steering_rate=full(0.0),
+        yaw_rate=full(yaw_rate), yaw_acceleration=full(yaw_acceleration),
+    )  # fmt: skip
+    A = num_agents
+    boxes = {k: np.zeros((S, A)) for k in ("x", "y", "yaw", "vx", "vy", "length", "width")}
+    valid, static = np.zeros((S, A), bool), np.zeros((S, A), bool)
+    for j, r in enumerate(agents or []):
+        for k in boxes:
+            boxes[k][:, j] = full(r.get(k, {"length": 4.5, "width": 2.0}.get(k, 0.0)))
+        valid[:, j] = np.broadcast_to(np.asarray(r.get("valid", True)), (S,))
+        static[:, j] = r.get("static", False)
+    agents_out = Boxes(
+        xy=np.stack([boxes["x"], boxes["y"]], -1), yaw=boxes["yaw"],
+        velocity=np.stack([boxes["vx"], boxes["vy"]], -1), length=boxes["length"],
+        width=boxes["width"], valid=valid, static=static,
+    )  # fmt: skip
+    plan = np.zeros((S, PLAN_STEPS + 1, 3))
+    return Sample(ego=ego, agents=agents_out, plan=plan)
+
+
+def to_device(tree):
+    import jax
+
+    return jax.tree.map(jnp.asarray, tree)

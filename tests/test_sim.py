@@ -1,0 +1,387 @@
+"""The closed-loop simulator: each metric on a crafted history scored by hand, the tracker against
+a float64 transcription of the devkit's, IDM behaviour, and batching that does not change scores."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.signal import savgol_filter
+
+from str2_jax.data.scenario import AgentType, TrafficLight
+from str2_jax.sim import dynamics, metrics, planners, world
+from str2_jax.sim.scene import scene_arrays
+from tests.helpers.sim_world import history, road, to_device
+
+score = jax.jit(metrics.score)
+
+
+def scored(scenario, samples):
+    scene, _ = scene_arrays(scenario)
+    S = samples.ego.x.shape[0]
+    scene = scene._replace(horizon=np.int32(S + 1))
+    assert samples.agents.valid.shape[1] == scene.agent_type.shape[0], "history and scene slots"
+    return {k: float(v) for k, v in score(to_device(scene), to_device(samples))._asdict().items()}
+
+
+def forward(S=151, speed=10.0):
+    return np.arange(S) * speed * 0.1
+
+
+# ---------------------------------------------------------------------- metrics by hand
+def test_speed_limit_one_metre_per_second_over_for_five_of_fifteen_seconds():
+    speed = np.where(np.arange(151) < 50, 11.0, 10.0)
+    x = np.r_[0.0, np.cumsum(speed[:-1] * 0.1)]
+    s = scored(road(speed_limit=10.0), history(x, speed=speed))
+    assert s["speed_limit"] == pytest.approx(1 - 5 / (2.23 * 15), abs=1e-6)  # 0.8505
+    assert s["no_collisions"] == s["drivable_area"] == s["driving_direction"] == 1.0
+
+
+def test_cls_is_the_product_of_multipliers_times_the_weighted_mean():
+    assert float(metrics.combine(1, 1, 1, 1, 0.5, 1, 1, 0)) == pytest.approx(0.71875)
+    assert float(metrics.combine(0.5, 1, 1, 1, 1, 1, 1, 1)) == pytest.approx(0.5)
+
+
+def test_a_stopped_ego_rear_ended_is_not_at_fault():
+    S = 60
+    follower = dict(
+        x=30.0 + np.minimum(np.arange(S) * 0.5, 16.0), y=0.0, vx=5.0, type=AgentType.VEHICLE
+    )
+    others = [dict(x=0.0, type=AgentType.VEHICLE)]
+    s = scored(road(others=others), history(np.full(S, 50.0), speed=0.0, agents=[follower]))
+    assert s["no_collisions"] == 1.0 and s["ttc"] == 1.0
+
+
+def test_a_moving_ego_into_a_stopped_vehicle_is_at_fault():
+    S = 60
+    parked = dict(x=40.0, y=0.0, vx=0.0)
+    s = scored(
+        road(others=[dict(x=0.0, type=AgentType.VEHICLE)]), history(forward(S), agents=[parked])
+    )
+    assert s["no_collisions"] == 0.0 and s["ttc"] == 0.0 and s["cls"] == 0.0
+
+
+def test_one_cone_touched_for_ten_steps_halves_the_score_two_zero_it():
+    S = 80
+    x = forward(S)
+    cone = dict(x=x[30] + 3.0, y=1.2, static=True, length=0.5, width=0.5,
+                valid=(np.arange(S) >= 30) & (np.arange(S) < 40))  # fmt: skip
+    cones = [dict(x=0.0, type=AgentType.CONE)]
+    one = scored(road(others=cones), history(x, y=0.0, agents=[cone]))
+    assert one["no_collisions"] == 0.5
+    second = dict(cone, x=x[60] + 3.0, valid=np.arange(S) >= 60)
+    two = scored(road(others=cones * 2), history(x, agents=[cone, second]))
+    assert two["no_collisions"] == 0.0
+
+
+@pytest.mark.parametrize(("outside", "expected"), [(0.5, 0.0), (0.2, 1.0)])
+def test_a_corner_outside_the_drivable_area(outside, expected):
+    y = 1.75 + outside - dynamics.EGO_WIDTH / 2
+    s = scored(road(), history(forward(80), y=y))
+    assert s["drivable_area"] == expected
+
+
+@pytest.mark.parametrize(("back", "expected"), [(3.0, 0.5), (1.5, 1.0), (7.0, 0.0)])
+def test_driving_backwards_within_one_second(back, expected):
+    x = np.r_[
+        forward(40),
+        forward(40)[-1] - np.linspace(0, back, 11)[1:],
+        np.full(30, forward(40)[-1] - back),
+    ]
+    s = scored(road(), history(x))
+    assert s["driving_direction"] == expected
+
+
+def test_progress_is_the_ratio_to_the_expert_and_making_progress_needs_a_fifth():
+    half = scored(road(ego_speed=10.0), history(forward(149, 5.0)))
+    assert half["progress"] == pytest.approx(74.0 / 149.0, abs=2e-3)  # expert: 149 x 1 m
+    assert half["making_progress"] == 1.0
+    slow = scored(road(ego_speed=10.0), history(forward(149, 1.0)))
+    assert slow["progress"] < 0.2 and slow["making_progress"] == 0.0
+
+
+def test_ttc_fails_for_a_vehicle_0_5_s_ahead_at_closing_speed():
+    S = 60
+    x = forward(S)
+    ahead = dict(x=x + 5.176 / 2 + 4.5 / 2 + 4.0 - 8.0 * np.arange(S) * 0.1 * 0, vx=2.0, y=0.0)
+    ahead["x"] = np.where(np.arange(S) < 20, x + 40.0, x + 40.0)  # constant gap: no collision
+    s = scored(road(others=[dict(x=0.0, type=AgentType.VEHICLE)]), history(x, agents=[ahead]))
+    assert s["ttc"] == 1.0  # 40 m ahead at 8 m/s closing: TTC 4 s
+    near = dict(x=x + 2.588 + 2.25 + 3.0, vx=2.0)  # 3 m gap, 8 m/s closing: TTC 0.4 s
+    s = scored(road(others=[dict(x=0.0, type=AgentType.VEHICLE)]), history(x, agents=[near]))
+    assert s["ttc"] == 0.0 and s["no_collisions"] == 1.0
+
+
+def test_comfort_fails_on_a_yaw_rate_above_the_bound():
+    S = 100
+    calm = scored(road(), history(forward(S)))
+    assert calm["comfort"] == 1.0
+    t = np.arange(S) * 0.1
+    yaw = np.where(t > 4, 1.2 * np.minimum(t - 4, 0.5), 0.0)  # 1.2 rad/s for 0.5 s
+    assert scored(road(), history(forward(S), yaw=yaw))["comfort"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("window", "order", "deriv"), [(8, 2, 0), (15, 2, 1), (5, 2, 1), (5, 3, 2)]
+)
+def test_savgol_equals_scipy_with_nuplans_windows(window, order, deriv):
+    rng = np.random.default_rng(window)
+    x = rng.normal(size=149)
+    n = 131
+    got = metrics.savgol(jnp.asarray(x), jnp.asarray(n), window, order, deriv, 0.1)
+    want = savgol_filter(x[:n], window, order, deriv=deriv, delta=0.1)
+    np.testing.assert_allclose(np.asarray(got)[:n], want, rtol=1e-5, atol=1e-5)
+    assert np.all(np.asarray(got)[n:] == 0)
+
+
+# ---------------------------------------------------------------------- the tracker
+def devkit_step(state, poses, dt=0.1):
+    """One TwoStageController step transcribed from nuplan-devkit (lqr.py, tracker_utils.py,
+    kinematic_bicycle.py) in float64 with numpy loops and pinv."""
+    x, y, h, v, a, steer, _omega = state
+    L, hz = 3.089, 10
+    wrap = lambda t: (t + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    D = np.diff(poses, axis=0)
+    M = len(D)
+    theta = poses[:-1, 2]
+    A = np.zeros((2 * M, M))
+    for k in range(M):
+        A[2 * k : 2 * k + 2, 0] = [np.cos(theta[k]) * dt, np.sin(theta[k]) * dt]
+        if k > 0:
+            A[2 * k : 2 * k + 2, 1 : 1 + k] = np.array(
+                [[np.cos(theta[k]) * dt**2], [np.sin(theta[k]) * dt**2]]
+            )
+    Dm = np.zeros((M - 2, M - 1))
+    for i in range(M - 2):
+        Dm[i, i], Dm[i, i + 1] = -1.0, 1.0
+    R = np.hstack([np.zeros((M - 2, 1)), Dm])
+    z = np.linalg.pinv(A.T @ A + 1e-4 * R.T @ R) @ A.T @ D[:, :2].flatten()
+    vp = z[0] + np.insert(np.cumsum(z[1:] * dt), 0, 0.0)
+    A2 = np.tri(M)
+    A2[:, 0] = vp * dt
+    for k in range(1, M):
+        A2[k, 1:] *= vp[k] * dt**2
+    Q = 1e-2 * np.eye(M)
+    Q[0, 0] = 1e-10
+    w = np.linalg.pinv(A2.T @ A2 + Q) @ A2.T @ wrap(D[:, 2])
+    kp = w[0] + np.insert(np.cumsum(w[1:] * dt), 0, 0.0)
+    xr, yr, hr = poses[0]
+    e_lat = -(x - xr) * np.sin(hr) + (y - yr) * np.cos(hr)
+    e_h = wrap(h - hr)
+    v_ref = vp[min(hz, M - 1)]
+    k_ref = kp[np.minimum(np.arange(hz), M - 1)]
+    if v_ref <= 0.2 and v <= 0.2:
+        u_a, u_d = -0.5 * (v - v_ref), 0.0
+    else:
+        u_a = -(10 / 11) * (v - v_ref)
+        v_lin = (v + np.insert(np.cumsum(np.full(hz, u_a) * dt), 0, 0))[:hz]
+        Am, B, g = np.eye(3), np.zeros(3), np.zeros(3)
+        for k in range(hz):
+            phi = np.array([[1, v_lin[k] * dt, 0], [0, 1, v_lin[k] * dt / L], [0, 0, 1]])
+            Am, B, g = phi @ Am, phi @ B + [0, 0, dt], phi @ g + [0, -v_lin[k] * k_ref[k] * dt, 0]
+        e = Am @ [e_lat, e_h, steer] + g
+        e[1], e[2] = wrap(e[1]), wrap(e[2])
+        u_d = -(B[0] * e[0] + 10 * B[1] * e[1]) / (B[0] ** 2 + 10 * B[1] ** 2 + 1)
+    a_f = dt / (dt + 0.2) * (u_a - a) + a
+    d_f = dt / (dt + 0.05) * ((dt * u_d + steer) - steer) + steer
+    rate = (d_f - steer) / dt
+    nx, ny, nh = (
+        x + v * np.cos(h) * dt,
+        y + v * np.sin(h) * dt,
+        wrap(h + v * np.tan(steer) / L * dt),
+    )
+    nv = v + a_f * dt
+    ns = np.clip(steer + rate * dt, -np.pi / 3, np.pi / 3)
+    return np.array([nx, ny, nh, nv, a_f, ns, nv * np.tan(ns) / L])
+
+
+def test_tracker_and_bicycle_equal_the_devkit_transcription():
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        step = jax.jit(dynamics.track_and_propagate)
+        for case in range(12):
+            n = 81 if case % 2 else 41
+            v = rng.uniform(0.0, 15.0)
+            curv = rng.uniform(-0.05, 0.05)
+            acc = rng.uniform(-2, 2)
+            s = np.maximum(v * np.arange(n) * 0.1 + 0.5 * acc * (np.arange(n) * 0.1) ** 2, 0)
+            heading = curv * s + rng.normal(0, 0.01)
+            dx = np.diff(s, prepend=0.0)
+            poses = np.stack(
+                [np.cumsum(dx * np.cos(heading)), np.cumsum(dx * np.sin(heading)), heading], -1
+            )
+            if case == 0:
+                v, poses = 0.1, np.repeat(poses[:1], n, 0)  # stopping branch
+            state = np.array([rng.normal(0, 0.3), rng.normal(0, 0.3), heading[0] + rng.normal(0, 0.05),
+                              v + rng.normal(0, 0.5), rng.normal(0, 0.5), rng.normal(0, 0.05), 0.0])  # fmt: skip
+            ego = dynamics.EgoState(
+                *(jnp.asarray(q) for q in state[:6]),
+                jnp.asarray(0.0),
+                jnp.asarray(state[6]),
+                jnp.asarray(0.0),
+            )
+            got = step(ego, jnp.asarray(poses), jnp.asarray(n))
+            got = np.array(
+                [
+                    got.x,
+                    got.y,
+                    got.heading,
+                    got.velocity,
+                    got.acceleration,
+                    got.steering_angle,
+                    got.yaw_rate,
+                ]
+            )
+            np.testing.assert_allclose(
+                got, devkit_step(state, poses), rtol=1e-9, atol=1e-9, err_msg=f"case {case}"
+            )
+
+
+def test_a_straight_reference_is_tracked_to_within_five_centimetres():
+    scenario = road(ego_speed=10.0)
+    scene, _ = scene_arrays(scenario)
+    out = jax.jit(lambda s: world.rollout(s, planners.log_replay, reactive=False))(to_device(scene))
+    c = np.asarray(out.ego.centre())
+    n = int(scene.horizon) - 1
+    np.testing.assert_allclose(c[:n, :2], scene.ego_xy[20 : 20 + n], atol=0.05)
+
+
+# ---------------------------------------------------------------------- IDM agents
+#: rollouts run long at the suite's XLA setting (LLVM optimisation off, conftest): compiled with it on
+FAST = {"xla_backend_optimization_level": 1}
+
+
+def run(scenario, planner=planners.log_replay, reactive=True, sequential=True, steps=None):
+    scene, _ = scene_arrays(scenario)
+    steps = steps or int(scene.horizon) - 1
+    fn = jax.jit(lambda s: world.rollout(s, planner, reactive, sequential, steps=steps))
+    out = fn.lower(to_device(scene)).compile(FAST)(to_device(scene))
+    return scene, jax.tree.map(np.asarray, out)
+
+
+def test_an_idm_follower_settles_at_the_equilibrium_gap():
+    v = 5.0
+    # the lane limit (the IDM target) far above v: the equilibrium gap is s0 + v T
+    behind = dict(x=-12.0 + v * np.arange(201) * 0.1, vx=v, type=AgentType.VEHICLE)
+    _scene, out = run(road(ego_speed=v, others=[behind], speed_limit=1000.0))
+    ego_x = out.ego.centre()[:, 0]
+    gap = ego_x - out.agents.xy[:, 0, 0] - dynamics.EGO_LENGTH / 2 - 4.5 / 2
+    assert gap[-1] == pytest.approx(1.0 + v * 1.5, abs=0.15)
+
+
+def test_a_braking_leader_causes_no_collision():
+    t = np.arange(201) * 0.1
+    speed = np.where(t < 4, 10.0, np.maximum(10.0 - 4.0 * (t - 4), 0.0))
+    x = np.r_[0.0, np.cumsum(speed[:-1] * 0.1)]
+    behind = dict(x=x - 20.0, vx=10.0, type=AgentType.VEHICLE)
+    scenario = road(ego_speed=10.0, others=[behind])
+    scenario = scenario.__class__(**{**scenario.__dict__})
+    scenario.agents.x[0] = x.astype(np.float32)
+    scenario.agents.vx[0] = speed.astype(np.float32)
+    _scene, out = run(scenario)
+    ego_x = out.ego.centre()[:, 0]
+    gap = ego_x - out.agents.xy[:, 0, 0] - dynamics.EGO_LENGTH / 2 - 4.5 / 2
+    assert gap.min() > 0.5 and out.agents.velocity[-1, 0, 0] == pytest.approx(0.0, abs=0.05)
+
+
+def test_idm_agents_stop_at_red_and_go_on_green():
+    t = np.arange(201) * 0.1
+    lights = np.where(t < 12, TrafficLight.RED, TrafficLight.GREEN)
+    # the connector at x = 100; the agent 60 m before it at the first step; the ego within 100 m
+    agent = dict(x=20.0 + 10 * t, vx=10.0, type=AgentType.VEHICLE)
+    _scene, out = run(road(ego_speed=1.0, others=[agent], lights=lights, length=300.0))
+    ax = out.agents.xy[:, 0, 0]
+    red = np.arange(len(ax)) < 100  # samples before t = 12 s (sample i is t = 2 + i / 10)
+    assert out.agents.valid[red, 0].all()
+    assert ax[red].max() < 100.0 - 4.5 / 2
+    assert ax[~red & out.agents.valid[:, 0]].max() > 110.0  # then gone, 100 m from the ego
+
+
+def test_sequential_and_parallel_agents_agree_on_a_free_road_and_differ_in_a_queue():
+    queue = [
+        dict(x=-10.0 - 8.0 * k + 10 * np.arange(201) * 0.1, vx=10.0, type=AgentType.VEHICLE)
+        for k in range(4)
+    ]
+    scenario = road(ego_speed=8.0, others=queue)
+    _, seq = run(scenario, sequential=True)
+    _, par = run(scenario, sequential=False)
+    assert np.all(seq.agents.valid[:, :4])
+    lead_seq, lead_par = seq.agents.xy[:, 0, 0], par.agents.xy[:, 0, 0]
+    np.testing.assert_allclose(lead_seq, lead_par)  # the first one sees no agent moved before it
+    assert np.abs(seq.agents.xy[:, 3, 0] - par.agents.xy[:, 3, 0]).max() > 1e-6
+
+
+# ---------------------------------------------------------------------- batching
+def test_a_scenario_alone_equals_it_inside_a_padded_batch_without_recompiling():
+    from str2_jax import simulate
+    from str2_jax.data.sources import synthetic
+
+    scenarios = [synthetic.generate(s) for s in (3, 5, 6)]
+    built = [scene_arrays(s) for s in scenarios]
+    scenes, buckets = [b[0] for b in built], [b[1] for b in built]
+    assert len({b.name for b in buckets}) == 1
+    kw = dict(planner="idm", reactive=True, steps=30, compiler_options=FAST)
+    with jax.enable_x64(True):  # float32 programs of other batch sizes round differently (1e-7)
+        alone, _, _, _ = simulate.simulate(scenes[:1], buckets[:1], batch=1, **kw)
+        batched, _, _, _ = simulate.simulate(scenes, buckets, batch=4, **kw)
+    for k, v in alone.items():
+        np.testing.assert_allclose(v[0], batched[k][0], rtol=0, atol=1e-12, err_msg=k)
+    # one program per bucket: other scenes of the bucket reuse it
+    run = jax.jit(jax.vmap(lambda s: world.rollout(s, planners.constant_velocity, False, steps=5)))
+    for s in scenes:
+        run(to_device(jax.tree.map(lambda x: x[None], s)))
+    assert run._cache_size() == 1
+
+
+def test_pdm_closed_plans_and_scores_on_a_free_road():
+    scenario = road(ego_speed=8.0)
+    _scene, out = run(scenario, planners.PLANNERS["pdm_closed"], reactive=False, steps=20)
+    v = out.ego.velocity
+    assert np.all(np.isfinite(v)) and v[-1] > 7.0  # keeps going at about the limit (10 m/s)
+    c = out.ego.centre()
+    assert np.abs(c[:, 1]).max() < 0.3  # on the centreline
+
+
+# ---------------------------------------------------------------------- the CLI
+def test_simulate_cli_reports_scores_per_scenario_and_a_video(tmp_path, capsys):
+    import json
+    import subprocess
+    import sys
+
+    import pyarrow.parquet as pq
+
+    from str2_jax import simulate
+
+    cache = tmp_path / "cache"
+    subprocess.run(
+        [sys.executable, "-m", "str2_jax.data.cache", "--source", "synthetic", "--num-scenarios", "3",
+         "--seed", "0", "--output", str(cache), "--no-progress", "--shards", "1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    out = tmp_path / "cls.json"
+    code = simulate.main(
+        ["--cache", str(cache), "--split", "all", "--planner", "constant_velocity", "--limit", "2",
+         "--batch", "2", "--no-baselines", "--out", str(out), "--per-scenario", str(tmp_path / "cls.parquet"),
+         "--video", str(tmp_path / "video"), "--video-limit", "1"]
+    )  # fmt: skip
+    assert code == 0
+    report = json.loads(out.read_text())
+    rows = report["per_scenario"]
+    assert len(rows) == 2 and report["score"] == "NR-CLS"
+    assert report["cls"] == pytest.approx(np.mean([r["cls"] for r in rows]))
+    assert all(r["horizon"] == 150 for r in rows) and report["deviations"]
+    assert pq.read_table(tmp_path / "cls.parquet").num_rows == 2
+    assert len(list((tmp_path / "video").glob("*.gif"))) == 1
+    assert "NR-CLS" in capsys.readouterr().out
+
+
+def test_simulate_cli_says_a_missing_cache_in_one_line(tmp_path, capsys):
+    from str2_jax import simulate
+
+    assert (
+        simulate.main(["--cache", str(tmp_path / "nope"), "--out", str(tmp_path / "x.json")]) == 2
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "manifest.json" in err[0]
+    assert not (tmp_path / "x.json").exists()

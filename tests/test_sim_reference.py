@@ -1,0 +1,138 @@
+"""The batched JAX closed loop (`world.rollout` + `metrics.score`) against the slow numpy + shapely
+reference (`sim.reference`), both in float64: every planner, with log-replay and with IDM agents,
+on two synthetic scenarios and one real (AV2) one.
+
+The JAX side runs under x64 with one jitted, vmapped rollout per (planner, agents) over the three
+scenes (one bucket) and one jitted score. The reactive cases run on the first
+REACTIVE_SECONDS of each scenario (the sequential IDM update is the costly part of the CPU run).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import AV2_FORECASTING
+
+from str2_jax.data.scenario import DT, Scenario
+from str2_jax.data.sources import av2, synthetic
+from str2_jax.sim import metrics, planners, reference, world
+from str2_jax.sim.scene import SIM_STEPS, START, scene_arrays, stack
+
+# Synthetic scenarios in the small bucket whose log replay is clean (no multiplier or TTC failure).
+# With log agents: seed 7 (constant velocity collides, leaves the road, backs up) and seed 36 (the
+# log overspeeds: speed compliance 0.81); with IDM agents: seed 7 and seed 20 (IDM agents follow
+# moving IDM agents, so the sequential update differs from the parallel one).
+SEEDS = {False: (7, 36), True: (7, 20)}
+PLANNERS = ("log_replay", "constant_velocity", "idm")
+REACTIVE_SECONDS = 4.0
+REACTIVE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+MULTIPLIERS = ("no_collisions", "drivable_area", "driving_direction", "making_progress")
+BINARY = ("ttc", "comfort")
+CONTINUOUS = ("progress", "speed_limit")
+AGENT_FIELDS = {  # history key: (Boxes field, tolerance)
+    "agent_xy": ("xy", 1e-6),
+    "agent_yaw": ("yaw", 1e-6),
+    "agent_velocity": ("velocity", 1e-6),
+    "agent_length": ("length", 1e-9),
+    "agent_width": ("width", 1e-9),
+}
+
+
+def _truncate(scenario: Scenario, steps: int) -> Scenario:
+    """The scenario's first `steps` log steps."""
+    a, tl = scenario.agents, scenario.traffic_lights
+    fields = ("x", "y", "yaw", "vx", "vy", "length", "width", "valid")
+    cut = {f: getattr(a, f)[:, :steps] for f in fields}
+    return dataclasses.replace(
+        scenario,
+        timestamps=scenario.timestamps[:steps],
+        agents=dataclasses.replace(a, **cut),
+        traffic_lights=dataclasses.replace(tl, states=tl.states[:steps]),
+    )
+
+
+@functools.cache
+def _scenarios(reactive: bool) -> tuple[Scenario, ...]:
+    full = tuple(synthetic.generate(s) for s in SEEDS[reactive]) + (av2.read(AV2_FORECASTING),)
+    if not reactive:
+        return full
+    steps = START + round(REACTIVE_SECONDS / DT) + 1
+    return tuple(_truncate(s, steps) for s in full)
+
+
+@functools.cache
+def _score_fn():
+    return jax.jit(jax.vmap(metrics.score))
+
+
+def _jax_run(planner: str, reactive: bool):
+    """(scores dict of [B], samples [B, S, ...]) of the scenarios, in float64."""
+    scenes, buckets = zip(*(scene_arrays(s) for s in _scenarios(reactive)), strict=True)
+    assert len({b.name for b in buckets}) == 1, "the scenarios should share one bucket"
+    # reactive: the scan stops at the scored samples (the truncated scenarios share one horizon)
+    horizons = {int(s.horizon) for s in scenes}
+    steps = {"steps": horizons.pop() - 1} if reactive and len(horizons) == 1 else {}
+    with jax.enable_x64(True):
+        batch = jax.tree.map(jnp.asarray, stack(list(scenes)))
+        assert batch.ego_xy.dtype == jnp.float64
+        run = jax.jit(
+            jax.vmap(lambda s: world.rollout(s, planners.PLANNERS[planner], reactive, **steps))
+        ).lower(batch)
+        # the sequential IDM update runs long at the suite's XLA setting (LLVM optimisation off,
+        # conftest): its program is compiled with it on, which costs less than it saves
+        samples = run.compile(REACTIVE_COMPILER_OPTIONS if reactive else None)(batch)
+        # the score compiled once for SIM_STEPS - 1 samples: a short scan's history padded with its
+        # last sample (rows at or past horizon - 1 are never scored)
+        pad = SIM_STEPS - 1 - samples.ego.x.shape[1]
+        samples = jax.tree.map(
+            lambda x: jnp.concatenate([x, jnp.repeat(x[:, -1:], pad, axis=1)], axis=1), samples
+        )
+        scores = _score_fn()(batch, samples)
+        scores, samples = jax.tree.map(np.asarray, (scores._asdict(), samples))
+    return scores, samples
+
+
+@pytest.mark.parametrize("reactive", [False, True], ids=["log_agents", "idm_agents"])
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_rollout_and_score_match_reference(planner, reactive):
+    scores, samples = _jax_run(planner, reactive)
+    for b, scenario in enumerate(_scenarios(reactive)):
+        where = f"{planner}, reactive={reactive}, {scenario.metadata.scenario_id}"
+        history = reference.rollout(scenario, planner, reactive)
+        S, A = history["agent_valid"].shape
+        # the ego
+        for key in reference.EGO_FIELDS:
+            got = getattr(samples.ego, key)[b, :S]
+            diff = got - history[key]
+            if key == "heading":
+                diff = reference.principal_value(diff)
+            np.testing.assert_allclose(diff, 0.0, atol=1e-6, err_msg=f"{where}: ego {key}")
+        # the other road users (those present: absent slots hold whatever the log has there)
+        valid = samples.agents.valid[b, :S, :A]
+        np.testing.assert_array_equal(valid, history["agent_valid"] > 0.5, err_msg=where)
+        np.testing.assert_array_equal(
+            samples.agents.static[b, :S, :A], history["agent_static"] > 0.5, err_msg=where
+        )
+        for key, (field, tol) in AGENT_FIELDS.items():
+            got = getattr(samples.agents, field)[b, :S, :A]
+            diff = got - history[key]
+            if key == "agent_yaw":
+                diff = reference.principal_value(diff)
+            np.testing.assert_allclose(diff[valid], 0.0, atol=tol, err_msg=f"{where}: {key}")
+        # the score
+        want = reference.score(scenario, history)
+        got = {k: float(v[b]) for k, v in scores.items()}
+        assert got["num_samples"] == S, where
+        for k in MULTIPLIERS + BINARY:
+            assert got[k] == want[k], f"{where}: {k} {got[k]} != reference {want[k]}"
+        for k in CONTINUOUS:
+            assert got[k] == pytest.approx(want[k], abs=1e-4), f"{where}: {k}"
+        assert got["cls"] == pytest.approx(want["cls"], abs=1e-6), f"{where}: cls"
+        if planner == "log_replay" and not reactive:
+            clean = {k: want[k] for k in (*MULTIPLIERS, "ttc")}
+            assert set(clean.values()) == {1.0}, f"{where}: log replay should be clean: {clean}"
