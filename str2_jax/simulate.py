@@ -91,9 +91,10 @@ def simulate(
     compile_s = run_s = 0.0
     compiled = set()
     for name, members in by_bucket.items():
-        for lo in range(0, len(members), batch):
-            chunk = members[lo : lo + batch]
-            padded = chunk + [chunk[0]] * (batch - len(chunk))  # a full batch: one program a bucket
+        size = min(batch, len(members))  # a bucket's batches share one program
+        for lo in range(0, len(members), size):
+            chunk = members[lo : lo + size]
+            padded = chunk + [chunk[0]] * (size - len(chunk))
             arrays = stack([scenes[i] for i in padded])
             if name not in compiled:
                 t = time.perf_counter()
@@ -109,7 +110,6 @@ def simulate(
                 results[i] = {m: v[k] for m, v in scores.items()}
                 if keep_samples and i in keep_samples:
                     kept[i] = jax.tree.map(lambda x, k=k: np.asarray(x[k]), samples)
-        compiled_for = name  # noqa: F841
     order = sorted(results)
     table = {m: np.array([results[i][m] for i in order]) for m in results[order[0]]}
     return table, compile_s, run_s, kept

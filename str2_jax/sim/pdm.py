@@ -41,6 +41,10 @@ TTC_OFFSETS = (0, 3, 6, 9)  # steps: the ego projected 0, 0.3, 0.6, 0.9 s ahead
 BRAKE_TIME = 2.0  # s
 BRAKE_MAX_SPEED = 5.0  # m/s
 ACCEL_BOUNDS = (-4.05, 2.40)
+NEAR_RADIUS = 80.0  # m: lanes farther than this from the ego are beyond a 4 s proposal's reach
+NEAR_EDGES = 2048  # lane-polygon edges the scorer tests
+OBJECT_RADIUS = 50.0  # m, PDM's map_radius
+MAX_OBJECTS = 128  # road users PDM considers (the garage: 50 + 25 + 10 + 50 by type)
 
 
 class Forecast(NamedTuple):
@@ -53,6 +57,18 @@ class Forecast(NamedTuple):
     width: jax.Array  # [K]
     valid: jax.Array  # [K]
     static: jax.Array  # [K]
+
+
+def nearest(boxes: Boxes, xy: jax.Array) -> Boxes:
+    """The road users PDM observes: those within OBJECT_RADIUS of the ego centre xy [2], the nearest
+    MAX_OBJECTS of them (the garage keeps the nearest 50 vehicles, 25 pedestrians, 10 bicycles and 50
+    objects within 50 m)."""
+    d = jnp.linalg.norm(boxes.xy - xy, axis=-1)
+    near = boxes.valid & (d <= OBJECT_RADIUS)
+    k = min(MAX_OBJECTS, boxes.valid.shape[0])
+    _, idx = jax.lax.top_k(jnp.where(near, -d, -jnp.inf), k)
+    picked = jax.tree.map(lambda a: a[idx], boxes)
+    return picked._replace(valid=near[idx])
 
 
 def forecast(boxes: Boxes, steps: int) -> Forecast:
@@ -187,6 +203,25 @@ def _pdm_comfort(states: dynamics.EgoState) -> jax.Array:
     return jnp.where(jnp.stack(ok).all(), 1.0, 0.0)
 
 
+def near_lane_edges(scene: Scene, xy: jax.Array):
+    """The polygon edges (starts, ends, lane; -1 = none) [NEAR_EDGES] of the lanes whose baseline
+    passes within NEAR_RADIUS of xy [2]: all a 4 s proposal can reach, at a fraction of a large map's
+    edges. A lane the cap would cut is left out whole (a ring with missing edges has no inside)."""
+    L = scene.lane_valid.shape[0]
+    E = scene.edge_a.shape[0]
+    cap = min(NEAR_EDGES, E)
+    d = geometry.segment_distance(xy, scene.seg_a, scene.seg_b)
+    d = jnp.where(scene.seg_lane >= 0, d, jnp.inf)
+    near = jax.ops.segment_min(d, jnp.maximum(scene.seg_lane, 0), num_segments=L) < NEAR_RADIUS
+    keep = (scene.edge_lane >= 0) & near[jnp.maximum(scene.edge_lane, 0)]
+    order = jnp.argsort(~keep, stable=True)[:cap]
+    owner = jnp.where(keep[order], scene.edge_lane[order], -1)
+    ones = lambda o: jax.ops.segment_sum((o >= 0).astype(jnp.int32), jnp.maximum(o, 0), L)  # noqa: E731
+    whole = ones(owner) == ones(jnp.where(keep, scene.edge_lane, -1))
+    owner = jnp.where((owner >= 0) & whole[jnp.maximum(owner, 0)], owner, -1)
+    return scene.edge_a[order], scene.edge_b[order], owner
+
+
 def score_proposals(
     scene: Scene, states: dynamics.EgoState, fc: Forecast, centreline
 ) -> ProposalScores:
@@ -204,15 +239,12 @@ def score_proposals(
         jnp.full((P, N), dynamics.EGO_LENGTH),
         jnp.full((P, N), dynamics.EGO_WIDTH),
     )  # [P, N, 4, 2]
-    holding = geometry.inside_polygons(
-        corners, scene.edge_a, scene.edge_b, scene.edge_lane, L, strict=False
-    )
+    edge_a, edge_b, edge_lane = near_lane_edges(scene, c[0, 0, :2])
+    holding = geometry.inside_polygons(corners, edge_a, edge_b, edge_lane, L, strict=False)
     corner_on = holding.any(-1)  # [P, N, 4]
     non_drivable = ~corner_on.all(-1)
     multiple = (holding.any(-2).sum(-1) > 1) & ~holding.all(-2).any(-1)
-    centre_in = geometry.inside_polygons(
-        c[..., :2], scene.edge_a, scene.edge_b, scene.edge_lane, L, strict=False
-    )
+    centre_in = geometry.inside_polygons(c[..., :2], edge_a, edge_b, edge_lane, L, strict=False)
     oncoming = ~(centre_in & scene.lane_on_route).any(-1)  # [P, N]
 
     # road users at each step (forecast index = step, even steps as the garage samples them)
@@ -339,7 +371,7 @@ def pdm_closed(scene: Scene, view: View) -> Trajectory:
     path_light = jnp.where(
         path_light == TrafficLight.RED, path_light, NO_LIGHT
     )  # the garage: red only
-    fc = forecast(view.agents, PLAN_STEPS)
+    fc = forecast(nearest(view.agents, ego.centre()[:2]), PLAN_STEPS)
     rear = jnp.stack([ego.x, ego.y])
     s0 = jax.vmap(lambda p, s: geometry.project_on_path(rear, p[:, :2], s, valid)[0])(paths, path_s)
     limit = scene.lane_speed[jnp.maximum(lane[jnp.argmin(jnp.abs(path_s[0] - s0[0]))], 0)]

@@ -154,6 +154,17 @@ def _ring_edges(rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(a), np.concatenate(b)
 
 
+def _polygon_edges(rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edges of closed rings as starts [E, 2], ends [E, 2] and the ring of each edge [E] int32."""
+    a, b, owner = [np.zeros((0, 2))], [np.zeros((0, 2))], [np.zeros(0, np.int32)]
+    for r, ring in enumerate(rings):
+        ea, eb = _ring_edges([ring])
+        a.append(ea)
+        b.append(eb)
+        owner.append(np.full(len(ea), r, np.int32))
+    return np.concatenate(a), np.concatenate(b), np.concatenate(owner)
+
+
 def lane_polygon(scenario: Scenario, element: int) -> np.ndarray:
     """The ring [n, 2] of a lane: its left boundary then its right boundary reversed, or, without
     both boundaries, its baseline buffered by LANE_HALF_WIDTH."""
@@ -303,30 +314,13 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
     cat = lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape)  # noqa: E731
     seg_a, seg_b = cat(seg_a, (0, 2)), cat(seg_b, (0, 2))
     seg_lane, seg_s = cat(seg_lane, (0,)).astype(np.int32), cat(seg_s, (0,))
-    edge_a, edge_b, edge_lane = [], [], []
-    for i, ring in enumerate(rings):
-        ea, eb = _ring_edges([ring])
-        edge_a.append(ea)
-        edge_b.append(eb)
-        edge_lane.append(np.full(len(ea), i))
-    edge_a, edge_b = cat(edge_a, (0, 2)), cat(edge_b, (0, 2))
-    edge_lane = cat(edge_lane, (0,)).astype(np.int32)
-    drive_a, drive_b, drive_ring = [], [], []
-    for r, e in enumerate(m.of_type(MapType.DRIVABLE_AREA)):
-        ea, eb = _ring_edges([m.element(int(e))])
-        drive_a.append(ea)
-        drive_b.append(eb)
-        drive_ring.append(np.full(len(ea), r))
-    drive_a, drive_b = cat(drive_a, (0, 2)), cat(drive_b, (0, 2))
-    drive_ring = cat(drive_ring, (0,)).astype(np.int32)
-    inter_a, inter_b, inter_ring = [], [], []
-    for r, e in enumerate(m.of_type(MapType.INTERSECTION)):
-        ea, eb = _ring_edges([m.element(int(e))])
-        inter_a.append(ea)
-        inter_b.append(eb)
-        inter_ring.append(np.full(len(ea), r))
-    inter_a, inter_b = cat(inter_a, (0, 2)), cat(inter_b, (0, 2))
-    inter_ring = cat(inter_ring, (0,)).astype(np.int32)
+    edge_a, edge_b, edge_lane = _polygon_edges(rings)
+    drive_a, drive_b, drive_ring = _polygon_edges(
+        [m.element(int(e)) for e in m.of_type(MapType.DRIVABLE_AREA)]
+    )
+    inter_a, inter_b, inter_ring = _polygon_edges(
+        [m.element(int(e)) for e in m.of_type(MapType.INTERSECTION)]
+    )
 
     # lane attributes
     L = len(lanes)
