@@ -42,7 +42,7 @@ BRAKE_TIME = 2.0  # s
 BRAKE_MAX_SPEED = 5.0  # m/s
 ACCEL_BOUNDS = (-4.05, 2.40)
 NEAR_RADIUS = 80.0  # m: lanes farther than this from the ego are beyond a 4 s proposal's reach
-NEAR_EDGES = 2048  # lane-polygon edges the scorer tests
+NEAR_EDGES = 8192  # lane-polygon edges the scorer tests (nuScenes: up to 3.9k within 80 m)
 OBJECT_RADIUS = 50.0  # m, PDM's map_radius
 MAX_OBJECTS = 128  # road users PDM considers (the garage: 50 + 25 + 10 + 50 by type)
 
