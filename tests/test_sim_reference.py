@@ -30,6 +30,8 @@ from str2_jax.sim.scene import SIM_STEPS, START, scene_arrays, stack
 SEEDS = {False: (7, 36), True: (7, 20)}
 PLANNERS = ("log_replay", "constant_velocity", "idm")
 REACTIVE_SECONDS = 4.0
+PDM_SEEDS = (7,)  # pdm_closed: with the AV2 scenario, on their first PDM_SECONDS
+PDM_SECONDS = 1.5
 REACTIVE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 MULTIPLIERS = ("no_collisions", "drivable_area", "driving_direction", "making_progress")
 BINARY = ("ttc", "comfort")
@@ -70,13 +72,16 @@ def _score_fn():
     return jax.jit(jax.vmap(metrics.score))
 
 
-def _jax_run(planner: str, reactive: bool):
-    """(scores dict of [B], samples [B, S, ...]) of the scenarios, in float64."""
-    scenes, buckets = zip(*(scene_arrays(s) for s in _scenarios(reactive)), strict=True)
+def _jax_run(planner: str, reactive: bool, scenarios=None):
+    """(scores dict of [B], samples [B, S, ...]) of the scenarios, in float64. `scenarios`: others
+    than the suite's (truncated ones, with the reactive runs' compiler options)."""
+    short = scenarios is not None
+    scenarios = _scenarios(reactive) if scenarios is None else scenarios
+    scenes, buckets = zip(*(scene_arrays(s) for s in scenarios), strict=True)
     assert len({b.name for b in buckets}) == 1, "the scenarios should share one bucket"
     # reactive: the scan stops at the scored samples (the truncated scenarios share one horizon)
     horizons = {int(s.horizon) for s in scenes}
-    steps = {"steps": horizons.pop() - 1} if reactive and len(horizons) == 1 else {}
+    steps = {"steps": horizons.pop() - 1} if (reactive or short) and len(horizons) == 1 else {}
     with jax.enable_x64(True):
         batch = jax.tree.map(jnp.asarray, stack(list(scenes)))
         assert batch.ego_xy.dtype == jnp.float64
@@ -85,7 +90,7 @@ def _jax_run(planner: str, reactive: bool):
         ).lower(batch)
         # the sequential IDM update runs long at the suite's XLA setting (LLVM optimisation off,
         # conftest): its program is compiled with it on, which costs less than it saves
-        samples = run.compile(REACTIVE_COMPILER_OPTIONS if reactive else None)(batch)
+        samples = run.compile(REACTIVE_COMPILER_OPTIONS if reactive or short else None)(batch)
         # the score compiled once for SIM_STEPS - 1 samples: a short scan's history padded with its
         # last sample (rows at or past horizon - 1 are never scored)
         pad = SIM_STEPS - 1 - samples.ego.x.shape[1]
@@ -100,8 +105,26 @@ def _jax_run(planner: str, reactive: bool):
 @pytest.mark.parametrize("reactive", [False, True], ids=["log_agents", "idm_agents"])
 @pytest.mark.parametrize("planner", PLANNERS)
 def test_rollout_and_score_match_reference(planner, reactive):
-    scores, samples = _jax_run(planner, reactive)
-    for b, scenario in enumerate(_scenarios(reactive)):
+    _compare(planner, reactive, _scenarios(reactive), *_jax_run(planner, reactive))
+
+
+@functools.cache
+def _pdm_scenarios() -> tuple[Scenario, ...]:
+    steps = START + round(PDM_SECONDS / DT) + 1
+    full = tuple(synthetic.generate(s) for s in PDM_SEEDS) + (av2.read(AV2_FORECASTING),)
+    return tuple(_truncate(s, steps) for s in full)
+
+
+@pytest.mark.parametrize("reactive", [False, True], ids=["log_agents", "idm_agents"])
+def test_pdm_closed_matches_reference(reactive):
+    """PDM-Closed (costly on both sides: 15 proposals simulated and scored per step) on the first
+    PDM_SECONDS of one synthetic scenario and the AV2 one."""
+    scenarios = _pdm_scenarios()
+    _compare("pdm_closed", reactive, scenarios, *_jax_run("pdm_closed", reactive, scenarios))
+
+
+def _compare(planner, reactive, scenarios, scores, samples):
+    for b, scenario in enumerate(scenarios):
         where = f"{planner}, reactive={reactive}, {scenario.metadata.scenario_id}"
         history = reference.rollout(scenario, planner, reactive)
         S, A = history["agent_valid"].shape

@@ -13,7 +13,9 @@ collides at fault within 2 s at an ego speed of at most 5 m/s. Where this port d
 garage (the README lists each): the leader is the nearest forecast box centred within half widths
 of the path (the garage: polygon distance to boxes touching a square-capped corridor), its first
 0.1 s step and the lead fields shared between proposals are not reproduced, and collided tracks
-are not remembered across planning steps.
+are not remembered across planning steps; the drivable area is the lanes (no car parks), TTC judges
+"ahead" from the road user's position at the step (the garage: at the projected step) without the
+intersection rule, and comfort takes no lateral acceleration.
 """
 
 from __future__ import annotations

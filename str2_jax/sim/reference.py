@@ -75,7 +75,7 @@ COMFORT_BOUNDS = {
     "yaw_rate": (-0.95, 0.95),
     "yaw_acceleration": (-1.93, 1.93),
 }
-PLANNER_NAMES = ("log_replay", "constant_velocity", "idm")
+PLANNER_NAMES = ("log_replay", "constant_velocity", "idm", "pdm_closed")
 EGO_FIELDS = (
     "x",
     "y",
@@ -659,6 +659,383 @@ def plan_idm(w: World, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
     return np.array([rear_axle(*path.pose(float(q))) for q in fine])
 
 
+# ---------------------------------------------------------------------- PDM-Closed
+# tuplan_garage's pdm_closed_planner.yaml, as `sim.pdm` ports it
+PDM_OFFSETS = (0.0, -1.0, 1.0)  # m to the left; proposal = offset index * 5 + speed index
+PDM_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+PDM_FALLBACK_SPEED = 15.0
+PDM_PROPOSAL_STEPS = 40
+PDM_IDM = dict(target_velocity=10.0, min_gap=1.0, headway=1.5, accel_max=1.5, decel_max=3.0)
+PDM_IDM_EXPONENT = 10.0
+PDM_WINDOW = 256
+PDM_BEHIND_POINTS = 8  # the window starts this many centreline points behind the ego
+PDM_WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
+PDM_PROGRESS_DISTANCE = 0.1
+PDM_TTC_OFFSETS = (0, 3, 6, 9)
+PDM_BRAKE_TIME, PDM_BRAKE_MAX_SPEED = 2.0, 5.0
+PDM_OBJECT_RADIUS, PDM_MAX_OBJECTS = 50.0, 128
+STOPPED_SPEED, TTC_STOPPED_SPEED = 0.05, 5e-3
+AHEAD, BEHIND = np.deg2rad(30.0), np.deg2rad(150.0)
+
+
+class HeadedPath(Path):
+    """A path whose poses take the heading stored at the segment's first point (the centreline's
+    own headings, as `geometry.interpolate_path`), not the chord's."""
+
+    def __init__(self, xy, s, heading):
+        super().__init__(xy, s)
+        self.heading = np.asarray(heading, np.float64)[:-1]
+
+
+def _commands(ego: Ego, ref_pose, velocity, curvature, k: int, last: int) -> tuple[float, float]:
+    """The LQR's commands at index k of profiles fitted once (valid to index `last`), against the
+    reference pose of index k (tuplan_garage's BatchLQRTracker, stepped by index: `track` with the
+    interpolation at t = k DT replaced by the indices)."""
+    dt = DISCRETIZATION_TIME
+    ex, ey, hr = ego.x - ref_pose[0], ego.y - ref_pose[1], ref_pose[2]
+    lateral = -ex * math.sin(hr) + ey * math.cos(hr)
+    heading_error = principal_value(ego.heading - hr)
+    v0 = ego.velocity
+    v_ref = float(velocity[min(k + TRACKING_HORIZON, last)])
+    k_ref = [float(curvature[min(k + i, last)]) for i in range(TRACKING_HORIZON)]
+    if v_ref <= STOPPING_VELOCITY and v0 <= STOPPING_VELOCITY:
+        return -STOPPING_GAIN * (v0 - v_ref), 0.0
+    accel = _one_step_lqr(
+        np.array([v0]),
+        np.array([v_ref]),
+        np.diag(Q_LONGITUDINAL),
+        np.diag(R_LONGITUDINAL),
+        np.array([1.0]),
+        np.array([TRACKING_HORIZON * dt]),
+        np.zeros(1),
+    )
+    accel = float(np.asarray(accel).reshape(-1)[0])
+    v_lin = v0 + np.r_[0.0, np.cumsum(np.full(TRACKING_HORIZON - 1, accel * dt))]
+    A, B, g = np.eye(3), np.zeros((3, 1)), np.zeros(3)
+    b = np.zeros((3, 1))
+    b[2] = dt
+    for v, kappa in zip(v_lin, k_ref, strict=True):
+        phi = np.eye(3)
+        phi[0, 1] = v * dt
+        phi[1, 2] = v * dt / WHEEL_BASE
+        affine = np.zeros(3)
+        affine[1] = -v * kappa * dt
+        A, B, g = phi @ A, phi @ B + b, phi @ g + affine
+    x_lat = np.array([lateral, heading_error, ego.steering_angle], dtype=np.float64)
+    rate = _one_step_lqr(
+        x_lat, np.zeros(3), np.diag(Q_LATERAL), np.diag(R_LATERAL), A, B, g, angle_indices=(1, 2)
+    )
+    return accel, float(np.asarray(rate).reshape(-1)[0])
+
+
+class PdmForecast(NamedTuple):
+    xy: np.ndarray  # [F, K, 2] box centres at 0 .. F - 1 steps
+    yaw: np.ndarray  # [K] (the observed yaw, also for a track moving backwards)
+    speed: np.ndarray  # [K]
+    length: np.ndarray
+    width: np.ndarray
+    static: np.ndarray  # [K] bool
+
+
+def pdm_forecast(boxes: Boxes, cx: float, cy: float, steps: int) -> PdmForecast:
+    """PDMObservation: the road users within 50 m of the ego centre, the nearest 128, forecast at
+    constant velocity (the heading flipped for a track moving backwards; static objects still).
+    JAX: 128 nearest of all types (the garage: 50 vehicles, 25 pedestrians, 10 bicycles, 50
+    objects)."""
+    near = []
+    for j in range(len(boxes.valid)):
+        d = math.hypot(boxes.xy[j, 0] - cx, boxes.xy[j, 1] - cy)
+        if boxes.valid[j] and d <= PDM_OBJECT_RADIUS:
+            near.append((d, j))
+    keep = [j for _, j in sorted(near)[:PDM_MAX_OBJECTS]]
+    K = len(keep)
+    xy = np.zeros((steps + 1, K, 2))
+    speed = np.zeros(K)
+    for i, j in enumerate(keep):
+        vx, vy = boxes.velocity[j]
+        v = 0.0 if boxes.static[j] else math.hypot(vx, vy)
+        h = float(boxes.yaw[j])
+        if v > 0 and abs(principal_value(h - math.atan2(vy, vx))) >= np.pi / 2:
+            h = float(principal_value(h + np.pi))
+        speed[i] = v
+        for f in range(steps + 1):
+            xy[f, i] = boxes.xy[j] + DT * f * v * np.array([math.cos(h), math.sin(h)])
+    pick = lambda a: np.array([a[j] for j in keep], np.float64).reshape(K)  # noqa: E731
+    static = np.array([bool(boxes.static[j]) for j in keep], bool).reshape(K)
+    return PdmForecast(xy, pick(boxes.yaw), speed, pick(boxes.length), pick(boxes.width), static)
+
+
+def pdm_paths(w: World, ego: Ego):
+    """The proposal paths: the route centreline's window of PDM_WINDOW points from 8 points behind
+    the ego's rear axle, and its +-1 m offsets along the centreline's normals. (paths [HeadedPath]
+    over the window's valid points, the window's lanes [n])."""
+    sc = w.scene
+    cs = np.asarray(sc.centreline_s, np.float64)
+    C = len(cs)
+    W = min(PDM_WINDOW, C)
+    s_ego = float(w.centreline.project(np.array([[ego.x, ego.y]]))[0][0])
+    start = min(max(int(np.searchsorted(cs, s_ego, side="left")) - PDM_BEHIND_POINTS, 0), C - W)
+    centre = np.asarray(sc.centreline, np.float64)[start : start + W]
+    valid = np.asarray(sc.centreline_valid, bool)[start : start + W]
+    lane = np.asarray(sc.centreline_lane)[start : start + W]
+    n = int(valid.sum())  # a prefix of the window
+    centre, lane = centre[:n], lane[:n]
+    paths = []
+    for off in PDM_OFFSETS:
+        xy = np.array([[p[0] - off * math.sin(p[2]), p[1] + off * math.cos(p[2])] for p in centre])
+        s = np.r_[0.0, np.cumsum([math.hypot(*(xy[i + 1] - xy[i])) for i in range(n - 1)])]
+        paths.append(HeadedPath(xy, s, centre[:, 2]))
+    return paths, lane
+
+
+def pdm_unroll(
+    path: HeadedPath, stops, s0: float, v0: float, v_target: float, fc: PdmForecast,
+    cache: dict | None = None,
+):  # fmt: skip
+    """IDM progress [81] along a path behind the forecasts (at step k the forecast of the even step
+    k - k % 2), a red light and the path's end. No clamp of the speed at 0 (BatchIDMPolicy).
+    `cache`: the obstacles and their projections on this path per forecast step (shared by the
+    proposals of one path)."""
+    K = fc.xy.shape[1]
+    cache = {} if cache is None else cache
+    s, v = s0, v0
+    out = [s0]
+    for k in range(1, PLAN_POSES):
+        f = min(k - k % 2, fc.xy.shape[0] - 1)
+        if f not in cache:
+            obstacles = [
+                Obstacle(fc.xy[f, i, 0], fc.xy[f, i, 1], fc.yaw[i], fc.speed[i], fc.length[i],
+                         fc.width[i])
+                for i in range(K)
+            ]  # fmt: skip
+            cache[f] = (obstacles, path.project(fc.xy[f]) if K else None)
+        obstacles, projected = cache[f]
+        gap, v_lead = leader(path, stops, s, EGO_LENGTH, EGO_WIDTH, obstacles, projected)
+        p = PDM_IDM
+        s_star = (
+            p["min_gap"]
+            + v * p["headway"]
+            + v * (v - v_lead) / (2.0 * math.sqrt(p["accel_max"] * p["decel_max"]))
+        )
+        s_alpha = max(gap, p["min_gap"])
+        acc = p["accel_max"] * (1.0 - (v / v_target) ** PDM_IDM_EXPONENT - (s_star / s_alpha) ** 2)
+        acc = min(max(acc, -p["decel_max"]), p["accel_max"])
+        s, v = s + DT * v, v + DT * acc  # JAX (and the garage): no clamp at 0
+        out.append(s)
+    return out
+
+
+def pdm_simulate(ego: Ego, ref: np.ndarray) -> list[Ego]:
+    """The ego tracking one proposal [N, 3]: one profile fit, then N - 1 index-stepped commands."""
+    N = len(ref)
+    velocity, curvature = velocity_curvature_profiles(ref)
+    states = [ego]
+    for k in range(N - 1):
+        accel, rate = _commands(states[-1], ref[k], velocity, curvature, k, N - 2)
+        states.append(propagate(states[-1], accel, rate))
+    return states
+
+
+def _savgol(x, window, order, deriv=0):
+    return savgol_filter(x, window, order, deriv=deriv, delta=DT)
+
+
+def pdm_comfort(states: list[Ego]) -> float:
+    """The garage's ego_is_comfortable over a proposal (the stored acceleration, not the centre's;
+    lon / lat acceleration smoothed over the whole proposal, the jerks of the 8-window smoothed
+    signals over the whole proposal, yaw rate and acceleration over 5)."""
+    n = len(states)
+    ax = np.array([e.acceleration for e in states])
+    heading = np.array([e.heading for e in states])
+    adj = np.r_[0.0, np.cumsum(np.round(np.diff(heading) / (2 * np.pi)))]
+    unwrapped = heading - 2 * np.pi * adj
+    r8 = lambda x: np.round(x, 8)  # noqa: E731
+    signals = {
+        "lon_acceleration": r8(_savgol(ax, n, 2)),
+        "lat_acceleration": r8(_savgol(np.zeros(n), n, 2)),
+        "jerk": r8(_savgol(_savgol(np.abs(ax), 8, 2), n, 2, 1)),
+        "lon_jerk": r8(_savgol(_savgol(ax, 8, 2), n, 2, 1)),
+        "yaw_rate": r8(_savgol(unwrapped, 5, 2, 1)),
+        "yaw_acceleration": r8(_savgol(unwrapped, 5, 3, 2)),
+    }
+    ok = all(((x > COMFORT_BOUNDS[k][0]) & (x < COMFORT_BOUNDS[k][1])).all()
+             for k, x in signals.items())  # fmt: skip
+    return 1.0 if ok else 0.0
+
+
+def pdm_score(w: World, proposals: list[list[Ego]], fc: PdmForecast, centreline: Path) -> dict:
+    """The PDM scorer over simulated proposals: multipliers (at-fault collision 0 with an agent,
+    0.5 with an object only; a corner off all lanes 0; the run against the route 2 m / 6 m) times
+    (5 progress + 5 TTC + 2 comfort) / 12. JAX: drivable by lane polygons alone (the garage: the
+    drivable-area map layers); the collisions are not remembered across planning steps; the road
+    users at step n are the forecast of the even step n - n % 2."""
+    P = len(proposals)
+    N = len(proposals[0])
+    K = fc.xy.shape[1]
+    F = fc.xy.shape[0]
+    out = {k: [] for k in ("score", "multiplier", "progress", "ttc", "comfort", "collision_step")}
+    raws, mults = [], []
+    per = []
+    for states in proposals:
+        centres = np.array([e.centre() for e in states])  # [N, 3]
+        corners = np.array([box_corners(c[0], c[1], c[2], EGO_LENGTH, EGO_WIDTH) for c in centres])
+        hold = w.lanes_holding(corners.reshape(-1, 2)).reshape(N, 4, w.L)
+        non_drivable = ~hold.any(-1).all(-1)  # [N]
+        multiple = (hold.any(-2).sum(-1) > 1) & ~hold.all(-2).any(-1)
+        off_lanes = multiple | non_drivable
+        centre_hold = w.lanes_holding(centres[:, :2])
+        on_route = np.array(w.on_route, bool)
+        against = ~(centre_hold & on_route).any(-1)  # JAX: the centre on no route lane
+        speed = np.array([abs(e.velocity) for e in states])
+        ego_box = [(c[0], c[1], c[2], EGO_LENGTH, EGO_WIDTH) for c in centres]
+
+        def obj(i, n):
+            return (fc.xy[n, i, 0], fc.xy[n, i, 1], fc.yaw[i], fc.length[i], fc.width[i])
+
+        def angle(n, i, states=states):
+            e = states[n]
+            f = min(n - n % 2, F - 1)
+            return _angle(e.x, e.y, e.heading, fc.xy[f, i, 0], fc.xy[f, i, 1])
+
+        # road users that no ego box (moved up to 0.9 s ahead) can reach are skipped (a shortcut
+        # only: `in_collision` needs the centres nearer than the half-diagonals)
+        gap = np.linalg.norm(centres[:, None, None, :2] - fc.xy[None], axis=-1).min((0, 1))
+        radius = (math.hypot(EGO_LENGTH, EGO_WIDTH) + np.hypot(fc.length, fc.width)) / 2
+        reach = gap < radius + speed.max() * max(PDM_TTC_OFFSETS) * DT + 1e-6
+        candidates = [i for i in range(K) if reach[i]]
+
+        # collisions: each road user at its first contact
+        collision, collision_step = 1.0, N + 1000
+        for i in candidates:
+            first = next(
+                (n for n in range(N) if in_collision(ego_box[n], obj(i, min(n - n % 2, F - 1)))),
+                None,
+            )
+            if first is None or speed[first] <= STOPPED_SPEED:
+                continue
+            track_stopped = fc.static[i] or fc.speed[i] <= STOPPED_SPEED
+            a = angle(first, i)
+            front = shapely.LineString([corners[first, 0], corners[first, 3]])
+            hit_front = front.intersects(box(*obj(i, min(first - first % 2, F - 1))))
+            # an undefined angle (a centre on the rear axle) is not behind
+            behind = bool(a > BEHIND) if not np.isnan(a) else False
+            fault = track_stopped or (not behind and (hit_front or bool(off_lanes[first])))
+            if fault:
+                collision = min(collision, 0.5 if fc.static[i] else 0.0)
+                collision_step = min(collision_step, first)
+        drivable = 0.0 if non_drivable.any() else 1.0
+        run = worst = 0.0
+        for n in range(N):
+            d = float(np.hypot(*(centres[n, :2] - centres[n - 1, :2]))) if n else 0.0
+            run = run + d if against[n] else 0.0
+            worst = max(worst, run)
+        direction = 1.0 if worst < 2.0 else (0.5 if worst < 6.0 else 0.0)
+        mult = collision * drivable * direction
+        s, _ = centreline.project(centres[[0, -1], :2])
+        raws.append(max(float(s[1] - s[0]), 0.0) * mult)
+        mults.append(mult)
+
+        # TTC: the ego moved f DT ahead at its speed against the road users at step n + f (even)
+        fail, seen = [False] * K, [False] * K
+        for off in PDM_TTC_OFFSETS:
+            for i in candidates:
+                when = None
+                for n in range(N):
+                    if not speed[n] > TTC_STOPPED_SPEED:
+                        continue
+                    e, c = states[n], centres[n]
+                    dx = speed[n] * off * DT * math.cos(e.heading)
+                    dy = speed[n] * off * DT * math.sin(e.heading)
+                    j = min(n + off, F - 1)
+                    j -= j % 2
+                    moved = (c[0] + dx, c[1] + dy, c[2], EGO_LENGTH, EGO_WIDTH)
+                    if in_collision(moved, obj(i, j)):
+                        when = n
+                        break
+                if when is None:
+                    continue
+                a = angle(when, i)
+                behind = bool(a > BEHIND) if not np.isnan(a) else False
+                q = bool(a < AHEAD) or (bool(off_lanes[when]) and not behind)
+                # JAX: the first offset that meets a road user decides for it (the garage: the
+                # first step; equal steps of several offsets in offset order)
+                if not seen[i] and q:
+                    fail[i] = True
+                seen[i] = True
+        per.append((collision_step, 0.0 if any(fail) else 1.0, pdm_comfort(states)))
+
+    best = max(raws)
+    for p in range(P):
+        if best > PDM_PROGRESS_DISTANCE:
+            progress = raws[p] / best
+        else:
+            progress = 1.0 if mults[p] > 0 else 0.0
+        step, ttc, comfort = per[p]
+        weighted = (
+            PDM_WEIGHTS["progress"] * progress
+            + PDM_WEIGHTS["ttc"] * ttc
+            + PDM_WEIGHTS["comfort"] * comfort
+        ) / sum(PDM_WEIGHTS.values())
+        out["score"].append(mults[p] * weighted)
+        out["multiplier"].append(mults[p])
+        out["progress"].append(raws[p])
+        out["ttc"].append(ttc)
+        out["comfort"].append(comfort)
+        out["collision_step"].append(step)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def pdm_emergency_brake(ego: Ego) -> np.ndarray:
+    """The garage's brake: 81 rear-axle poses straight along the heading from the box centre,
+    spaced by the commanded speed (negative for 0.2 < v < 4.05 m/s, as the garage's)."""
+    lo, hi = COMFORT_BOUNDS["lon_acceleration"]
+    v = ego.velocity
+    a = ego.acceleration + REAR_AXLE_TO_CENTRE * (ego.yaw_rate**2 + ego.yaw_acceleration)
+    u = min(max(-10.0 * v, lo), hi)
+    cv = 1.1 * (v + u) if v > 0.2 else min(max(4.0 * (-v) - a, lo), hi)
+    cx, cy, ch = ego.centre()
+    out = []
+    for k in range(PLAN_POSES):
+        d = cv * DT * k
+        out.append(rear_axle(cx + d * math.cos(ch), cy + d * math.sin(ch), ch))
+    return np.array(out)
+
+
+def plan_pdm_closed(w: World, t: int, ego: Ego, boxes: Boxes, detail: dict | None = None):
+    """PDM-Closed (`sim.pdm.pdm_closed`): 15 IDM proposals (3 paths x 5 target speeds), each
+    simulated with the tracker and bicycle for 4 s and scored; the best one's 81 poses (its IDM
+    continued to 8 s; ties: the lowest proposal), or the emergency brake when it collides at fault
+    within 2 s at an ego speed of at most 5 m/s. `detail`, if given, receives the scores."""
+    paths, lane = pdm_paths(w, ego)
+    # red lights only (the garage); the lights at t
+    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
+    lights = [int(row[k]) if k >= 0 else NO_LIGHT for k in lane]
+    lights = [x if x == TrafficLight.RED else NO_LIGHT for x in lights]
+    cx, cy, _ = ego.centre()
+    fc = pdm_forecast(boxes, cx, cy, PLAN_POSES - 1)
+    rear = np.array([[ego.x, ego.y]])
+    s0 = [float(p.project(rear)[0][0]) for p in paths]
+    # the target speeds: the limit of the lane under the centreline point nearest in arc length
+    near_point = int(np.argmin(np.abs(paths[0].s - s0[0])))
+    limit = w.lane_speed[max(int(lane[near_point]), 0)]
+    limit = limit if np.isfinite(limit) and limit > 0 else PDM_FALLBACK_SPEED
+    poses = []
+    for li, path in enumerate(paths):
+        stops, cache = stops_on(path, lights), {}
+        for frac in PDM_FRACTIONS:
+            prog = pdm_unroll(path, stops, s0[li], ego.velocity, limit * frac, fc, cache)
+            poses.append(np.array([path.pose(q) for q in prog]))
+    proposals = [pdm_simulate(ego, p[: PDM_PROPOSAL_STEPS + 1]) for p in poses]
+    scores = pdm_score(w, proposals, fc, paths[0])
+    best = int(np.argmax(scores["score"]))
+    if detail is not None:
+        detail.update(scores, best=best, poses=poses, proposals=proposals)
+    brake = scores["collision_step"][best] * DT <= PDM_BRAKE_TIME and (
+        abs(ego.velocity) <= PDM_BRAKE_MAX_SPEED
+    )
+    return pdm_emergency_brake(ego) if brake else poses[best]
+
+
 def plan(w: World, planner: str, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
     if planner == "log_replay":
         return plan_log_replay(w, t)
@@ -666,6 +1043,8 @@ def plan(w: World, planner: str, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
         return plan_constant_velocity(ego)
     if planner == "idm":
         return plan_idm(w, t, ego, boxes)
+    if planner == "pdm_closed":
+        return plan_pdm_closed(w, t, ego, boxes)
     raise ValueError(f"unknown planner {planner!r} (one of {PLANNER_NAMES})")
 
 
