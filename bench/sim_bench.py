@@ -81,6 +81,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=149)
     p.add_argument("--out")
     a = p.parse_args()
+    if a.steps < metrics.MIN_SAMPLES:
+        p.error(f"--steps must be at least {metrics.MIN_SAMPLES} (the comfort filters' window)")
     dev = jax.devices()[0]
     print(describe(f"jax {jax.__version__} on {dev.platform} ({getattr(dev, 'device_kind', '')})"))
     rows = []

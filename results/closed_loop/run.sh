@@ -3,6 +3,9 @@
 # validation split and on the real fixtures. Not comparable with nuPlan's Val14 (other scenarios,
 # other maps, and the deviations the README lists). Resumable: a finished report is kept.
 #   bash results/closed_loop/run.sh
+# R-CLS runs on the first 4 synthetic validation scenarios only, and not on the real fixtures: their
+# maps fall in the medium and large buckets (256 / 1024 agent slots), where the sequential IDM update
+# projects every road user onto every agent's lane path each step (README, "Closed loop").
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=.venv/bin/python
@@ -23,11 +26,11 @@ run() {  # name cache split agents planner [args]
   $PY -m str2_jax.simulate --cache "$cache" --split "$split" --agents "$agents" --planner "$planner" \
     --batch 8 --out "$out" "$@" | tee "$OUT/$name-$agents-$planner.txt"
 }
-for agents in log_replay idm; do
-  run nuscenes cache/nuscenes-fixtures all $agents pdm_closed
-  run av2 cache/av2-fixtures all $agents pdm_closed
-  run nuscenes cache/nuscenes-fixtures all $agents constant_velocity --no-baselines
-  run av2 cache/av2-fixtures all $agents constant_velocity --no-baselines
-  run synthetic cache/synthetic-n200-s0 val $agents pdm_closed
-  run synthetic cache/synthetic-n200-s0 val $agents constant_velocity --no-baselines
-done
+run nuscenes cache/nuscenes-fixtures all log_replay pdm_closed
+run av2 cache/av2-fixtures all log_replay pdm_closed
+run nuscenes cache/nuscenes-fixtures all log_replay constant_velocity --no-baselines
+run av2 cache/av2-fixtures all log_replay constant_velocity --no-baselines
+run synthetic cache/synthetic-n200-s0 val log_replay pdm_closed
+run synthetic cache/synthetic-n200-s0 val log_replay constant_velocity --no-baselines
+run synthetic4 cache/synthetic-n200-s0 val idm pdm_closed --limit 4
+run synthetic4 cache/synthetic-n200-s0 val idm constant_velocity --limit 4 --no-baselines

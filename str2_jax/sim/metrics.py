@@ -42,6 +42,7 @@ COMFORT_BOUNDS = {
     "yaw_rate": (-0.95, 0.95),
     "yaw_acceleration": (-1.93, 1.93),
 }
+MIN_SAMPLES = 15  # the jerk filter's window: a scored history is at least this long
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "speed_limit": 4.0, "comfort": 2.0}
 MULTIPLIERS = ("no_collisions", "drivable_area", "driving_direction", "making_progress")
 VRU = (AgentType.PEDESTRIAN, AgentType.BICYCLE)
@@ -191,6 +192,8 @@ def score(scene: Scene, samples: Sample) -> Scores:
     """Every CLS metric of one scene's history."""
     ego, boxes = samples.ego, samples.agents
     S = ego.x.shape[0]
+    if S < MIN_SAMPLES:
+        raise ValueError(f"a history of {S} samples is shorter than the comfort filters' {MIN_SAMPLES}")
     n = jnp.minimum(scene.horizon - 1, S)  # history samples (a shorter rollout: all of them)
     live = jnp.arange(S) < n
     c = ego.centre()
