@@ -193,7 +193,9 @@ def score(scene: Scene, samples: Sample) -> Scores:
     ego, boxes = samples.ego, samples.agents
     S = ego.x.shape[0]
     if S < MIN_SAMPLES:
-        raise ValueError(f"a history of {S} samples is shorter than the comfort filters' {MIN_SAMPLES}")
+        raise ValueError(
+            f"a history of {S} samples is shorter than the comfort filters' {MIN_SAMPLES}"
+        )
     n = jnp.minimum(scene.horizon - 1, S)  # history samples (a shorter rollout: all of them)
     live = jnp.arange(S) < n
     c = ego.centre()
