@@ -89,19 +89,17 @@ def simulate(
     results: dict[int, dict] = {}
     kept = {}
     compile_s = run_s = 0.0
-    compiled = set()
-    for name, members in by_bucket.items():
+    for members in by_bucket.values():
         size = min(batch, len(members))  # a bucket's batches share one program
+        run_bucket = None
         for lo in range(0, len(members), size):
             chunk = members[lo : lo + size]
             padded = chunk + [chunk[0]] * (size - len(chunk))
             arrays = stack([scenes[i] for i in padded])
-            if name not in compiled:
+            if run_bucket is None:
                 t = time.perf_counter()
-                lowered = run.lower(arrays).compile(compiler_options)
+                run_bucket = run.lower(arrays).compile(compiler_options)
                 compile_s += time.perf_counter() - t
-                compiled.add(name)
-                run_bucket = lowered
             t = time.perf_counter()
             scores, samples = jax.block_until_ready(run_bucket(arrays))
             run_s += time.perf_counter() - t
