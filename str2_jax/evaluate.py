@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -141,6 +141,45 @@ def _checkpoint_dir(path: Path) -> tuple[Path, int | None]:
     return path, None
 
 
+class Loaded(NamedTuple):
+    model: str2.ModelConfig
+    params: dict
+    mesh: jax.sharding.Mesh
+    folder: Path  # the checkpoints folder
+    step: int
+
+
+def load_checkpoint(config, path: str | Path) -> Loaded:
+    """The model, parameters and mesh of a run config and a checkpoint (a workdir, its checkpoints
+    folder, or one step's folder; the latest finished step unless named). Bad input raises
+    SystemExit("error: ...") naming the folder, or the config key."""
+    try:
+        cfg.validate(config)
+    except cfg.ConfigError as e:
+        raise SystemExit(f"error: {e}") from e
+    model = cfg.model_config(config)
+    ckpt_dir, step = _checkpoint_dir(Path(path))
+    if not ckpt_dir.is_dir():
+        raise SystemExit(f"error: {path}: no such checkpoint folder")
+    mngr = checkpoint.manager(ckpt_dir, read_only=True)
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise SystemExit(f"error: {ckpt_dir}: no finished checkpoint in this folder")
+    try:
+        mesh = parallel.make_mesh(cfg.mesh_config(config))
+        cfg.check_batch_split(config, mesh, jax.process_count())
+    except (ValueError, cfg.ConfigError) as e:
+        raise SystemExit(f"error: {e}") from e
+    like = str2.abstract_params(model, mesh)
+    try:
+        params, _ = checkpoint.restore_params(mngr, step, like)
+    except checkpoint.CheckpointMismatch as e:
+        raise SystemExit(f"error: the checkpoint does not match the config: {e}") from e
+    except checkpoint.CheckpointUnreadable as e:
+        raise SystemExit(f"error: {e}; evaluate another with --checkpoint {ckpt_dir}/<step>") from None
+    return Loaded(model, params, mesh, ckpt_dir, step)
+
+
 def main(argv: list[str] | None = None) -> int:
     from absl import flags
     from ml_collections import config_flags
@@ -155,34 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> None:
         FLAGS = flags.FLAGS
         config = FLAGS.config
-        try:
-            cfg.validate(config)
-        except cfg.ConfigError as e:
-            raise SystemExit(f"error: {e}") from e
-        model = cfg.model_config(config)
+        model, params, mesh, ckpt_dir, step = load_checkpoint(config, FLAGS.checkpoint)
         from str2_jax.data.cache_source import WindowSource
 
-        ckpt_dir, step = _checkpoint_dir(Path(FLAGS.checkpoint))
-        if not ckpt_dir.is_dir():
-            raise SystemExit(f"error: {FLAGS.checkpoint}: no such checkpoint folder")
-        mngr = checkpoint.manager(ckpt_dir, read_only=True)
-        step = mngr.latest_step() if step is None else step
-        if step is None:
-            raise SystemExit(f"error: {ckpt_dir}: no finished checkpoint in this folder")
-        try:
-            mesh = parallel.make_mesh(cfg.mesh_config(config))
-            cfg.check_batch_split(config, mesh, jax.process_count())
-        except (ValueError, cfg.ConfigError) as e:
-            raise SystemExit(f"error: {e}") from e
-        like = str2.abstract_params(model, mesh)
-        try:
-            params, _ = checkpoint.restore_params(mngr, step, like)
-        except checkpoint.CheckpointMismatch as e:
-            raise SystemExit(f"error: the checkpoint does not match the config: {e}") from e
-        except checkpoint.CheckpointUnreadable as e:
-            raise SystemExit(
-                f"error: {e}; evaluate another with --checkpoint {ckpt_dir}/<step>"
-            ) from None
         cfg.ensure_data(config)
         try:
             cfg.verify_data(config)

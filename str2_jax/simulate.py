@@ -1,12 +1,18 @@
 """Closed-loop simulation of a cache's scenarios, scored with nuPlan's closed-loop score (CLS).
 
     python -m str2_jax.simulate --cache DIR --split val --planner idm --agents idm --out cls.json
+    python -m str2_jax.simulate --cache DIR --planner str2 --config configs/ladder.py:ladder-2 \
+        --checkpoint results/ladder2_cks --out cls.json [--config.key=value ...]
 
 Every scenario becomes scene arrays (`sim.scene`, built once per scenario and run), grouped by
 shape bucket and run `--batch` at a time through one jitted, vmapped rollout + score. The planner's
 CLS is printed beside the log-replay and IDM baselines of the same scenarios and agents, with the
 scenario-steps per second (compilation apart). `--agents log_replay` gives nuPlan's NR-CLS,
 `--agents idm` its R-CLS.
+
+`--planner str2` is STR2's closed-loop planner around a trained model (`sim.str2_planner`: 21
+candidates scored, one chosen), `--planner str2_raw` the model's trajectory alone. Their loop runs on
+the host, one model batch per step (`sim.str2_loop`), and the report adds the seconds per stage.
 """
 
 from __future__ import annotations
@@ -24,10 +30,11 @@ from str2_jax import cli
 
 AGENTS = ("log_replay", "idm")
 BASELINES = ("log_replay", "idm")
+LEARNED = ("str2", "str2_raw")  # planners around a trained model (--config, --checkpoint)
 
 
 def _scenes(cache_dir: str, split: str, limit: int | None):
-    """(scenario ids, scenes, buckets) of a cache split, in record order."""
+    """(scenario ids, scenes, buckets, scenarios, raster plans) of a cache split, in record order."""
     from str2_jax.data.cache_source import SPLITS, ScenarioCache
     from str2_jax.sim.scene import scene_arrays
 
@@ -38,15 +45,36 @@ def _scenes(cache_dir: str, split: str, limit: int | None):
         records = records[:limit]
     if not records:
         raise ValueError(f"{cache_dir}: no scenarios in split {split!r}")
-    ids, scenes, buckets, scenarios = [], [], [], []
+    ids, scenes, buckets, scenarios, plans = [], [], [], [], []
     for r in records:
-        scenario = cache.scenario(r)
+        scenario, plan = cache.scenario_and_plan(r)
         scene, bucket = scene_arrays(scenario)
         ids.append(str(cache.scenario_ids[r]))
         scenes.append(scene)
         buckets.append(bucket)
         scenarios.append(scenario)
-    return ids, scenes, buckets, scenarios
+        plans.append(plan)
+    return ids, scenes, buckets, scenarios, plans
+
+
+def run_config(spec: str, overrides: list[str]):
+    """A run config as train and evaluate read `--config` (`configs/X.py[:arg]` and
+    `--config.key=value` overrides, ml_collections' parsing); a bad one raises ValueError in one line."""
+    from absl import flags
+    from ml_collections import config_flags
+
+    from str2_jax import config as cfg
+
+    values = flags.FlagValues()
+    config_flags.DEFINE_config_file("config", None, "run config", flag_values=values)
+    try:
+        values(["simulate", f"--config={spec}", *overrides])
+        config = values.config
+        config.get("model_name")  # a config file's load error surfaces on first use
+        cfg.validate(config)
+    except (flags.Error, KeyError, AttributeError, ValueError, TypeError, OSError) as e:
+        raise ValueError(cli.flag_error(e)) from e
+    return config
 
 
 def _runner(planner: str, reactive: bool, sequential: bool, steps: int | None = None):
@@ -113,6 +141,72 @@ def simulate(
     return table, compile_s, run_s, kept
 
 
+def simulate_learned(
+    scenes,
+    buckets,
+    scenarios,
+    prepared,
+    predict,
+    use_candidates: bool,
+    reactive: bool,
+    batch: int,
+    sequential: bool = True,
+    steps: int | None = None,
+    threads: int = 0,
+    keep_samples: set[int] | None = None,
+):
+    """`simulate` for a planner around a model (`str2_loop.rollout`, host-driven): scores of every
+    scene, the stage times (`StepTimes`), how often each branch of the planner was taken, and the
+    samples of the scenes in `keep_samples`."""
+    import jax
+
+    from str2_jax.sim import metrics, str2_loop
+    from str2_jax.sim.scene import SIM_STEPS, stack
+
+    score = jax.jit(jax.vmap(metrics.score))
+    by_bucket: dict[str, list[int]] = defaultdict(list)
+    for i, b in enumerate(buckets):
+        by_bucket[b.name].append(i)
+    results: dict[int, dict] = {}
+    kept = {}
+    times = str2_loop.StepTimes()
+    branches = {"model_output": 0, "candidate": 0, "emergency_brake": 0, "steps": 0}
+    for members in by_bucket.values():
+        size = min(batch, len(members))
+        for lo in range(0, len(members), size):
+            chunk = members[lo : lo + size]
+            padded = chunk + [chunk[0]] * (size - len(chunk))
+            arrays = jax.tree.map(jax.numpy.asarray, stack([scenes[i] for i in padded]))
+            samples, choice, t = str2_loop.rollout(
+                arrays,
+                [scenarios[i] for i in padded],
+                [prepared[i] for i in padded],
+                predict,
+                reactive,
+                use_candidates,
+                sequential,
+                steps or SIM_STEPS - 1,
+                threads=threads,
+            )
+            times.add(t)
+            scores = jax.tree.map(np.asarray, score(arrays, samples)._asdict())
+            choice = jax.tree.map(np.asarray, choice)
+            for k, i in enumerate(chunk):
+                results[i] = {m: v[k] for m, v in scores.items()}
+                if keep_samples and i in keep_samples:
+                    kept[i] = jax.tree.map(lambda x, k=k: np.asarray(x[k]), samples)
+                n = min(int(scenes[i].horizon) - 1, choice.best.shape[1])  # the scored steps
+                brake = choice.braking[k, :n]
+                model = choice.model_output[k, :n]
+                branches["emergency_brake"] += int(brake.sum())
+                branches["model_output"] += int(model.sum())
+                branches["candidate"] += int((~brake & ~model).sum())
+                branches["steps"] += n
+    order = sorted(results)
+    table = {m: np.array([results[i][m] for i in order]) for m in results[order[0]]}
+    return table, times, branches, kept
+
+
 def _summary(table: dict) -> dict:
     return {m: float(np.mean(v)) for m, v in table.items() if m != "num_samples"}
 
@@ -125,7 +219,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--cache", required=True, help="cache folder (python -m str2_jax.data.cache)")
     p.add_argument("--split", default="val", choices=("val", "train", "all"))
-    p.add_argument("--planner", default="idm", choices=sorted(PLANNERS))
+    p.add_argument("--planner", default="idm", choices=sorted(PLANNERS) + list(LEARNED))
+    p.add_argument(
+        "--config",
+        help="str2 / str2_raw: the model's run config (configs/X.py[:arg], then --config.key=value)",
+    )
+    p.add_argument(
+        "--checkpoint",
+        help="str2 / str2_raw: a workdir, its checkpoints/ folder or checkpoints/STEP",
+    )
     p.add_argument(
         "--agents",
         default="log_replay",
@@ -142,6 +244,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--limit", type=int, help="only the first N scenarios of the split")
     p.add_argument(
+        "--steps", type=int, help="simulate only the first N steps (scored over them: a smoke run)"
+    )
+    p.add_argument(
+        "--raster-threads", type=int, default=0, help="str2: host raster threads (0: one per core)"
+    )
+    p.add_argument(
         "--no-baselines", action="store_true", help="skip the log-replay and IDM baselines"
     )
     p.add_argument("--out", required=True, help="JSON report")
@@ -149,20 +257,53 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--video", help="folder for a GIF per scenario (the first --video-limit)")
     p.add_argument("--video-limit", type=int, default=4)
     p.add_argument("--verbose", action="store_true", help=cli.VERBOSE_HELP)
-    a = p.parse_args(argv)
+    a, rest = p.parse_known_args(argv)
+    overrides = [x for x in rest if x.startswith("--config.")]
+    if len(overrides) != len(rest):
+        p.error(f"unrecognized arguments: {' '.join(x for x in rest if x not in overrides)}")
     if a.batch < 1:
         return cli.bad_input("--batch must be at least 1", a.verbose)
+    if a.steps is not None and a.steps < 15:
+        return cli.bad_input("--steps must be at least 15 (the comfort filters' window)", a.verbose)
+    learned = a.planner in LEARNED
+    if learned != (a.config is not None and a.checkpoint is not None) or (
+        not learned and (a.config or a.checkpoint or overrides)
+    ):
+        return cli.bad_input(
+            f"--config and --checkpoint go with --planner {' or '.join(LEARNED)}, and only with them",
+            a.verbose,
+        )
     try:
-        ids, scenes, buckets, scenarios = _scenes(a.cache, a.split, a.limit)
-    except (ValueError, OSError) as e:  # CacheError, ScenarioError, SceneError
+        ids, scenes, buckets, scenarios, plans = _scenes(a.cache, a.split, a.limit)
+        config = run_config(a.config, overrides) if learned else None
+    except (ValueError, OSError) as e:  # CacheError, ScenarioError, SceneError, config errors
         return cli.bad_input(e, a.verbose)
 
     reactive = a.agents == "idm"
     mode = "R-CLS" if reactive else "NR-CLS"
     videos = set(range(min(a.video_limit, len(scenes)))) if a.video else None
-    table, compile_s, run_s, kept = simulate(
-        scenes, buckets, a.planner, reactive, a.batch, not a.parallel_agents, videos
-    )
+    sequential = not a.parallel_agents
+    extra: dict = {}
+    if learned:
+        from str2_jax.sim import str2_loop
+
+        try:
+            predict, extra["model"] = str2_loop.checkpoint_predictor(config, a.checkpoint)
+        except SystemExit as e:
+            return cli.bad_input(e, a.verbose)
+        table, times, branches, kept = simulate_learned(
+            scenes, buckets, scenarios, plans, predict, a.planner == "str2", reactive, a.batch,
+            sequential, a.steps, a.raster_threads, videos,
+        )  # fmt: skip
+        stages = times.report()
+        compile_s = stages["compile_s"]
+        run_s = sum(stages[k] for k in ("world_s", "raster_s", "model_s", "candidates_s"))
+        extra["stage_seconds"] = stages
+        extra["branches"] = branches
+    else:
+        table, compile_s, run_s, kept = simulate(
+            scenes, buckets, a.planner, reactive, a.batch, sequential, videos, a.steps
+        )
     steps = int(table["num_samples"].sum())
     report = {
         "planner": a.planner,
@@ -186,6 +327,7 @@ def main(argv: list[str] | None = None) -> int:
             }
             for i, (sid, b, s) in enumerate(zip(ids, buckets, scenes, strict=True))
         ],
+        **extra,
         "deviations": DEVIATIONS,
     }
     lines = [f"{a.planner:>18s}  {mode} {report['cls']:.4f}"]
@@ -193,7 +335,9 @@ def main(argv: list[str] | None = None) -> int:
         for base in BASELINES:
             if base == a.planner:
                 continue
-            t, _, _, _ = simulate(scenes, buckets, base, reactive, a.batch, not a.parallel_agents)
+            t, _, _, _ = simulate(
+                scenes, buckets, base, reactive, a.batch, sequential, None, a.steps
+            )
             report["baselines"][base] = {"cls": float(t["cls"].mean()), "metrics": _summary(t)}
             lines.append(f"{base:>18s}  {mode} {report['baselines'][base]['cls']:.4f}")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
@@ -212,8 +356,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(ids)} scenarios ({a.split}), {a.agents} agents, batch {a.batch}:")
     print("\n".join(lines))
     print(
-        f"{report['scenario_steps_per_s']:.0f} scenario-steps/s (compile {compile_s:.1f} s apart); {a.out}"
+        f"{report['scenario_steps_per_s']:.1f} scenario-steps/s (compile {compile_s:.1f} s apart); {a.out}"
     )
+    if learned:
+        st = extra["stage_seconds"]
+        print(
+            "seconds per stage: "
+            + ", ".join(
+                f"{k} {st[k + '_s']:.1f}" for k in ("raster", "model", "candidates", "world")
+            )
+            + f" (host {st['host_s']:.1f}, device {st['device_s']:.1f}); plans: "
+            + ", ".join(f"{k} {v}" for k, v in branches.items() if k != "steps")
+        )
     return 0
 
 

@@ -80,6 +80,19 @@ def wrap(a: jax.Array) -> jax.Array:
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
+def rear_axle(centre: jax.Array) -> jax.Array:
+    """Rear-axle poses [..., 3] of box-centre poses [..., 3] (x, y, heading)."""
+    h = centre[..., 2]
+    return jnp.stack(
+        [
+            centre[..., 0] - REAR_AXLE_TO_CENTRE * jnp.cos(h),
+            centre[..., 1] - REAR_AXLE_TO_CENTRE * jnp.sin(h),
+            h,
+        ],
+        -1,
+    )
+
+
 def ego_from_centre(xy: jax.Array, yaw: jax.Array, velocity: jax.Array, acceleration: jax.Array):
     """An EgoState from a logged box-centre pose, as nuPlan's initial state: steering angle, yaw rate
     and their derivatives 0, the logged longitudinal speed and acceleration (body frame)."""

@@ -24,7 +24,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from str2_jax.data.scenario import DT, TrafficLight
 from str2_jax.sim import dynamics, geometry, idm
@@ -37,7 +36,6 @@ FALLBACK_SPEED = 15.0  # m/s, a lane without a limit
 PROPOSAL_STEPS = 40  # 4 s
 PROPOSAL_IDM = idm.IDMParams(accel_max=1.5, decel_max=3.0, exponent=10.0)
 WINDOW = 256  # centreline points (1 m apart) from just behind the ego: 8 s at 30 m/s
-WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
 PROGRESS_DISTANCE = 0.1  # m: below this best progress, progress is not normalised
 TTC_OFFSETS = (0, 3, 6, 9)  # steps: the ego projected 0, 0.3, 0.6, 0.9 s ahead
 BRAKE_TIME = 2.0  # s
@@ -47,6 +45,21 @@ NEAR_RADIUS = 80.0  # m: lanes farther than this from the ego are beyond a 4 s p
 NEAR_EDGES = 8192  # lane-polygon edges the scorer tests (nuScenes: up to 3.9k within 80 m)
 OBJECT_RADIUS = 50.0  # m, PDM's map_radius
 MAX_OBJECTS = 128  # road users PDM considers (the garage: 50 + 25 + 10 + 50 by type)
+
+
+class ScorerRules(NamedTuple):
+    """What the PDM scorer weighs: PDM-Closed's by default (`PDM_RULES`); STR2's closed-loop planner
+    changes four of them (`sim.str2_planner.STR2_RULES`)."""
+
+    progress_weight: float = 5.0
+    ttc_weight: float = 5.0
+    comfort_weight: float = 2.0
+    comfort_factor: float = 1.0  # the comfort bounds scaled by this
+    clip_progress: bool = True  # the garage clips a proposal's progress at 0 m
+    speed_limit: bool = False  # a multiplier: 0 unless every simulated speed is within the limit
+
+
+PDM_RULES = ScorerRules()
 
 
 class Forecast(NamedTuple):
@@ -177,8 +190,9 @@ def _first(mask):
     return mask.any(0), jnp.argmax(mask, axis=0)
 
 
-def _pdm_comfort(states: dynamics.EgoState) -> jax.Array:
-    """ego_is_comfortable of PDM's comfort metrics over N states: 1 or 0."""
+def _pdm_comfort(states: dynamics.EgoState, factor: float = 1.0) -> jax.Array:
+    """ego_is_comfortable of PDM's comfort metrics over N states, the bounds scaled by `factor`:
+    1 or 0."""
     from str2_jax.sim.metrics import COMFORT_BOUNDS, savgol
 
     n = states.x.shape[0]
@@ -200,7 +214,8 @@ def _pdm_comfort(states: dynamics.EgoState) -> jax.Array:
         "yaw_acceleration": r8(savgol(unwrapped, nn, 5, 3, 2)),
     }
     ok = [
-        ((v > COMFORT_BOUNDS[k][0]) & (v < COMFORT_BOUNDS[k][1])).all() for k, v in signals.items()
+        ((v > factor * COMFORT_BOUNDS[k][0]) & (v < factor * COMFORT_BOUNDS[k][1])).all()
+        for k, v in signals.items()
     ]
     return jnp.where(jnp.stack(ok).all(), 1.0, 0.0)
 
@@ -225,11 +240,17 @@ def near_lane_edges(scene: Scene, xy: jax.Array):
 
 
 def score_proposals(
-    scene: Scene, states: dynamics.EgoState, fc: Forecast, centreline
+    scene: Scene,
+    states: dynamics.EgoState,
+    fc: Forecast,
+    centreline,
+    rules: ScorerRules = PDM_RULES,
+    speed_limit: jax.Array | float = jnp.inf,
 ) -> ProposalScores:
     """The PDM scorer over simulated proposals [P, N]: multipliers (no at-fault collision: 0 with an
-    agent, 0.5 with an object; all corners on lanes; not 2 m / 6 m against the route), times the
-    weighted mean of progress along the centreline (normalised by the best), TTC and comfort."""
+    agent, 0.5 with an object; all corners on lanes; not 2 m / 6 m against the route; with
+    `rules.speed_limit`, every speed at most `speed_limit` m/s), times the weighted mean of progress
+    along the centreline (normalised by the best), TTC and comfort."""
     from str2_jax.sim.metrics import AHEAD, BEHIND, STOPPED_SPEED, TTC_STOPPED_SPEED
 
     P, N = states.x.shape
@@ -298,11 +319,13 @@ def score_proposals(
     (_, worst), _ = jax.lax.scan(run_max, (jnp.zeros(P), jnp.zeros(P)), (step_len.T, oncoming.T))
     direction = jnp.where(worst < 2.0, 1.0, jnp.where(worst < 6.0, 0.5, 0.0))
     multiplier = collision * drivable * direction
+    if rules.speed_limit:
+        multiplier = multiplier * jnp.where((speed <= speed_limit).all(-1), 1.0, 0.0)
 
     path, path_s, path_valid = centreline
     s0, _ = geometry.project_on_path(c[:, 0, :2], path[:, :2], path_s, path_valid)
     s1, _ = geometry.project_on_path(c[:, -1, :2], path[:, :2], path_s, path_valid)
-    raw = jnp.maximum(s1 - s0, 0.0) * multiplier
+    raw = (jnp.maximum(s1 - s0, 0.0) if rules.clip_progress else s1 - s0) * multiplier
     best = raw.max()
     progress = jnp.where(
         best > PROGRESS_DISTANCE,
@@ -333,10 +356,9 @@ def score_proposals(
         ttc_fail = ttc_fail | (met & ~seen & q)
         seen = seen | met
     ttc = jnp.where(ttc_fail.any(-1), 0.0, 1.0)
-    comfort = jax.vmap(_pdm_comfort)(states)
-    weighted = (
-        WEIGHTS["progress"] * progress + WEIGHTS["ttc"] * ttc + WEIGHTS["comfort"] * comfort
-    ) / sum(WEIGHTS.values())
+    comfort = jax.vmap(lambda st: _pdm_comfort(st, rules.comfort_factor))(states)
+    weights = (rules.progress_weight, rules.ttc_weight, rules.comfort_weight)
+    weighted = (weights[0] * progress + weights[1] * ttc + weights[2] * comfort) / sum(weights)
     return ProposalScores(multiplier * weighted, multiplier, raw, ttc, comfort, collision_step)
 
 
@@ -352,42 +374,39 @@ def emergency_brake(ego: dynamics.EgoState) -> jax.Array:
     centre = jnp.stack(
         [c[0] + d * jnp.cos(c[2]), c[1] + d * jnp.sin(c[2]), jnp.full_like(d, c[2])], -1
     )
-    r = dynamics.REAR_AXLE_TO_CENTRE
-    return jnp.stack(
-        [
-            centre[:, 0] - r * jnp.cos(centre[:, 2]),
-            centre[:, 1] - r * jnp.sin(centre[:, 2]),
-            centre[:, 2],
-        ],
-        -1,
-    )
+    return dynamics.rear_axle(centre)
 
 
-def pdm_closed(scene: Scene, view: View) -> Trajectory:
-    """PDM-Closed: 15 IDM proposals along the centreline and its +-1 m offsets, simulated and
-    scored; the best one's 8 s path (its IDM continued to 8 s), or the emergency brake."""
-    ego = view.ego
-    paths, path_s, valid, lane = proposal_paths(scene, ego)
-    lights = scene.lane_light[jnp.minimum(view.t, scene.lane_light.shape[0] - 1)]
-    path_light = jnp.where(lane >= 0, lights[jnp.maximum(lane, 0)], NO_LIGHT)
-    path_light = jnp.where(
-        path_light == TrafficLight.RED, path_light, NO_LIGHT
-    )  # the garage: red only
-    fc = forecast(nearest(view.agents, ego.centre()[:2]), PLAN_STEPS)
+def red_lights(scene: Scene, t: jax.Array, lane: jax.Array) -> jax.Array:
+    """The light at step t of each path point's lane [...] (-1 = none), red only (the garage stops
+    at red lights alone): TrafficLight.RED or NO_LIGHT [...]."""
+    lights = scene.lane_light[jnp.minimum(t, scene.lane_light.shape[0] - 1)]
+    light = jnp.where(lane >= 0, lights[jnp.maximum(lane, 0)], NO_LIGHT)
+    return jnp.where(light == TrafficLight.RED, light, NO_LIGHT)
+
+
+def lane_limit_at(scene: Scene, path_s: jax.Array, lane: jax.Array, s: jax.Array) -> jax.Array:
+    """The speed limit (m/s; NaN unknown) of the lane under the path point nearest arc length s:
+    the garage's current lane."""
+    return scene.lane_speed[jnp.maximum(lane[jnp.argmin(jnp.abs(path_s - s))], 0)]
+
+
+def idm_proposals(paths, path_s, valid, path_light, ego: dynamics.EgoState, targets, fc: Forecast):
+    """IDM proposals along each of P paths [P, W, 3] (arc lengths [P, W], valid [W], light [P, W])
+    at each of the target speeds [V] (m/s), from the ego's rear axle projected on the path at its
+    speed: rear-axle poses [P * V, PLAN_STEPS + 1, 3], path-major (proposal = path * V + speed)."""
+    P, V = paths.shape[0], targets.shape[0]
     rear = jnp.stack([ego.x, ego.y])
     s0 = jax.vmap(lambda p, s: geometry.project_on_path(rear, p[:, :2], s, valid)[0])(paths, path_s)
-    limit = scene.lane_speed[jnp.maximum(lane[jnp.argmin(jnp.abs(path_s[0] - s0[0]))], 0)]
-    limit = jnp.where(jnp.isfinite(limit) & (limit > 0), limit, FALLBACK_SPEED)
-    targets = limit * jnp.asarray(SPEED_FRACTIONS, paths.dtype)
-    lat = jnp.repeat(jnp.arange(3), 5)
-    lon = jnp.tile(jnp.arange(5), 3)
-    projected = jax.vmap(lambda p, s: project_forecast(p, s, valid, fc))(paths, path_s)  # [3, F, K]
+    projected = jax.vmap(lambda p, s: project_forecast(p, s, valid, fc))(paths, path_s)  # [P, F, K]
+    lat = jnp.repeat(jnp.arange(P), V)
+    lon = jnp.tile(jnp.arange(V), P)
     progress = jax.vmap(
         lambda li, vt: unroll_idm(
             paths[li],
             path_s[li],
             valid,
-            path_light,
+            path_light[li],
             s0[li],
             ego.velocity,
             vt,
@@ -395,28 +414,37 @@ def pdm_closed(scene: Scene, view: View) -> Trajectory:
             PLAN_STEPS,
             projected=(projected[0][li], projected[1][li]),
         )
-    )(lat, targets[lon])  # [15, 81]
-    poses = jax.vmap(lambda li, s: geometry.interpolate_path(paths[li], path_s[li], valid, s))(
+    )(lat, targets[lon])  # [P * V, 81]
+    return jax.vmap(lambda li, s: geometry.interpolate_path(paths[li], path_s[li], valid, s))(
         lat, progress
     )
-    states = simulate_proposals(ego, poses[:, : PROPOSAL_STEPS + 1])
-    centreline = (paths[0], path_s[0], valid)
-    scores = score_proposals(scene, states, fc, centreline)
+
+
+def brake_or(
+    ego: dynamics.EgoState, scores: ProposalScores, poses: jax.Array, max_speed: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(plan [PLAN_STEPS + 1, 3], best proposal, braking): the best-scored proposal's poses (ties:
+    the lowest index), or the emergency brake when it collides at fault within BRAKE_TIME at an ego
+    speed of at most `max_speed`."""
     best = jnp.argmax(scores.score)
-    brake = (scores.collision_step[best] * DT <= BRAKE_TIME) & (
-        jnp.abs(ego.velocity) <= BRAKE_MAX_SPEED
-    )
-    out = jnp.where(brake, emergency_brake(ego), poses[best])
-    return Trajectory(out, jnp.asarray(PLAN_STEPS + 1))
+    brake = (scores.collision_step[best] * DT <= BRAKE_TIME) & (jnp.abs(ego.velocity) <= max_speed)
+    return jnp.where(brake, emergency_brake(ego), poses[best]), best, brake
 
 
-__all__ = [
-    "emergency_brake",
-    "forecast",
-    "np",
-    "pdm_closed",
-    "proposal_paths",
-    "score_proposals",
-    "simulate_proposals",
-    "unroll_idm",
-]
+def pdm_closed(scene: Scene, view: View) -> Trajectory:
+    """PDM-Closed: 15 IDM proposals along the centreline and its +-1 m offsets, simulated and
+    scored; the best one's 8 s path (its IDM continued to 8 s), or the emergency brake."""
+    ego = view.ego
+    paths, path_s, valid, lane = proposal_paths(scene, ego)
+    light = jnp.broadcast_to(red_lights(scene, view.t, lane), path_s.shape)
+    fc = forecast(nearest(view.agents, ego.centre()[:2]), PLAN_STEPS)
+    rear = jnp.stack([ego.x, ego.y])
+    s_rear, _ = geometry.project_on_path(rear, paths[0, :, :2], path_s[0], valid)
+    limit = lane_limit_at(scene, path_s[0], lane, s_rear)
+    limit = jnp.where(jnp.isfinite(limit) & (limit > 0), limit, FALLBACK_SPEED)
+    targets = limit * jnp.asarray(SPEED_FRACTIONS, paths.dtype)
+    poses = idm_proposals(paths, path_s, valid, light, ego, targets, fc)  # [15, 81, 3]
+    states = simulate_proposals(ego, poses[:, : PROPOSAL_STEPS + 1])
+    scores = score_proposals(scene, states, fc, (paths[0], path_s[0], valid))
+    plan, _, _ = brake_or(ego, scores, poses, BRAKE_MAX_SPEED)
+    return Trajectory(plan, jnp.asarray(PLAN_STEPS + 1))

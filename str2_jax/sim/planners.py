@@ -22,19 +22,14 @@ IDM_PLANNER_STEP = 0.5  # s: the devkit's IDMPlanner plans 16 samples 0.5 s apar
 IDM_PLANNER_RADIUS = 40.0  # m: obstacles it considers
 
 
-def _rear_axle(centre: jax.Array) -> jax.Array:
-    """Rear-axle poses [..., 3] of box-centre poses [..., 3]."""
-    h = centre[..., 2]
-    d = dynamics.REAR_AXLE_TO_CENTRE
-    return jnp.stack([centre[..., 0] - d * jnp.cos(h), centre[..., 1] - d * jnp.sin(h), h], -1)
-
-
 def log_replay(scene: Scene, view: View) -> Trajectory:
     """The ego's logged future from the current step, 8 s (shorter where the log ends)."""
     k = view.t + jnp.arange(PLAN_STEPS + 1)
     kk = jnp.minimum(k, scene.num_steps - 1)
     centre = jnp.concatenate([scene.ego_xy[kk], scene.ego_yaw[kk][:, None]], -1)
-    return Trajectory(_rear_axle(centre), jnp.minimum(PLAN_STEPS + 1, scene.num_steps - view.t))
+    return Trajectory(
+        dynamics.rear_axle(centre), jnp.minimum(PLAN_STEPS + 1, scene.num_steps - view.t)
+    )
 
 
 def constant_velocity(scene: Scene, view: View) -> Trajectory:
@@ -89,7 +84,7 @@ def idm_planner(scene: Scene, view: View) -> Trajectory:
     t_fine = jnp.arange(PLAN_STEPS + 1) * DT
     s_fine = jnp.interp(t_fine, jnp.arange(n_coarse + 1) * IDM_PLANNER_STEP, s_coarse)
     poses = geometry.interpolate_path(path, path_s, valid, s_fine)
-    return Trajectory(_rear_axle(poses), jnp.asarray(PLAN_STEPS + 1))
+    return Trajectory(dynamics.rear_axle(poses), jnp.asarray(PLAN_STEPS + 1))
 
 
 def _pdm_closed(scene: Scene, view: View) -> Trajectory:

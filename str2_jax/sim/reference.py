@@ -840,7 +840,7 @@ def _savgol(x, window, order, deriv=0):
     return savgol_filter(x, window, order, deriv=deriv, delta=DT)
 
 
-def pdm_comfort(states: list[Ego]) -> float:
+def pdm_comfort(states: list[Ego], factor: float = 1.0) -> float:
     """The garage's ego_is_comfortable over a proposal (the stored acceleration, not the centre's;
     lon / lat acceleration smoothed over the whole proposal, the jerks of the 8-window smoothed
     signals over the whole proposal, yaw rate and acceleration over 5)."""
@@ -858,15 +858,22 @@ def pdm_comfort(states: list[Ego]) -> float:
         "yaw_rate": r8(_savgol(unwrapped, 5, 2, 1)),
         "yaw_acceleration": r8(_savgol(unwrapped, 5, 3, 2)),
     }
-    ok = all(((x > COMFORT_BOUNDS[k][0]) & (x < COMFORT_BOUNDS[k][1])).all()
+    ok = all(((x > factor * COMFORT_BOUNDS[k][0]) & (x < factor * COMFORT_BOUNDS[k][1])).all()
              for k, x in signals.items())  # fmt: skip
     return 1.0 if ok else 0.0
 
 
-def pdm_score(w: World, proposals: list[list[Ego]], fc: PdmForecast, centreline: Path) -> dict:
+PDM_RULES = {"weights": PDM_WEIGHTS, "comfort_factor": 1.0, "clip_progress": True, "speed_limit": None}
+
+
+def pdm_score(
+    w: World, proposals: list[list[Ego]], fc: PdmForecast, centreline: Path, rules: dict = PDM_RULES
+) -> dict:
     """The PDM scorer over simulated proposals: multipliers (at-fault collision 0 with an agent,
-    0.5 with an object only; a corner off all lanes 0; the run against the route 2 m / 6 m) times
-    (5 progress + 5 TTC + 2 comfort) / 12. JAX: drivable by lane polygons alone (the garage: the
+    0.5 with an object only; a corner off all lanes 0; the run against the route 2 m / 6 m; with
+    a `rules["speed_limit"]` (m/s), every speed within it) times (5 progress + 5 TTC + 2 comfort)
+    / 12 (`rules["weights"]`; progress clipped at 0 with `rules["clip_progress"]`, the comfort
+    bounds scaled by `rules["comfort_factor"]`). JAX: drivable by lane polygons alone (the garage: the
     drivable-area map layers); the collisions are not remembered across planning steps; the road
     users at step n are the forecast of the even step n - n % 2."""
     P = len(proposals)
@@ -931,8 +938,12 @@ def pdm_score(w: World, proposals: list[list[Ego]], fc: PdmForecast, centreline:
             worst = max(worst, run)
         direction = 1.0 if worst < 2.0 else (0.5 if worst < 6.0 else 0.0)
         mult = collision * drivable * direction
+        limit = rules["speed_limit"]
+        if limit is not None and not all(v <= limit for v in speed):
+            mult = 0.0
         s, _ = centreline.project(centres[[0, -1], :2])
-        raws.append(max(float(s[1] - s[0]), 0.0) * mult)
+        progress = float(s[1] - s[0])
+        raws.append((max(progress, 0.0) if rules["clip_progress"] else progress) * mult)
         mults.append(mult)
 
         # TTC: the ego moved f DT ahead at its speed against the road users at step n + f (even)
@@ -962,7 +973,8 @@ def pdm_score(w: World, proposals: list[list[Ego]], fc: PdmForecast, centreline:
                 if not seen[i] and q:
                     fail[i] = True
                 seen[i] = True
-        per.append((collision_step, 0.0 if any(fail) else 1.0, pdm_comfort(states)))
+        comfort = pdm_comfort(states, rules["comfort_factor"])
+        per.append((collision_step, 0.0 if any(fail) else 1.0, comfort))
 
     best = max(raws)
     for p in range(P):
@@ -971,11 +983,10 @@ def pdm_score(w: World, proposals: list[list[Ego]], fc: PdmForecast, centreline:
         else:
             progress = 1.0 if mults[p] > 0 else 0.0
         step, ttc, comfort = per[p]
+        weights = rules["weights"]
         weighted = (
-            PDM_WEIGHTS["progress"] * progress
-            + PDM_WEIGHTS["ttc"] * ttc
-            + PDM_WEIGHTS["comfort"] * comfort
-        ) / sum(PDM_WEIGHTS.values())
+            weights["progress"] * progress + weights["ttc"] * ttc + weights["comfort"] * comfort
+        ) / sum(weights.values())
         out["score"].append(mults[p] * weighted)
         out["multiplier"].append(mults[p])
         out["progress"].append(raws[p])
@@ -1036,6 +1047,99 @@ def plan_pdm_closed(w: World, t: int, ego: Ego, boxes: Boxes, detail: dict | Non
     return pdm_emergency_brake(ego) if brake else poses[best]
 
 
+# ---------------------------------------------------------------------- STR2's planner
+STR2_OFFSETS = (0.0, -1.0, 1.0)  # m to the left of each model pose
+STR2_INIT_STABLE = 8  # planning steps that return the model's trajectory
+STR2_RULES = {
+    "weights": {"progress": 5.0, "ttc": 5.0, "comfort": 10.0},
+    "comfort_factor": 0.7,
+    "clip_progress": False,
+    "speed_limit": None,  # set per step: the current lane's limit (inf: none known)
+}
+NEAR_LANES_RADIUS = 80.0  # JAX: the lanes a model path's red lights are looked up in
+
+
+def str2_model_poses(ego: Ego, prediction: np.ndarray) -> np.ndarray:
+    """The model's trajectory as 81 rear-axle world poses: the ego now, then the prediction's
+    [80, 3] box-centre poses, given in the frame of the ego's box centre."""
+    cx, cy, ch = ego.centre()
+    out = [(ego.x, ego.y, ego.heading)]
+    for px, py, pyaw in np.asarray(prediction, np.float64):
+        x = cx + math.cos(ch) * px - math.sin(ch) * py
+        y = cy + math.sin(ch) * px + math.cos(ch) * py
+        out.append(rear_axle(x, y, ch + pyaw))
+    return np.array(out)
+
+
+def _red_under(w: World, t: int, ego: Ego, xy: np.ndarray) -> list[int]:
+    """RED for each point [n, 2] inside a lane whose light is red at t, else NO_LIGHT (JAX: lanes
+    whose baseline passes within NEAR_LANES_RADIUS of the ego's rear axle)."""
+    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
+    rear = shapely.Point(ego.x, ego.y)
+    red = [
+        k
+        for k in range(w.L)
+        if row[k] == TrafficLight.RED and w.baselines[k].distance(rear) < NEAR_LANES_RADIUS
+    ]
+    hit = np.zeros(len(xy), bool)
+    for k in red:
+        hit |= shapely.contains_xy(w.polygons[k], xy[:, 0], xy[:, 1])
+    return [TrafficLight.RED if h else NO_LIGHT for h in hit]
+
+
+def plan_str2(
+    w: World, t: int, ego: Ego, boxes: Boxes, prediction: np.ndarray, iteration: int,
+    use_candidates: bool = True, detail: dict | None = None,
+) -> np.ndarray:  # fmt: skip
+    """STR2's closed-loop planner (`sim.str2_planner`): the route centreline x 5 IDM speeds, the
+    model's path and its -1 / +1 m offsets along each pose's normal x 5 speeds, and the model's
+    trajectory; each simulated 4 s and scored (comfort weight 10, bounds x 0.7, progress not clipped,
+    a speed-limit multiplier); the emergency brake at any speed when the best (the first of equals)
+    collides at fault within 2 s, else the model's trajectory in the first 8 planning steps or when
+    it is best, else the best IDM proposal's 81 poses."""
+    model = str2_model_poses(ego, prediction)
+    if not use_candidates:
+        return model
+    paths, lane = pdm_paths(w, ego)
+    centre = paths[0]
+    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
+    c_lights = [int(row[k]) if k >= 0 else NO_LIGHT for k in lane]
+    c_lights = [x if x == TrafficLight.RED else NO_LIGHT for x in c_lights]
+    cx, cy, _ = ego.centre()
+    fc = pdm_forecast(boxes, cx, cy, PLAN_POSES - 1)
+    rear = np.array([[ego.x, ego.y]])
+    s_rear = float(centre.project(rear)[0][0])
+    limit = w.lane_speed[max(int(lane[int(np.argmin(np.abs(centre.s - s_rear)))]), 0)]
+    known = bool(np.isfinite(limit) and limit > 0)
+    target = limit if known else PDM_FALLBACK_SPEED
+    groups = [(centre, c_lights)]
+    for off in STR2_OFFSETS:
+        xy = np.array([[p[0] - off * math.sin(p[2]), p[1] + off * math.cos(p[2])] for p in model])
+        arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+        path = HeadedPath(xy, arc, model[:, 2])
+        groups.append((path, _red_under(w, t, ego, xy)))
+    poses = []
+    for path, lights in groups:
+        s0 = float(path.project(rear)[0][0])
+        stops, cache = stops_on(path, lights), {}
+        for frac in PDM_FRACTIONS:
+            prog = pdm_unroll(path, stops, s0, ego.velocity, target * frac, fc, cache)
+            poses.append(np.array([path.pose(q) for q in prog]))
+    poses.append(model)
+    proposals = [pdm_simulate(ego, p[: PDM_PROPOSAL_STEPS + 1]) for p in poses]
+    rules = dict(STR2_RULES, speed_limit=limit if known else np.inf)
+    scores = pdm_score(w, proposals, fc, centre, rules)
+    best = int(np.argmax(scores["score"]))
+    brake = scores["collision_step"][best] * DT <= PDM_BRAKE_TIME
+    if detail is not None:
+        detail.update(scores, best=best, poses=poses, braking=brake)
+    if brake:
+        return pdm_emergency_brake(ego)
+    if iteration < STR2_INIT_STABLE or best == len(poses) - 1:
+        return model
+    return poses[best]
+
+
 def plan(w: World, planner: str, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
     if planner == "log_replay":
         return plan_log_replay(w, t)
@@ -1049,19 +1153,32 @@ def plan(w: World, planner: str, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- the loop
-def rollout(scenario: Scenario, planner: str, reactive: bool, sequential: bool = True) -> dict:
+def rollout(
+    scenario: Scenario, planner: str, reactive: bool, sequential: bool = True, predict=None
+) -> dict:
     """The closed loop, step by step: record the sample, plan, the ego tracks the plan, the IDM
     agents (reactive) react to the ego as it was, the time advances. The history [S = horizon - 1]
-    (the scored samples: the scenario's last iteration is never one)."""
+    (the scored samples: the scenario's last iteration is never one). `str2` and `str2_raw` take
+    `predict` (a batch of samples -> predictions [B, 80, 3]), called on one sample a step, drawn
+    from the simulated history (`sim.history`, shared with the JAX loop)."""
+    from str2_jax.sim.history import History
+
     w = World(scenario)
     ego, ag, t = initial_ego(w), init_agents(w), START
+    history = History(scenario, START + w.S + 1) if planner.startswith("str2") else None
     rows = []
     for i in range(w.S):
         boxes = observe(w, t, ag, reactive)
         rows.append((ego, boxes))
         if i == w.S - 1:
             break
-        poses = plan(w, planner, t, ego, boxes)
+        if history is not None:
+            history.record(t, ego.centre(), ego.velocity, (EGO_LENGTH, EGO_WIDTH), boxes)
+            sample = history.sample(t)
+            prediction = np.asarray(predict({k: v[None] for k, v in sample.items()}))[0]
+            poses = plan_str2(w, t, ego, boxes, prediction, i, planner == "str2")
+        else:
+            poses = plan(w, planner, t, ego, boxes)
         accel, rate = track(ego, poses)
         new_ego = propagate(ego, accel, rate)
         if reactive:
