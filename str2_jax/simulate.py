@@ -287,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     if learned:
         from str2_jax.sim import str2_loop
 
+        cli.quiet_logs()
         try:
             predict, extra["model"] = str2_loop.checkpoint_predictor(config, a.checkpoint)
         except SystemExit as e:

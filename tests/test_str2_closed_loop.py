@@ -35,6 +35,8 @@ from str2_jax.sim.str2_planner import (
 from str2_jax.sim.world import PLAN_STEPS, View
 
 SECONDS = 1.5  # the reference comparison's horizon: 14 planning steps, past the first 8
+_plan = jax.jit(str2_plan, static_argnames="use_candidates")
+_candidates = jax.jit(candidates)
 
 
 def ctrv(batch: dict[str, np.ndarray]) -> np.ndarray:
@@ -115,7 +117,7 @@ def test_the_21_candidates_have_their_paths_offsets_and_speeds():
     scene, view = _view(_offset_road())
     poses = model_poses(view.ego, _straight(view))  # along y = 0.5, the ego's line
     fc = pdm.forecast(pdm.nearest(view.agents, view.ego.centre()[:2]), PLAN_STEPS)
-    every, _centreline, limit = candidates(scene, view, poses, fc)
+    every, _centreline, limit = _candidates(scene, view, poses, fc)
     every = np.asarray(every)
     assert every.shape == (21, PLAN_STEPS + 1, 3)
     assert float(limit) == pytest.approx(10.0)
@@ -160,22 +162,14 @@ def test_candidates_vmapped_equal_a_loop_over_them():
     scene, view = _view(road(ego_speed=8.0, others=[vehicle]))
     poses = model_poses(view.ego, _straight(view, 0.8))
     fc = pdm.forecast(pdm.nearest(view.agents, view.ego.centre()[:2]), PLAN_STEPS)
-    every, centreline, limit = candidates(scene, view, poses, fc)
+    every, centreline, limit = _candidates(scene, view, poses, fc)
     ref = every[:, : pdm.PROPOSAL_STEPS + 1]
-    states = pdm.simulate_proposals(view.ego, ref)
-    scores = pdm.score_proposals(scene, states, fc, centreline, STR2_RULES, limit)
-    one = [
-        pdm.score_proposals(
-            scene,
-            pdm.simulate_proposals(view.ego, ref[i : i + 1]),
-            fc,
-            centreline,
-            STR2_RULES,
-            limit,
-        )
-        for i in range(len(ref))
-    ]
-    one_states = [pdm.simulate_proposals(view.ego, ref[i : i + 1]) for i in range(len(ref))]
+    simulate = jax.jit(pdm.simulate_proposals)
+    score = jax.jit(pdm.score_proposals, static_argnums=4)
+    states = simulate(view.ego, ref)
+    scores = score(scene, states, fc, centreline, STR2_RULES, limit)
+    one_states = [simulate(view.ego, ref[i : i + 1]) for i in range(len(ref))]
+    one = [score(scene, st, fc, centreline, STR2_RULES, limit) for st in one_states]
     for field in dynamics.EgoState._fields:
         looped = np.concatenate([np.asarray(getattr(s, field)) for s in one_states])
         np.testing.assert_allclose(
@@ -207,7 +201,7 @@ def test_the_emergency_brake_fires_at_any_speed_before_the_first_steps_rule():
     # braking at 3 m/s^2 needs 10.7 m
     vehicle = dict(x=16.0 + 9.0, y=0.0, vx=0.0, type=AgentType.VEHICLE)
     scene, view = _view(road(ego_speed=8.0, others=[vehicle]))
-    plan, choice = str2_plan(scene, view, _straight(view), jnp.asarray(0))
+    plan, choice = _plan(scene, view, _straight(view), jnp.asarray(0))
     assert bool(choice.braking) and not bool(choice.model_output)
     np.testing.assert_allclose(plan.poses, pdm.emergency_brake(view.ego), atol=1e-6)
     # PDM-Closed's rule (at most 5 m/s) would not brake at 8 m/s
@@ -219,14 +213,14 @@ def test_the_model_output_for_the_first_8_steps_then_the_best_candidate():
     pred = _straight(view, 6.0)  # 6 m to the left: off the road, which no candidate of it survives
     want_model = np.asarray(model_poses(view.ego, pred))
     for iteration in (0, 7):
-        plan, choice = str2_plan(scene, view, pred, jnp.asarray(iteration))
+        plan, choice = _plan(scene, view, pred, jnp.asarray(iteration))
         assert bool(choice.model_output) and not bool(choice.braking)
         np.testing.assert_array_equal(plan.poses, want_model)
-    plan, choice = str2_plan(scene, view, pred, jnp.asarray(8))
+    plan, choice = _plan(scene, view, pred, jnp.asarray(8))
     best = int(choice.best)
     assert best < 5, best  # a centreline candidate (the lowest of equals)
     assert not bool(choice.model_output)
-    every, _, _ = candidates(
+    every, _, _ = _candidates(
         scene,
         view,
         jnp.asarray(want_model),
@@ -234,7 +228,7 @@ def test_the_model_output_for_the_first_8_steps_then_the_best_candidate():
     )
     np.testing.assert_allclose(plan.poses, every[best], atol=1e-6)
     # the ablation: the model's trajectory, always
-    raw, _raw_choice = str2_plan(scene, view, pred, jnp.asarray(8), use_candidates=False)
+    raw, _raw_choice = _plan(scene, view, pred, jnp.asarray(8), use_candidates=False)
     np.testing.assert_array_equal(raw.poses, want_model)
 
 

@@ -34,3 +34,14 @@ run synthetic cache/synthetic-n200-s0 val log_replay pdm_closed
 run synthetic cache/synthetic-n200-s0 val log_replay constant_velocity --no-baselines
 run synthetic4 cache/synthetic-n200-s0 val idm pdm_closed --limit 4
 run synthetic4 cache/synthetic-n200-s0 val idm constant_velocity --limit 4 --no-baselines
+# STR2 in closed loop (issue 15): the retrained ladder-2 CKS model with its 21 candidates (str2) and
+# alone (str2_raw)
+MODEL=(--config configs/ladder.py:ladder-2 --checkpoint results/ladder2_cks)
+run synthetic cache/synthetic-n200-s0 val log_replay str2_raw --no-baselines "${MODEL[@]}"
+run av2 cache/av2-fixtures all log_replay str2_raw --no-baselines "${MODEL[@]}"
+run nuscenes cache/nuscenes-fixtures all log_replay str2_raw --no-baselines "${MODEL[@]}"
+run av2 cache/av2-fixtures all log_replay str2 --no-baselines "${MODEL[@]}"
+run nuscenes cache/nuscenes-fixtures all log_replay str2 --no-baselines "${MODEL[@]}"
+run synthetic4 cache/synthetic-n200-s0 val idm str2_raw --limit 4 --no-baselines "${MODEL[@]}"
+run synthetic4 cache/synthetic-n200-s0 val idm str2 --limit 4 --no-baselines "${MODEL[@]}"
+run synthetic cache/synthetic-n200-s0 val log_replay str2 --no-baselines "${MODEL[@]}"
