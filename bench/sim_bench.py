@@ -1,8 +1,14 @@
 """Closed-loop simulation throughput: scenario-steps/s and agent-steps/s for each planner x agents
 mode x batch size, compilation timed apart, on synthetic scenarios made in the run.
 
-    python bench/sim_bench.py [--planners log_replay idm pdm_closed] [--agents log_replay idm]
-                              [--batch 1 8] [--steps 149] [--out sim_bench.json]
+    python bench/sim_bench.py [--planners log_replay idm pdm_closed str2 str2_raw]
+                              [--agents log_replay idm] [--batch 1 8] [--steps 149]
+                              [--config configs/ladder.py:ladder-2 --checkpoint results/ladder2_cks]
+                              [--out sim_bench.json]
+
+`str2` and `str2_raw` (STR2's planner around a model, and the model alone) run the host loop of
+`sim.str2_loop` with the checkpoint's `generate`, and add the seconds per stage (raster on the host;
+model, candidates and world on the device).
 
 On one GPU (a prepared command that fits in 5 minutes):
 
@@ -17,47 +23,54 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from machine import describe
 
+from str2_jax import simulate
+from str2_jax.data.raster import RasterConfig, prepare_map
 from str2_jax.data.sources import synthetic
-from str2_jax.sim import metrics, planners, world
-from str2_jax.sim.scene import scene_arrays, stack
+from str2_jax.sim import metrics
+from str2_jax.sim.scene import scene_arrays
 
 NUPLAN_DEVKIT_SCENARIO_STEPS_PER_S = 40.0
 
 
 def scenes_for(batch: int, bucket_name: str = "small"):
-    """`batch` synthetic scenes of one bucket (seeds from 0, cycled if fewer fit)."""
+    """`batch` synthetic scenarios of one bucket, with their scenes and buckets (seeds from 0,
+    cycled if fewer than 16 fit)."""
     out, seed = [], 0
     while len(out) < min(batch, 16):
-        scene, bucket = scene_arrays(synthetic.generate(seed))
+        scenario = synthetic.generate(seed)
+        scene, bucket = scene_arrays(scenario)
         seed += 1
         if bucket.name == bucket_name:
-            out.append(scene)
-    return stack([out[i % len(out)] for i in range(batch)])
+            out.append((scenario, scene, bucket))
+    return [out[i % len(out)] for i in range(batch)]
 
 
-def measure(planner: str, reactive: bool, batch: int, steps: int) -> dict:
-    arrays = jax.tree.map(jnp.asarray, scenes_for(batch))
-
-    def one(scene):
-        samples = world.rollout(scene, planners.PLANNERS[planner], reactive, steps=steps)
-        return metrics.score(scene, samples).cls, samples.agents.valid.sum()
-
-    t = time.perf_counter()
-    run = jax.jit(jax.vmap(one)).lower(arrays).compile()
-    compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    cls, agents = jax.block_until_ready(run(arrays))
-    run_s = time.perf_counter() - t
+def measure(planner: str, reactive: bool, batch: int, steps: int, predict=None) -> dict:
+    """One (planner, agents, batch) row: `simulate.simulate` (or `simulate_learned` for a planner
+    around a model) on `batch` scenes, one batch."""
+    scenarios, scenes, buckets = zip(*scenes_for(batch), strict=True)
+    stages = {}
+    if planner in simulate.LEARNED:
+        plans = [prepare_map(s, RasterConfig()) for s in scenarios]
+        table, times, _, _ = simulate.simulate_learned(
+            scenes, buckets, scenarios, plans, predict, planner == "str2", reactive, batch,
+            steps=steps,
+        )  # fmt: skip
+        stages = {k: round(v, 3) for k, v in times.report().items()}
+        compile_s = stages["compile_s"]
+        run_s = sum(stages[k] for k in ("world_s", "raster_s", "model_s", "candidates_s"))
+    else:
+        table, compile_s, run_s, _ = simulate.simulate(
+            scenes, buckets, planner, reactive, batch, steps=steps
+        )
     scenario_steps = batch * steps
     return {
         "planner": planner,
@@ -67,9 +80,9 @@ def measure(planner: str, reactive: bool, batch: int, steps: int) -> dict:
         "compile_s": round(compile_s, 2),
         "run_s": round(run_s, 3),
         "scenario_steps_per_s": round(scenario_steps / run_s, 1),
-        "agent_steps_per_s": round(float(np.sum(agents)) / run_s, 1),
         "x_nuplan_devkit": round(scenario_steps / run_s / NUPLAN_DEVKIT_SCENARIO_STEPS_PER_S, 2),
-        "mean_cls": round(float(np.mean(cls)), 4),
+        "mean_cls": round(float(np.mean(table["cls"])), 4),
+        **({"stage_seconds": stages} if stages else {}),
     }
 
 
@@ -79,23 +92,36 @@ def main() -> None:
     p.add_argument("--agents", nargs="+", default=["log_replay", "idm"])
     p.add_argument("--batch", nargs="+", type=int, default=[1, 8])
     p.add_argument("--steps", type=int, default=149)
+    p.add_argument("--config", default="configs/ladder.py:ladder-2", help="str2: the run config")
+    p.add_argument("--checkpoint", default="results/ladder2_cks", help="str2: the checkpoint")
     p.add_argument("--out")
     a = p.parse_args()
     if a.steps < metrics.MIN_SAMPLES:
         p.error(f"--steps must be at least {metrics.MIN_SAMPLES} (the comfort filters' window)")
     dev = jax.devices()[0]
     print(describe(f"jax {jax.__version__} on {dev.platform} ({getattr(dev, 'device_kind', '')})"))
+    predict = None
+    if set(a.planners) & set(simulate.LEARNED):
+        from str2_jax.sim import str2_loop
+
+        predict, _ = str2_loop.checkpoint_predictor(simulate.run_config(a.config, []), a.checkpoint)
     rows = []
     print(f"{'planner':>18s} {'agents':>10s} {'batch':>5s} {'compile s':>9s} {'scen-steps/s':>12s}"
-          f" {'agent-steps/s':>13s} {'x devkit':>8s}")  # fmt: skip
+          f" {'x devkit':>8s}  stages (s)")  # fmt: skip
     for planner in a.planners:
         for agents in a.agents:
             for batch in a.batch:
-                r = measure(planner, agents == "idm", batch, a.steps)
+                r = measure(planner, agents == "idm", batch, a.steps, predict)
                 rows.append(r)
+                st = r.get("stage_seconds", {})
+                split = " ".join(
+                    f"{k[:-2]} {st[k]:.1f}"
+                    for k in ("raster_s", "model_s", "candidates_s", "world_s")
+                    if k in st
+                )
                 print(f"{planner:>18s} {agents:>10s} {batch:>5d} {r['compile_s']:>9.1f} "
-                      f"{r['scenario_steps_per_s']:>12.1f} {r['agent_steps_per_s']:>13.0f} "
-                      f"{r['x_nuplan_devkit']:>8.2f}", flush=True)  # fmt: skip
+                      f"{r['scenario_steps_per_s']:>12.1f} {r['x_nuplan_devkit']:>8.2f}  {split}",
+                      flush=True)  # fmt: skip
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"device": str(dev), "rows": rows}, indent=1) + "\n")

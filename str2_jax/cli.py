@@ -22,9 +22,10 @@ def quiet_logs() -> None:
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)
-    handler = logging.get_absl_handler()
-    if not any(isinstance(f, _DropNotes) for f in handler.filters):
-        handler.addFilter(_DropNotes())
+    # absl's handler (under absl.app) and the "absl" logger itself (a CLI without absl.app)
+    for target in (logging.get_absl_handler(), logging_std.getLogger("absl")):
+        if not any(isinstance(f, _DropNotes) for f in target.filters):
+            target.addFilter(_DropNotes())
 
 
 EXIT_BAD_INPUT = 2

@@ -83,7 +83,7 @@ def test_the_history_view_of_the_log_is_the_logged_sample():
         boxes = jax.tree.map(np.asarray, world.log_boxes(scene, jnp.asarray(t)))
         speed = float(np.hypot(a.vx[e, t], a.vy[e, t]))
         centre = (a.x[e, t], a.y[e, t], a.yaw[e, t])
-        h.record(t, centre, speed, (a.length[e, t], a.width[e, t]), boxes)
+        h.record(t, centre, speed, boxes, (a.length[e, t], a.width[e, t]))
     got, want = h.sample(START + 13), make_sample(scenario, START + 13)
     np.testing.assert_allclose(got["ego_past"], want["ego_past"], atol=1e-5)
     for k in ("raster_high", "raster_low"):

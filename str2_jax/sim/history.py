@@ -8,9 +8,10 @@ IDM agents with the open-loop objects) overwrite the log at the steps the simula
 frame's differences reach back) and an empty 8 s future: `make_sample` on it at `view_t0(t)` gives
 the training sample's `ego_past` and rasters, as if the simulated history had been logged. The map, route and traffic lights are the log's.
 
-Frames: world, box centres, as in `Scenario`. The simulated ego is drawn with the simulator's box
-(the Pacifica's), its velocity along its heading at the rear-axle speed. Numpy only (the JAX loop
-and the numpy reference both record into it).
+Frames: world, box centres, as in `Scenario`. The simulated ego keeps the log's box at START (what
+the model was trained on; nuPlan's logs hold the Pacifica the simulator drives, other sources other
+cars), its velocity along its heading at the rear-axle speed. Numpy only (the JAX loop and the numpy
+reference both record into it).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from str2_jax.data.raster import PAST_STEPS, PreparedMap, Rasterizer
 from str2_jax.data.sample import SampleConfig, make_sample
 from str2_jax.data.scenario import DT, FUTURE_STEPS, Scenario, TrafficLights
+from str2_jax.sim.scene import START
 
 PAST = max(PAST_STEPS)  # the frames' history (2 s)
 DIFFERENCE = 2  # steps before the oldest frame that its acceleration and yaw rate difference from
@@ -44,11 +46,15 @@ class History:
             [states, np.repeat(states[-1:], T - len(states), 0)]
         )  # a finished log keeps its last light states
 
-    def record(self, t: int, ego_centre, ego_speed: float, ego_size, agents) -> None:
+    def record(self, t: int, ego_centre, ego_speed: float, agents, ego_size=None) -> None:
         """Overwrites step t with the simulated ego (its box centre x, y, heading; its speed along
-        the heading, m/s; its box length, width) and the observed road users (a `Boxes` of numpy
-        arrays [A_bucket] in the Scene's slot order: xy, yaw, velocity, length, width, valid)."""
+        the heading, m/s) and the observed road users (a `Boxes` of numpy arrays [A_bucket] in the
+        Scene's slot order: xy, yaw, velocity, length, width, valid). `ego_size`: (length, width) m,
+        the log's box at START if not given."""
         a, e = self.arrays, self.scenario.agents.ego
+        if ego_size is None:
+            log = self.scenario.agents
+            ego_size = (log.length[e, START], log.width[e, START])
         x, y, h = (float(v) for v in ego_centre)
         v = float(ego_speed)
         ego_row = (x, y, h, v * np.cos(h), v * np.sin(h), ego_size[0], ego_size[1], True)

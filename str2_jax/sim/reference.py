@@ -1173,7 +1173,7 @@ def rollout(
         if i == w.S - 1:
             break
         if history is not None:
-            history.record(t, ego.centre(), ego.velocity, (EGO_LENGTH, EGO_WIDTH), boxes)
+            history.record(t, ego.centre(), ego.velocity, boxes)
             sample = history.sample(t)
             prediction = np.asarray(predict({k: v[None] for k, v in sample.items()}))[0]
             poses = plan_str2(w, t, ego, boxes, prediction, i, planner == "str2")

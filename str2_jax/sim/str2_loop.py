@@ -30,13 +30,12 @@ import numpy as np
 from str2_jax.data.raster import PreparedMap, Rasterizer
 from str2_jax.data.sample import SampleConfig
 from str2_jax.data.scenario import Scenario
-from str2_jax.sim import dynamics, world
+from str2_jax.sim import world
 from str2_jax.sim.history import History
 from str2_jax.sim.scene import SIM_STEPS, START, Scene
 from str2_jax.sim.str2_planner import Str2Choice, str2_plan
 from str2_jax.sim.world import PLAN_STEPS
 
-EGO_BOX = (dynamics.EGO_LENGTH, dynamics.EGO_WIDTH)
 #: host batch of samples (make_sample's dicts stacked) -> predictions [B, 80, 3] (the target's frame)
 Predict = Callable[[dict[str, np.ndarray]], np.ndarray]
 
@@ -143,7 +142,7 @@ def rollout(
             )
             for b in range(B):
                 one = jax.tree.map(lambda x, b=b: x[b], agents)
-                histories[b].record(t, centre[b], speed[b], EGO_BOX, one)
+                histories[b].record(t, centre[b], speed[b], one)
             rows = list(pool.map(lambda b, t=t: sample(b, t), range(B)))
             batch = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
             times.raster += time.perf_counter() - start
