@@ -184,13 +184,14 @@ def agents_step(
         return idm_step(st.progress[i], st.velocity[i], v_target, gap, v_lead, p, dt)
 
     if sequential:
+        # the active agents in slot order (nuPlan's): the loop runs over them alone, as the others'
+        # turns change nothing
+        order = jnp.argsort(~state.active, stable=True)
 
-        def body(i, carry):
+        def body(j, carry):
             st, obstacles = carry
+            i = order[j]
             prog, vel = move(st, i, obstacles)
-            keep = st.active[i]
-            prog = jnp.where(keep, prog, st.progress[i])
-            vel = jnp.where(keep, vel, st.velocity[i])
             st = st._replace(
                 progress=st.progress.at[i].set(prog), velocity=st.velocity.at[i].set(vel)
             )
@@ -205,7 +206,8 @@ def agents_step(
             )
             return st, obstacles
 
-        new, _ = jax.lax.fori_loop(0, A, body, (state, obstacles_of(state)))
+        count = state.active.sum()
+        new, _ = jax.lax.fori_loop(0, count, body, (state, obstacles_of(state)))
     else:
         obstacles = obstacles_of(state)
         prog, vel = jax.vmap(lambda i: move(state, i, obstacles))(jnp.arange(A))
