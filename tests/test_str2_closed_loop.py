@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -291,3 +295,55 @@ def test_the_loop_with_a_stub_model_equals_the_reference(planner, reactive):
                 # both branches ran: the model's trajectory (first 8 steps) and a candidate's
                 model = np.asarray(choice.model_output)[0, :S]
                 assert model[:8].all() and not model[8:].all(), model
+
+
+# ---------------------------------------------------------------------- the CLI
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = ["--config", str(ROOT / "configs/ladder.py") + ":ladder-2",
+         "--checkpoint", str(ROOT / "results/ladder2_cks")]  # fmt: skip
+
+
+def test_simulate_cli_runs_str2_from_a_checkpoint_with_its_stage_times(tmp_path, capsys):
+    from str2_jax import simulate
+
+    cache = tmp_path / "cache"
+    subprocess.run(
+        [sys.executable, "-m", "str2_jax.data.cache", "--source", "synthetic", "--num-scenarios", "2",
+         "--seed", "0", "--output", str(cache), "--no-progress", "--shards", "1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    out = tmp_path / "cls.json"
+    args = [
+        "--cache",
+        str(cache),
+        "--split",
+        "all",
+        "--limit",
+        "1",
+        "--steps",
+        "15",
+        "--out",
+        str(out),
+    ]
+    assert simulate.main([*args, "--planner", "str2", "--no-baselines", *MODEL]) == 0
+    report = json.loads(out.read_text())
+    assert report["planner"] == "str2" and report["model"]["step"] == 2000
+    assert report["per_scenario"][0]["num_samples"] == 15
+    stages = report["stage_seconds"]
+    assert stages["steps"] == 15 and all(stages[f"{k}_s"] > 0 for k in ("raster", "model", "world"))
+    branches = report["branches"]
+    assert branches["steps"] == 15 and branches["model_output"] >= 8  # the first 8 steps at least
+    assert branches["model_output"] + branches["candidate"] + branches["emergency_brake"] == 15
+    assert "seconds per stage" in capsys.readouterr().out
+    # bad input: one line, exit 2, nothing written
+    out.unlink()
+    bad = {
+        "no checkpoint": [*args, "--planner", "str2", "--config", MODEL[1]],
+        "a model for idm": [*args, "--planner", "idm", *MODEL],
+        "an unknown key": [*args, "--planner", "str2_raw", *MODEL, "--config.model.nope=1"],
+    }
+    for what, argv in bad.items():
+        assert simulate.main(argv) == 2, what
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:"), (what, err)
+        assert not out.exists(), what

@@ -45,3 +45,12 @@ run nuscenes cache/nuscenes-fixtures all log_replay str2 --no-baselines "${MODEL
 run synthetic4 cache/synthetic-n200-s0 val idm str2_raw --limit 4 --no-baselines "${MODEL[@]}"
 run synthetic4 cache/synthetic-n200-s0 val idm str2 --limit 4 --no-baselines "${MODEL[@]}"
 run synthetic cache/synthetic-n200-s0 val log_replay str2 --no-baselines "${MODEL[@]}"
+# R-CLS on the real fixtures (the sequential IDM update loops over the active agents alone since issue 15)
+run av2 cache/av2-fixtures all idm pdm_closed
+run nuscenes cache/nuscenes-fixtures all idm pdm_closed
+run av2 cache/av2-fixtures all idm constant_velocity --no-baselines
+run nuscenes cache/nuscenes-fixtures all idm constant_velocity --no-baselines
+run av2 cache/av2-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
+run nuscenes cache/nuscenes-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
+run av2 cache/av2-fixtures all idm str2 --no-baselines "${MODEL[@]}"
+run nuscenes cache/nuscenes-fixtures all idm str2 --no-baselines "${MODEL[@]}"
