@@ -176,7 +176,9 @@ def load_checkpoint(config, path: str | Path) -> Loaded:
     except checkpoint.CheckpointMismatch as e:
         raise SystemExit(f"error: the checkpoint does not match the config: {e}") from e
     except checkpoint.CheckpointUnreadable as e:
-        raise SystemExit(f"error: {e}; evaluate another with --checkpoint {ckpt_dir}/<step>") from None
+        raise SystemExit(
+            f"error: {e}; evaluate another with --checkpoint {ckpt_dir}/<step>"
+        ) from None
     return Loaded(model, params, mesh, ckpt_dir, step)
 
 

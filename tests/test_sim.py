@@ -12,7 +12,7 @@ from scipy.signal import savgol_filter
 from str2_jax.data.scenario import AgentType, TrafficLight
 from str2_jax.sim import dynamics, metrics, planners, world
 from str2_jax.sim.scene import scene_arrays
-from tests.helpers.sim_world import history, road, to_device
+from tests.helpers.sim_world import history, road, synthetic_cache, to_device
 
 score = jax.jit(metrics.score)
 
@@ -346,19 +346,12 @@ def test_pdm_closed_plans_and_scores_on_a_free_road():
 # ---------------------------------------------------------------------- the CLI
 def test_simulate_cli_reports_scores_per_scenario_and_a_video(tmp_path, capsys):
     import json
-    import subprocess
-    import sys
 
     import pyarrow.parquet as pq
 
     from str2_jax import simulate
 
-    cache = tmp_path / "cache"
-    subprocess.run(
-        [sys.executable, "-m", "str2_jax.data.cache", "--source", "synthetic", "--num-scenarios", "3",
-         "--seed", "0", "--output", str(cache), "--no-progress", "--shards", "1"],
-        check=True, capture_output=True,
-    )  # fmt: skip
+    cache = synthetic_cache(tmp_path / "cache", 3)
     out = tmp_path / "cls.json"
     code = simulate.main(
         ["--cache", str(cache), "--split", "all", "--planner", "constant_velocity", "--limit", "2",

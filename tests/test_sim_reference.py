@@ -9,7 +9,6 @@ REACTIVE_SECONDS of each scenario (the sequential IDM update is the costly part 
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
@@ -17,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import AV2_FORECASTING
+from helpers.sim_world import truncate
 
 from str2_jax.data.scenario import DT, Scenario
 from str2_jax.data.sources import av2, synthetic
@@ -45,26 +45,13 @@ AGENT_FIELDS = {  # history key: (Boxes field, tolerance)
 }
 
 
-def _truncate(scenario: Scenario, steps: int) -> Scenario:
-    """The scenario's first `steps` log steps."""
-    a, tl = scenario.agents, scenario.traffic_lights
-    fields = ("x", "y", "yaw", "vx", "vy", "length", "width", "valid")
-    cut = {f: getattr(a, f)[:, :steps] for f in fields}
-    return dataclasses.replace(
-        scenario,
-        timestamps=scenario.timestamps[:steps],
-        agents=dataclasses.replace(a, **cut),
-        traffic_lights=dataclasses.replace(tl, states=tl.states[:steps]),
-    )
-
-
 @functools.cache
 def _scenarios(reactive: bool) -> tuple[Scenario, ...]:
     full = tuple(synthetic.generate(s) for s in SEEDS[reactive]) + (av2.read(AV2_FORECASTING),)
     if not reactive:
         return full
     steps = START + round(REACTIVE_SECONDS / DT) + 1
-    return tuple(_truncate(s, steps) for s in full)
+    return tuple(truncate(s, steps) for s in full)
 
 
 @functools.cache
@@ -112,7 +99,7 @@ def test_rollout_and_score_match_reference(planner, reactive):
 def _pdm_scenarios() -> tuple[Scenario, ...]:
     steps = START + round(PDM_SECONDS / DT) + 1
     full = tuple(synthetic.generate(s) for s in PDM_SEEDS) + (av2.read(AV2_FORECASTING),)
-    return tuple(_truncate(s, steps) for s in full)
+    return tuple(truncate(s, steps) for s in full)
 
 
 @pytest.mark.parametrize("reactive", [False, True], ids=["log_agents", "idm_agents"])

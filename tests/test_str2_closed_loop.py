@@ -12,8 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -21,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import AV2_FORECASTING
-from helpers.sim_world import road, to_device
+from helpers.sim_world import road, synthetic_cache, to_device, truncate
 
 from str2_jax.data.sample import make_sample
 from str2_jax.data.scenario import DT, AgentType, Scenario
@@ -237,21 +235,10 @@ def test_the_model_output_for_the_first_8_steps_then_the_best_candidate():
 
 
 # ---------------------------------------------------------------------- the loop against the reference
-def _truncate(scenario: Scenario, steps: int) -> Scenario:
-    a, tl = scenario.agents, scenario.traffic_lights
-    fields = ("x", "y", "yaw", "vx", "vy", "length", "width", "valid")
-    return dataclasses.replace(
-        scenario,
-        timestamps=scenario.timestamps[:steps],
-        agents=dataclasses.replace(a, **{f: getattr(a, f)[:, :steps] for f in fields}),
-        traffic_lights=dataclasses.replace(tl, states=tl.states[:steps]),
-    )
-
-
 @functools.cache
 def _loop_scenarios() -> tuple[Scenario, ...]:
     steps = START + round(SECONDS / DT) + 1
-    return tuple(_truncate(s, steps) for s in (synthetic.generate(7), av2.read(AV2_FORECASTING)))
+    return tuple(truncate(s, steps) for s in (synthetic.generate(7), av2.read(AV2_FORECASTING)))
 
 
 @pytest.mark.parametrize(
@@ -306,12 +293,7 @@ MODEL = ["--config", str(ROOT / "configs/ladder.py") + ":ladder-2",
 def test_simulate_cli_runs_str2_from_a_checkpoint_with_its_stage_times(tmp_path, capsys):
     from str2_jax import simulate
 
-    cache = tmp_path / "cache"
-    subprocess.run(
-        [sys.executable, "-m", "str2_jax.data.cache", "--source", "synthetic", "--num-scenarios", "2",
-         "--seed", "0", "--output", str(cache), "--no-progress", "--shards", "1"],
-        check=True, capture_output=True,
-    )  # fmt: skip
+    cache = synthetic_cache(tmp_path / "cache", 2)
     out = tmp_path / "cls.json"
     args = [
         "--cache",

@@ -863,7 +863,12 @@ def pdm_comfort(states: list[Ego], factor: float = 1.0) -> float:
     return 1.0 if ok else 0.0
 
 
-PDM_RULES = {"weights": PDM_WEIGHTS, "comfort_factor": 1.0, "clip_progress": True, "speed_limit": None}
+PDM_RULES = {
+    "weights": PDM_WEIGHTS,
+    "comfort_factor": 1.0,
+    "clip_progress": True,
+    "speed_limit": None,
+}
 
 
 def pdm_score(
@@ -1012,16 +1017,20 @@ def pdm_emergency_brake(ego: Ego) -> np.ndarray:
     return np.array(out)
 
 
+def red_lights(w: World, t: int, lane) -> list[int]:
+    """The lights at t of the lanes under a path's points, red only (the garage stops at red alone)."""
+    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
+    lights = [int(row[k]) if k >= 0 else NO_LIGHT for k in lane]
+    return [x if x == TrafficLight.RED else NO_LIGHT for x in lights]
+
+
 def plan_pdm_closed(w: World, t: int, ego: Ego, boxes: Boxes, detail: dict | None = None):
     """PDM-Closed (`sim.pdm.pdm_closed`): 15 IDM proposals (3 paths x 5 target speeds), each
     simulated with the tracker and bicycle for 4 s and scored; the best one's 81 poses (its IDM
     continued to 8 s; ties: the lowest proposal), or the emergency brake when it collides at fault
     within 2 s at an ego speed of at most 5 m/s. `detail`, if given, receives the scores."""
     paths, lane = pdm_paths(w, ego)
-    # red lights only (the garage); the lights at t
-    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
-    lights = [int(row[k]) if k >= 0 else NO_LIGHT for k in lane]
-    lights = [x if x == TrafficLight.RED else NO_LIGHT for x in lights]
+    lights = red_lights(w, t, lane)
     cx, cy, _ = ego.centre()
     fc = pdm_forecast(boxes, cx, cy, PLAN_POSES - 1)
     rear = np.array([[ego.x, ego.y]])
@@ -1102,9 +1111,7 @@ def plan_str2(
         return model
     paths, lane = pdm_paths(w, ego)
     centre = paths[0]
-    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
-    c_lights = [int(row[k]) if k >= 0 else NO_LIGHT for k in lane]
-    c_lights = [x if x == TrafficLight.RED else NO_LIGHT for x in c_lights]
+    c_lights = red_lights(w, t, lane)
     cx, cy, _ = ego.centre()
     fc = pdm_forecast(boxes, cx, cy, PLAN_POSES - 1)
     rear = np.array([[ego.x, ego.y]])

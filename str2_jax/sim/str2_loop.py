@@ -62,6 +62,8 @@ class StepTimes:
         out["host_s"] = self.raster  # on the host; the rest waits on the device
         out["device_s"] = total - self.raster
         out["steps"] = self.steps
+        for k in ("world", "raster", "model", "candidates"):  # per loop step (a batch of scenes)
+            out[f"{k}_ms_per_step"] = 1e3 * getattr(self, k) / max(self.steps, 1)
         return out
 
 

@@ -136,6 +136,34 @@ def history(
     return Sample(ego=ego, agents=agents_out, plan=plan)
 
 
+def truncate(scenario: Scenario, steps: int) -> Scenario:
+    """The scenario's first `steps` log steps."""
+    import dataclasses
+
+    a, tl = scenario.agents, scenario.traffic_lights
+    fields = ("x", "y", "yaw", "vx", "vy", "length", "width", "valid")
+    return dataclasses.replace(
+        scenario,
+        timestamps=scenario.timestamps[:steps],
+        agents=dataclasses.replace(a, **{f: getattr(a, f)[:, :steps] for f in fields}),
+        traffic_lights=dataclasses.replace(tl, states=tl.states[:steps]),
+    )
+
+
+def synthetic_cache(directory, scenarios: int):
+    """A one-shard synthetic cache of `scenarios` scenarios (seed 0) built by the cache CLI."""
+    import subprocess
+    import sys
+
+    subprocess.run(
+        [sys.executable, "-m", "str2_jax.data.cache", "--source", "synthetic",
+         "--num-scenarios", str(scenarios), "--seed", "0", "--output", str(directory),
+         "--no-progress", "--shards", "1"],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    return directory
+
+
 def to_device(tree):
     import jax
 
