@@ -307,7 +307,9 @@ def test_simulate_cli_runs_str2_from_a_checkpoint_with_its_stage_times(tmp_path,
         "--out",
         str(out),
     ]
-    assert simulate.main([*args, "--planner", "str2", "--no-baselines", *MODEL]) == 0
+    video = ["--video", str(tmp_path / "video"), "--video-limit", "1"]
+    assert simulate.main([*args, "--planner", "str2", "--no-baselines", *MODEL, *video]) == 0
+    assert len(list((tmp_path / "video").glob("*.gif"))) == 1  # of the 15 steps run
     report = json.loads(out.read_text())
     assert report["planner"] == "str2" and report["model"]["step"] == 2000
     assert report["per_scenario"][0]["num_samples"] == 15

@@ -27,7 +27,7 @@ def write_video(scenario: Scenario, scene: Scene, samples, path: Path, every: in
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     m = scenario.map
-    n = int(scene.horizon) - 1
+    n = min(int(scene.horizon) - 1, samples.ego.x.shape[0])  # a shorter rollout: all its samples
     ego = samples.ego
     centre = np.stack(
         [
