@@ -4,9 +4,10 @@ cannot drift from the code. The commands run in a sandbox with `configs/`, `resu
 with these rewrites to keep them short; each keeps the command's modules, flags and paths:
 
 - `.venv/bin/python` -> this interpreter; the install commands run only their last part;
-- training: 1 step and no evaluation (evaluate runs next), any ladder size -> ladder-0;
+- training: 1 step and no evaluation (evaluate runs next), any ladder size -> ladder-0 (not for a
+  committed checkpoint under `results/`);
 - evaluate: one batch; proposals: k 8; the sweep: `--backend print`; the fit: 20 bootstrap
-  samples; the world report: 8 scenarios; simulate: 1 scenario, no baselines;
+  samples; the world report: 8 scenarios; simulate: 1 scenario, 15 steps, no baselines;
 - the placeholder inputs `path/to/argoverse2` and `path/to/scenarionet` -> the real fixtures;
   `$NUPLAN_DATA_ROOT` and `$NUPLAN_MAPS_ROOT` -> a log and a map the test makes
   (tests/helpers/nuplan_fixture.py; none of its frames is in Val14, so that cache holds none);
@@ -58,7 +59,8 @@ def rewrite(command: str, made: dict[str, str] | None = None) -> list[str] | Non
     if "pytest" in args:
         return None  # the test command itself: what is running now
     module = args[args.index("-m") + 1] if "-m" in args else ""
-    args = [re.sub(r"ladder\.py:ladder-\d", "ladder.py:ladder-0", a) for a in args]
+    if not any(a.startswith("results/") for a in args):  # a committed checkpoint keeps its size
+        args = [re.sub(r"ladder\.py:ladder-\d", "ladder.py:ladder-0", a) for a in args]
     extra = {
         "str2_jax.train": [
             "--config.steps=1",
@@ -68,7 +70,7 @@ def rewrite(command: str, made: dict[str, str] | None = None) -> list[str] | Non
         "str2_jax.evaluate": ["--batches", "1"],
         "str2_jax.scaling.sweep": ["--backend", "print"],
         "str2_jax.scaling.fit": ["--bootstrap", "20", "--quiet"],
-        "str2_jax.simulate": ["--limit", "1", "--no-baselines"],
+        "str2_jax.simulate": ["--limit", "1", "--no-baselines", "--steps", "15"],
     }.get(module, [])
     if module in ("str2_jax.train", "str2_jax.evaluate"):
         extra += ["--config.data.synthetic_scenarios=200"]
