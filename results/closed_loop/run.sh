@@ -54,3 +54,8 @@ run av2 cache/av2-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
 run nuscenes cache/nuscenes-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
 run av2 cache/av2-fixtures all idm str2 --no-baselines "${MODEL[@]}"
 run nuscenes cache/nuscenes-fixtures all idm str2 --no-baselines "${MODEL[@]}"
+# R-CLS on the whole synthetic validation split
+run synthetic cache/synthetic-n200-s0 val idm constant_velocity --no-baselines
+run synthetic cache/synthetic-n200-s0 val idm str2_raw --no-baselines "${MODEL[@]}"
+run synthetic cache/synthetic-n200-s0 val idm str2 --no-baselines "${MODEL[@]}"
+run synthetic cache/synthetic-n200-s0 val idm pdm_closed

@@ -13,6 +13,7 @@ ROWS = [
     ("synthetic val (22)", "synthetic", "log_replay", "NR-CLS"),
     ("Argoverse 2 fixtures (2)", "av2", "log_replay", "NR-CLS"),
     ("nuScenes fixtures (2)", "nuscenes", "log_replay", "NR-CLS"),
+    ("synthetic val (22)", "synthetic", "idm", "R-CLS"),
     ("synthetic val, first 4", "synthetic4", "idm", "R-CLS"),
     ("Argoverse 2 fixtures (2)", "av2", "idm", "R-CLS"),
     ("nuScenes fixtures (2)", "nuscenes", "idm", "R-CLS"),
