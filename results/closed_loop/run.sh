@@ -57,5 +57,5 @@ run nuscenes cache/nuscenes-fixtures all idm str2 --no-baselines "${MODEL[@]}"
 # R-CLS on the whole synthetic validation split
 run synthetic cache/synthetic-n200-s0 val idm constant_velocity --no-baselines
 run synthetic cache/synthetic-n200-s0 val idm str2_raw --no-baselines "${MODEL[@]}"
-run synthetic cache/synthetic-n200-s0 val idm str2 --no-baselines "${MODEL[@]}"
-run synthetic cache/synthetic-n200-s0 val idm pdm_closed
+run synthetic cache/synthetic-n200-s0 val idm str2 "${MODEL[@]}"
+run synthetic cache/synthetic-n200-s0 val idm pdm_closed --no-baselines
