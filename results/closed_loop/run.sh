@@ -3,9 +3,8 @@
 # validation split and on the real fixtures. Not comparable with nuPlan's Val14 (other scenarios,
 # other maps, and the deviations the README lists). Resumable: a finished report is kept.
 #   bash results/closed_loop/run.sh
-# R-CLS runs on the first 4 synthetic validation scenarios only, and not on the real fixtures: their
-# maps fall in the medium and large buckets (256 / 1024 agent slots), where the sequential IDM update
-# projects every road user onto every agent's lane path each step (README, "Closed loop").
+# R-CLS: on the first 4 synthetic validation scenarios (the baselines' first runs), on the real
+# fixtures, and on the whole synthetic validation split (last, the costliest).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=.venv/bin/python
