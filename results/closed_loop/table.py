@@ -1,6 +1,6 @@
 """The README's closed-loop table from the reports in this folder (missing runs print as -).
 
-    .venv/bin/python results/closed_loop/table.py
+.venv/bin/python results/closed_loop/table.py
 """
 
 from __future__ import annotations

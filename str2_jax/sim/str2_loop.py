@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -113,8 +114,6 @@ def rollout(
     """The closed loop of a batch of stacked scenes [B] (their scenarios and raster plans, in order):
     samples [B, S, ...] as `world.rollout`'s, the planner's choices [B, S] and the stage times.
     `threads`: raster threads (0: one per scene, at most the host's cores)."""
-    import os
-
     B = len(scenarios)
     histories = [History(s, START + steps + 1, p) for s, p in zip(scenarios, prepared, strict=True)]
     local = threading.local()
