@@ -7,7 +7,8 @@ with these rewrites to keep them short; each keeps the command's modules, flags 
 - training: 1 step and no evaluation (evaluate runs next), any ladder size -> ladder-0 (not for a
   committed checkpoint under `results/`);
 - evaluate: one batch; proposals: k 8; the sweep: `--backend print`; the fit: 20 bootstrap
-  samples; the world report: 8 scenarios; simulate: 1 scenario, 15 steps, no baselines;
+  samples; the world report: 8 scenarios; simulate: 1 scenario, 15 steps, no baselines, and
+  `--planner str2` as `str2_raw` (its candidates compile for long; tests/test_str2_closed_loop.py runs them);
 - the placeholder inputs `path/to/argoverse2` and `path/to/scenarionet` -> the real fixtures;
   `$NUPLAN_DATA_ROOT` and `$NUPLAN_MAPS_ROOT` -> a log and a map the test makes
   (tests/helpers/nuplan_fixture.py; none of its frames is in Val14, so that cache holds none);
@@ -74,6 +75,8 @@ def rewrite(command: str, made: dict[str, str] | None = None) -> list[str] | Non
     }.get(module, [])
     if module in ("str2_jax.train", "str2_jax.evaluate"):
         extra += ["--config.data.synthetic_scenarios=200"]
+    if module == "str2_jax.simulate" and "str2" in args:
+        args[args.index("str2")] = "str2_raw"  # the same loop; the candidates are tested elsewhere
     if module == "str2_jax.proposals":
         args[args.index("--k") + 1] = "8"
     if module == "str2_jax.data.sources.synthetic":

@@ -36,8 +36,9 @@ from str2_jax.sim.str2_planner import (
 )
 from str2_jax.sim.world import PLAN_STEPS, View
 
-SECONDS = 1.5  # the reference comparison's horizon: 14 planning steps, past the first 8
+SECONDS = 1.5  # the reference runs: 15 samples (the comfort window), 7 past the first 8 steps
 _plan = jax.jit(str2_plan, static_argnames="use_candidates")
+MULTIPLIERS = ("no_collisions", "drivable_area", "driving_direction", "making_progress")
 _candidates = jax.jit(candidates)
 
 
@@ -242,46 +243,51 @@ def _loop_scenarios() -> tuple[Scenario, ...]:
 
 
 @pytest.mark.parametrize(
-    "planner,reactive",
-    [("str2", False), ("str2", True), ("str2_raw", False)],
-    ids=["str2-log_agents", "str2-idm_agents", "str2_raw-log_agents"],
+    "planner,modes",
+    [("str2", (False, True)), ("str2_raw", (False,))],
+    ids=["str2-log_and_idm_agents", "str2_raw-log_agents"],
 )
-def test_the_loop_with_a_stub_model_equals_the_reference(planner, reactive):
+def test_the_loop_with_a_stub_model_equals_the_reference(planner, modes):
+    for reactive in modes:  # in one process: the modes share the x64 planner's compilation
+        _loop_equals_reference(planner, reactive)
+
+
+def _loop_equals_reference(planner: str, reactive: bool) -> None:
     scenarios = _loop_scenarios()
-    with jax.enable_x64(True):
-        for scenario in scenarios:
-            scene = scene_arrays(scenario)[0]
-            S = int(scene.horizon) - 1
-            arrays = jax.tree.map(jnp.asarray, stack([scene]))
-            samples, choice, _ = str2_loop.rollout(
-                arrays, [scenario], [None], ctrv, reactive, planner == "str2", steps=S
-            )
-            got = jax.tree.map(np.asarray, jax.jit(jax.vmap(metrics.score))(arrays, samples))
-            history = reference.rollout(scenario, planner, reactive, predict=ctrv)
-            want = reference.score(scenario, history)
-            where = f"{planner}, reactive={reactive}, {scenario.metadata.scenario_id}"
-            for key in reference.EGO_FIELDS:
-                diff = np.asarray(getattr(samples.ego, key))[0, :S] - history[key]
-                if key == "heading":
-                    diff = reference.principal_value(diff)
-                np.testing.assert_allclose(diff, 0.0, atol=1e-5, err_msg=f"{where}: ego {key}")
-            got = {k: float(v[0]) for k, v in got._asdict().items()}
-            for key in (
-                "no_collisions",
-                "drivable_area",
-                "driving_direction",
-                "making_progress",
-                "ttc",
-                "comfort",
-            ):
-                assert got[key] == want[key], f"{where}: {key} {got[key]} != reference {want[key]}"
-            for key in ("progress", "speed_limit"):
-                assert got[key] == pytest.approx(want[key], abs=1e-4), f"{where}: {key}"
-            assert got["cls"] == pytest.approx(want["cls"], abs=1e-6), f"{where}: cls"
-            if planner == "str2":
-                # both branches ran: the model's trajectory (first 8 steps) and a candidate's
-                model = np.asarray(choice.model_output)[0, :S]
-                assert model[:8].all() and not model[8:].all(), model
+    scenes, buckets = zip(*(scene_arrays(s) for s in scenarios), strict=True)
+    assert len({b.name for b in buckets}) == 1 and len({int(s.horizon) for s in scenes}) == 1
+    S = int(scenes[0].horizon) - 1
+    with jax.enable_x64(True):  # one batch of both scenes, as the CLI runs them
+        arrays = jax.tree.map(jnp.asarray, stack(list(scenes)))
+        samples, choice, _ = str2_loop.rollout(
+            arrays,
+            list(scenarios),
+            [None] * len(scenes),
+            ctrv,
+            reactive,
+            planner == "str2",
+            steps=S,
+        )
+        scores = jax.tree.map(np.asarray, jax.jit(jax.vmap(metrics.score))(arrays, samples))
+    for b, scenario in enumerate(scenarios):
+        history = reference.rollout(scenario, planner, reactive, predict=ctrv)
+        want = reference.score(scenario, history)
+        where = f"{planner}, reactive={reactive}, {scenario.metadata.scenario_id}"
+        for key in reference.EGO_FIELDS:
+            diff = np.asarray(getattr(samples.ego, key))[b, :S] - history[key]
+            if key == "heading":
+                diff = reference.principal_value(diff)
+            np.testing.assert_allclose(diff, 0.0, atol=1e-5, err_msg=f"{where}: ego {key}")
+        got = {k: float(v[b]) for k, v in scores._asdict().items()}
+        for key in MULTIPLIERS + ("ttc", "comfort"):
+            assert got[key] == want[key], f"{where}: {key} {got[key]} != reference {want[key]}"
+        for key in ("progress", "speed_limit"):
+            assert got[key] == pytest.approx(want[key], abs=1e-4), f"{where}: {key}"
+        assert got["cls"] == pytest.approx(want["cls"], abs=1e-6), f"{where}: cls"
+        if planner == "str2":
+            # both branches ran: the model's trajectory (first 8 steps) and a candidate's
+            model = np.asarray(choice.model_output)[b, :S]
+            assert model[:8].all() and not model[8:].all(), model
 
 
 # ---------------------------------------------------------------------- the CLI
@@ -290,7 +296,9 @@ MODEL = ["--config", str(ROOT / "configs/ladder.py") + ":ladder-2",
          "--checkpoint", str(ROOT / "results/ladder2_cks")]  # fmt: skip
 
 
-def test_simulate_cli_runs_str2_from_a_checkpoint_with_its_stage_times(tmp_path, capsys):
+def test_simulate_cli_runs_a_checkpoint_with_its_stage_times(tmp_path, capsys):
+    """str2_raw: the loop of str2 but for the candidates (their compilation is the costly part, and
+    the tests above run them)."""
     from str2_jax import simulate
 
     cache = synthetic_cache(tmp_path / "cache", 2)
@@ -308,16 +316,15 @@ def test_simulate_cli_runs_str2_from_a_checkpoint_with_its_stage_times(tmp_path,
         str(out),
     ]
     video = ["--video", str(tmp_path / "video"), "--video-limit", "1"]
-    assert simulate.main([*args, "--planner", "str2", "--no-baselines", *MODEL, *video]) == 0
+    assert simulate.main([*args, "--planner", "str2_raw", "--no-baselines", *MODEL, *video]) == 0
     assert len(list((tmp_path / "video").glob("*.gif"))) == 1  # of the 15 steps run
     report = json.loads(out.read_text())
-    assert report["planner"] == "str2" and report["model"]["step"] == 2000
+    assert report["planner"] == "str2_raw" and report["model"]["step"] == 2000
     assert report["per_scenario"][0]["num_samples"] == 15
     stages = report["stage_seconds"]
     assert stages["steps"] == 15 and all(stages[f"{k}_s"] > 0 for k in ("raster", "model", "world"))
     branches = report["branches"]
-    assert branches["steps"] == 15 and branches["model_output"] >= 8  # the first 8 steps at least
-    assert branches["model_output"] + branches["candidate"] + branches["emergency_brake"] == 15
+    assert branches == {"model_output": 15, "candidate": 0, "emergency_brake": 0, "steps": 15}
     assert "seconds per stage" in capsys.readouterr().out
     # bad input: one line, exit 2, nothing written
     out.unlink()
