@@ -357,16 +357,20 @@ def track(ego: Ego, poses: np.ndarray) -> tuple[float, float]:
     dt = DISCRETIZATION_TIME
     times_s = np.arange(len(poses)) * 100000 / 1e6
     velocity, curvature = velocity_curvature_profiles(poses)
-    ref = poses[0]
-    ex, ey, hr = ego.x - ref[0], ego.y - ref[1], ref[2]
-    lateral = -ex * np.sin(hr) + ey * np.cos(hr)
-    heading_error = principal_value(ego.heading - hr)
-    v0 = ego.velocity
-    x_lat = np.array([lateral, heading_error, ego.steering_angle], dtype=np.float64)
     t0 = 0.0
     v_ref = float(np.interp(t0 + TRACKING_HORIZON * dt, times_s[:-1], velocity))
     k_ref = np.interp([t0 + x * dt for x in range(TRACKING_HORIZON)], times_s[:-1], curvature)
+    return _lqr_commands(ego, poses[0], v_ref, k_ref)
 
+
+def _lqr_commands(ego: Ego, ref_pose, v_ref: float, k_ref) -> tuple[float, float]:
+    """The LQR's (acceleration, steering rate) against a reference pose, the reference speed at the
+    horizon and the TRACKING_HORIZON reference curvatures (the devkit's one-shot terminal LQR)."""
+    dt = DISCRETIZATION_TIME
+    ex, ey, hr = ego.x - ref_pose[0], ego.y - ref_pose[1], ref_pose[2]
+    lateral = -ex * math.sin(hr) + ey * math.cos(hr)
+    heading_error = principal_value(ego.heading - hr)
+    v0 = ego.velocity
     if v_ref <= STOPPING_VELOCITY and v0 <= STOPPING_VELOCITY:
         return -STOPPING_GAIN * (v0 - v_ref), 0.0
     accel = _one_step_lqr(
@@ -379,19 +383,18 @@ def track(ego: Ego, poses: np.ndarray) -> tuple[float, float]:
         np.zeros(1),
     )
     accel = float(np.asarray(accel).reshape(-1)[0])
-    v_lin = (v0 + np.insert(np.cumsum(np.ones(TRACKING_HORIZON) * accel * dt), 0, 0.0))[
-        :TRACKING_HORIZON
-    ]
+    v_lin = v0 + np.r_[0.0, np.cumsum(np.full(TRACKING_HORIZON - 1, accel * dt))]
     A, B, g = np.eye(3), np.zeros((3, 1)), np.zeros(3)
     b = np.zeros((3, 1))
     b[2] = dt
-    for v, k in zip(v_lin, k_ref, strict=True):
+    for v, kappa in zip(v_lin, k_ref, strict=True):
         phi = np.eye(3)
         phi[0, 1] = v * dt
         phi[1, 2] = v * dt / WHEEL_BASE
         affine = np.zeros(3)
-        affine[1] = -v * k * dt
+        affine[1] = -v * kappa * dt
         A, B, g = phi @ A, phi @ B + b, phi @ g + affine
+    x_lat = np.array([lateral, heading_error, ego.steering_angle], dtype=np.float64)
     rate = _one_step_lqr(
         x_lat, np.zeros(3), np.diag(Q_LATERAL), np.diag(R_LATERAL), A, B, g, angle_indices=(1, 2)
     )
@@ -691,41 +694,9 @@ def _commands(ego: Ego, ref_pose, velocity, curvature, k: int, last: int) -> tup
     """The LQR's commands at index k of profiles fitted once (valid to index `last`), against the
     reference pose of index k (tuplan_garage's BatchLQRTracker, stepped by index: `track` with the
     interpolation at t = k DT replaced by the indices)."""
-    dt = DISCRETIZATION_TIME
-    ex, ey, hr = ego.x - ref_pose[0], ego.y - ref_pose[1], ref_pose[2]
-    lateral = -ex * math.sin(hr) + ey * math.cos(hr)
-    heading_error = principal_value(ego.heading - hr)
-    v0 = ego.velocity
     v_ref = float(velocity[min(k + TRACKING_HORIZON, last)])
     k_ref = [float(curvature[min(k + i, last)]) for i in range(TRACKING_HORIZON)]
-    if v_ref <= STOPPING_VELOCITY and v0 <= STOPPING_VELOCITY:
-        return -STOPPING_GAIN * (v0 - v_ref), 0.0
-    accel = _one_step_lqr(
-        np.array([v0]),
-        np.array([v_ref]),
-        np.diag(Q_LONGITUDINAL),
-        np.diag(R_LONGITUDINAL),
-        np.array([1.0]),
-        np.array([TRACKING_HORIZON * dt]),
-        np.zeros(1),
-    )
-    accel = float(np.asarray(accel).reshape(-1)[0])
-    v_lin = v0 + np.r_[0.0, np.cumsum(np.full(TRACKING_HORIZON - 1, accel * dt))]
-    A, B, g = np.eye(3), np.zeros((3, 1)), np.zeros(3)
-    b = np.zeros((3, 1))
-    b[2] = dt
-    for v, kappa in zip(v_lin, k_ref, strict=True):
-        phi = np.eye(3)
-        phi[0, 1] = v * dt
-        phi[1, 2] = v * dt / WHEEL_BASE
-        affine = np.zeros(3)
-        affine[1] = -v * kappa * dt
-        A, B, g = phi @ A, phi @ B + b, phi @ g + affine
-    x_lat = np.array([lateral, heading_error, ego.steering_angle], dtype=np.float64)
-    rate = _one_step_lqr(
-        x_lat, np.zeros(3), np.diag(Q_LATERAL), np.diag(R_LATERAL), A, B, g, angle_indices=(1, 2)
-    )
-    return accel, float(np.asarray(rate).reshape(-1)[0])
+    return _lqr_commands(ego, ref_pose, v_ref, k_ref)
 
 
 class PdmForecast(NamedTuple):
