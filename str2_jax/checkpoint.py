@@ -17,6 +17,7 @@ onto another (other device count, other axis sizes).
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,6 @@ def remove_unfinished(directory: str | Path) -> list[Path]:
     """Deletes the temporary folders of saves that never completed (a kill during an async
     write leaves `<step>.orbax-checkpoint-tmp*`). orbax would try to reuse such a folder for the
     same step and fail; nothing finished is in them. Returns what was removed."""
-    import shutil
 
     d = Path(directory)
     stale = sorted(p for p in d.glob("*.orbax-checkpoint-tmp*") if p.is_dir()) if d.is_dir() else []
@@ -174,6 +174,21 @@ def save(
         ),
         force=True,
     )
+
+
+def keep_copy(mngr: ocp.CheckpointManager, step: int, folder: Path) -> Path:
+    """Waits for the save of `step` and copies it to folder/<step> (through a temporary folder and
+    a rename, so a copy that exists is whole); an existing copy is kept. Returns the copy."""
+    mngr.wait_until_finished()
+    out = Path(folder) / str(step)
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{step}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(Path(mngr.directory) / str(step), tmp)
+    tmp.rename(out)
+    return out
 
 
 def _abstract(tree):

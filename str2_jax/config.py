@@ -60,6 +60,8 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
     c.data.synthetic_scenarios = 200
     c.data.synthetic_seed = 0
     c.data.train_windows = 0  # use only the first D windows of the shuffled train split (0: all)
+    # use only the windows of the first D scenarios of the train split, nested (0: all)
+    c.data.train_scenarios = 0
     c.data.workers = 0  # grain worker processes (0: in the training process)
     c.data.augment = True  # the original's ego-pose perturbation (sample.py)
     c.data.on_error = "raise"  # or "skip" bad records
@@ -85,6 +87,9 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
     c.checkpoint = ml_collections.ConfigDict()
     c.checkpoint.every = 100  # steps (and always at the end)
     c.checkpoint.keep = 3
+    # steps whose checkpoint is also copied to <workdir>/branches/<step> and kept: the stable-phase
+    # states that a sweep's cooldown branches start from (scaling/sweep.py)
+    c.checkpoint.branch_steps = ()
     c.checkpoint.async_save = True
     # resume from this step (-1: the latest); newer checkpoints are renamed <step>.set-aside
     c.checkpoint.restore_step = -1
@@ -92,6 +97,7 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
     c.eval = ml_collections.ConfigDict()
     c.eval.every = 0  # steps (0: only at the end; -1: never)
     c.eval.batches = 8  # validation batches per evaluation (0: the whole split)
+    c.eval.generate_batches = 0  # > 0: generate (ADE, OLS) on the first ones only; the loss on all
     c.eval.batch_size = 8
     c.eval.ols_rate = "1hz"  # "1hz" (nuPlan) | "10hz" (the original code)
 
@@ -245,6 +251,12 @@ def validate(config: ml_collections.ConfigDict) -> None:
     )
     _check(config.checkpoint.every > 0, "checkpoint.every", "> 0")
     _check(config.checkpoint.keep >= 1, "checkpoint.keep", ">= 1")
+    _check(
+        all(0 < int(s) <= config.steps for s in config.checkpoint.branch_steps),
+        "checkpoint.branch_steps",
+        "steps in (0, steps]",
+    )
+    _check(config.eval.generate_batches >= 0, "eval.generate_batches", ">= 0")
     _check(config.log.every > 0, "log.every", "> 0")
     _check(config.eval.ols_rate in ("1hz", "10hz"), "eval.ols_rate", "'1hz' or '10hz'")
     _check(config.data.on_error in ("raise", "skip"), "data.on_error", "'raise' or 'skip'")
@@ -305,6 +317,7 @@ def pipeline_config(
         workers=config.data.workers,
         on_error=config.data.on_error,
         limit=config.data.train_windows if train else 0,
+        scenarios=config.data.train_scenarios if train else 0,
         # one process evaluates every window (the evaluator pads the last batch); several drop
         # the remainder so that every process feeds the same number of rows
         drop_remainder=train or process_count > 1,

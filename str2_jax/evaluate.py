@@ -52,23 +52,76 @@ def _gather_host(x: np.ndarray) -> np.ndarray:
 def evaluate_batch(
     model: str2.ModelConfig, inference: str2.ModelConfig, params, batch, proposals
 ) -> tuple[dict, dict]:
-    """(generate's outputs under `inference`, the teacher-forced loss parts under `model`) of one
-    batch, from one ViT pass: the context does not depend on the MoE strategy, the only field
-    the two configs may differ in."""
+    """(generate's outputs under `inference`, the teacher-forced loss parts under `model`, with
+    their per-sample sums) of one batch, from one ViT pass: the context does not depend on the MoE
+    strategy, the only field the two configs may differ in."""
     ctx = str2.context(model, params, batch)
     out = str2.generate(inference, params, batch, proposals=proposals, context=ctx)
-    return out, str2.loss(model, params, batch, proposals=proposals, context=ctx)[1]
+    return out, loss_parts(model, params, batch, proposals, ctx)
+
+
+def loss_parts(model: str2.ModelConfig, params, batch, proposals, context=None) -> dict:
+    """The teacher-forced loss parts of one batch, with their per-sample sums."""
+    return str2.loss(model, params, batch, proposals=proposals, context=context, per_sample=True)[1]
+
+
+SPLIT_LOSS_BOOTSTRAP = 1000  # scenario resamples for the pooled loss's standard error
+
+
+def split_loss(
+    per_sample: dict[str, np.ndarray], scenario: np.ndarray, bootstrap: int = SPLIT_LOSS_BOOTSTRAP
+) -> dict[str, Any]:
+    """The teacher-forced loss pooled over a whole split (every valid step of every window weighs
+    the same, m^2), and its standard error from a bootstrap over scenarios (windows of one scenario
+    overlap in time, so they are resampled together).
+
+    per_sample: the `str2.loss(..., per_sample=True)` sums and counts [n] of the split's windows;
+    scenario: [n] their record ids. `fit` = trajectory_xy + key_points: the quantity scaling laws
+    are fitted to (scaling/fit.py)."""
+    ids, inverse = np.unique(scenario, return_inverse=True)
+    sums = {k: np.bincount(inverse, weights=v, minlength=len(ids)) for k, v in per_sample.items()}
+
+    def pooled(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # [R, S] -> ([R], [R])
+        traj = (weights @ sums["trajectory_xy_sum"]) / np.maximum(
+            weights @ sums["trajectory_steps"], 1.0
+        )
+        kp = (weights @ sums["key_points_sum"]) / np.maximum(
+            weights @ sums["key_points_count"], 1.0
+        )
+        return traj, kp
+
+    traj, kp = pooled(np.ones((1, len(ids))))
+    rng = np.random.default_rng(0)
+    draws = rng.multinomial(len(ids), np.full(len(ids), 1.0 / len(ids)), size=bootstrap)
+    bt, bk = pooled(draws.astype(np.float64))
+    return {
+        "trajectory_xy": float(traj[0]),
+        "key_points": float(kp[0]),
+        "fit": float(traj[0] + kp[0]),
+        "fit_se": float(np.std(bt + bk, ddof=1)) if len(ids) > 1 else float("nan"),
+        "trajectory_xy_se": float(np.std(bt, ddof=1)) if len(ids) > 1 else float("nan"),
+        "scenarios": len(ids),
+        "windows": len(scenario),
+        "bootstrap": int(bootstrap),
+    }
 
 
 class Evaluator:
     """Jitted `generate` and loss for one model config on one mesh; `__call__` runs a split."""
 
     def __init__(
-        self, model: str2.ModelConfig, mesh, batch_sharding, batch_size: int, proposals=None
+        self,
+        model: str2.ModelConfig,
+        mesh,
+        batch_sharding,
+        batch_size: int,
+        proposals=None,
+        generate_batches: int = 0,
     ):
         self.model, self.mesh, self.sharding = model, mesh, batch_sharding
         self.batch_size = batch_size  # global rows per batch; a short last batch is padded
         self.proposals = proposals
+        self.generate_batches = generate_batches  # > 0: generate on the first ones only
         inference = str2.dropless_for_inference(model)
         self.generate_strategy = inference.moe_strategy
         if inference != model:
@@ -80,31 +133,46 @@ class Evaluator:
         self._batch = parallel.on_mesh(
             jax.jit(lambda p, b, props: evaluate_batch(model, inference, p, b, props)), mesh
         )
+        self._loss = parallel.on_mesh(
+            jax.jit(lambda p, b, props: loss_parts(model, p, b, props)), mesh
+        )
 
     def __call__(
         self, params, batches, ols_rate: str = "1hz", max_batches: int = 0
     ) -> dict[str, Any]:
-        """Metrics of `params` over the host batches of an iterator (at most `max_batches`, 0: all)."""
+        """Metrics of `params` over the host batches of an iterator (at most `max_batches`, 0: all).
+
+        The teacher-forced loss covers every batch: "loss" averages the batch means, "split_loss"
+        pools the windows (`split_loss`). The generated metrics cover the first
+        `generate_batches` (0: all)."""
         keep: dict[str, list] = {k: [] for k in ("pred", "target", "valid", "scenario", "ego_past")}
+        rows: dict[str, list] = {"scenario": []}
         losses: list[dict[str, float]] = []
         n = 0
         for batch in batches:
             batch, real = _pad(batch, self.batch_size)
             x = pipeline.model_inputs(batch, self.sharding)
-            out, parts = self._batch(params, x, self.proposals)
+            generating = not self.generate_batches or n < self.generate_batches
+            if generating:
+                out, parts = self._batch(params, x, self.proposals)
+            else:
+                parts = self._loss(params, x, self.proposals)
+            per_sample = parts.pop("per_sample")
             losses.append({k: float(v) for k, v in parts.items() if np.ndim(v) == 0})
             for k in ("load_max_over_uniform", "load_entropy"):  # per layer [L]
                 losses[-1].update({f"{k}/{i}": float(v) for i, v in enumerate(parts[k])})
-            keep["pred"].append(
-                np.asarray(multihost_utils.process_allgather(out["trajectory"], tiled=True))[:real]
-            )
-            for key, name in (
-                ("target", "target"),
-                ("valid", "target_valid"),
-                ("scenario", "record"),
-                ("ego_past", "ego_past"),
-            ):
-                keep[key].append(_gather_host(np.asarray(batch[name]))[:real])
+            for k, v in per_sample.items():
+                rows.setdefault(k, []).append(_gather_global(v)[:real])
+            rows["scenario"].append(_gather_host(np.asarray(batch["record"]))[:real])
+            if generating:
+                keep["pred"].append(_gather_global(out["trajectory"])[:real])
+                for key, name in (
+                    ("target", "target"),
+                    ("valid", "target_valid"),
+                    ("scenario", "record"),
+                    ("ego_past", "ego_past"),
+                ):
+                    keep[key].append(_gather_host(np.asarray(batch[name]))[:real])
             n += 1
             if max_batches and n >= max_batches:
                 break
@@ -117,15 +185,27 @@ class Evaluator:
             a["pred"], a["target"], a["valid"], a["scenario"], a["ego_past"], ols_rate
         )
         report["loss"] = {k: float(np.mean([d[k] for d in losses])) for k in losses[0]}
+        r = {k: np.concatenate(v) for k, v in rows.items()}
+        scenario = r.pop("scenario")
+        report["split_loss"] = split_loss(r, scenario)
         report["batches"] = n
+        report["generated_batches"] = len(keep["pred"])
         report["generate_moe_strategy"] = self.generate_strategy
         return report
+
+
+def _gather_global(x: jax.Array) -> np.ndarray:
+    """A global array's rows, on every process."""
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
 
 
 def summary(report: dict[str, Any]) -> dict[str, float]:
     """The flat scalars of a report worth logging (val/... keys)."""
     m, cv = report["model"], report["constant_velocity"]
     out = {f"val/loss/{k}": v for k, v in report["loss"].items()}
+    if "split_loss" in report:
+        sl = report["split_loss"]
+        out |= {"val/fit_loss": sl["fit"], "val/fit_loss_se": sl["fit_se"]}
     for k in ("ade_8s", "fde_8s", "ade_3s", "ahe_8s", "miss_rate", "ols"):
         out[f"val/{k}"] = m[k]
         out[f"val/cv_{k}"] = cv[k]

@@ -66,9 +66,13 @@ def run_config(spec: str, overrides: list[str]):
     from str2_jax import config as cfg
 
     values = flags.FlagValues()
-    config_flags.DEFINE_config_file("config", None, "run config", flag_values=values)
+    argv = ["simulate", f"--config={spec}", *overrides]
+    # ml_collections reads the overrides from sys.argv unless it is given the argv
+    config_flags.DEFINE_config_file(
+        "config", None, "run config", flag_values=values, sys_argv=argv
+    )
     try:
-        values(["simulate", f"--config={spec}", *overrides])
+        values(argv)
         config = values.config
         config.get("model_name")  # a config file's load error surfaces on first use
         cfg.validate(config)

@@ -185,7 +185,8 @@ def check_splits(config: ml_collections.ConfigDict) -> dict[str, int]:
     windows = {}
     for split in ("train", "val") if config.eval.every != -1 else ("train",):
         try:
-            windows[split] = len(WindowSource(cfg.cache_dir(config), split))
+            scenarios = config.data.train_scenarios if split == "train" else 0
+            windows[split] = len(WindowSource(cfg.cache_dir(config), split, scenarios=scenarios))
         except CacheError as e:
             hint = (
                 "; the run evaluates on it: rebuild the cache with a larger --val-fraction, "
@@ -339,7 +340,15 @@ def loop(run: Run, state, it, start: int, step_fn, writer: Writer, stop: _Stop) 
     after its step's loss and gradient norm were seen finite."""
     config, primary = run.config, run.primary
     b_sh = parallel.batch_sharding(run.mesh)
-    evaluator = Evaluator(run.model, run.mesh, b_sh, config.eval.batch_size, run.proposals)
+    evaluator = Evaluator(
+        run.model,
+        run.mesh,
+        b_sh,
+        config.eval.batch_size,
+        run.proposals,
+        generate_batches=config.eval.generate_batches,
+    )
+    branch_steps = {int(s) for s in config.checkpoint.branch_steps}
     flops = counting.flops_per_sample(run.model)["forward_backward"]
     bar = None
     if primary and config.log.progress:
@@ -417,11 +426,14 @@ def loop(run: Run, state, it, start: int, step_fn, writer: Writer, stop: _Stop) 
                 if step == start + 1:  # the first step compiled: restart the rate and the ETA
                     bar.reset(total=config.steps)
                     bar.update(step)
-            if step % config.checkpoint.every == 0 or step == config.steps or stop.signal:
+            branch = step in branch_steps
+            if step % config.checkpoint.every == 0 or step == config.steps or stop.signal or branch:
                 if not settle():  # never save a state whose step was not finite
                     return EXIT_NOT_FINITE
                 checkpoint.save(run.mngr, step, state, it.get_state(), meta(config))
                 last_saved = step
+                if branch and primary:
+                    checkpoint.keep_copy(run.mngr, step, run.workdir / "branches")
             if stop.signal:
                 break
             if config.eval.every != -1 and (

@@ -9,10 +9,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from str2_jax import config as cfg
 
 sys.path.insert(0, str(Path(__file__).parent / "helpers"))
 import faults
+from test_train import final_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -129,3 +132,69 @@ def test_a_sample_budget_and_wsd_set_every_points_steps_and_schedule():
     pts = sweep.points(c)
     assert [p.steps for p in pts] == [100, 500, 2000]
     assert not any("optimizer.schedule" in a for a in sweep.train_command(c, pts[0]))
+
+
+def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
+    """A sweep point's cooldown branch, started from its parent's kept stable-phase checkpoint,
+    ends bit for bit where an uninterrupted run of the branch's length ends (WSD: until its
+    cooldown the lr does not depend on the run's length); its results line joins the parent's
+    training curve and carries D in windows and scenarios, and the flags."""
+    from str2_jax import train
+    from str2_jax.scaling import sweep
+    from str2_jax.simulate import run_config
+
+    cache = tmp_path / "cache"
+    s = sweep.base()
+    s.directory = str(tmp_path / "sw")
+    s.train_config = str(ROOT / "configs" / "ladder.py")
+    s.sizes, s.data_sizes, s.batch_size = ("ladder-0",), (6,), 8  # 8: the suite's 8 devices
+    s.budget_samples, s.schedule, s.branches = 80, "wsd", (0.5,)  # 10 steps; a 5-step branch
+    s.warmup_fraction, s.d_unit, s.eval_points = 0.2, "scenarios", 1
+    parent, child = sweep.points(s)
+    assert (parent.steps, parent.branch_steps) == (10, (4,))  # 5 - round(0.2 x 5) = 4
+    assert (child.run_id, child.steps, child.branch_step, child.warmup) == (
+        "ladder-0_d6_s0_b5",
+        5,
+        4,
+        2,
+    )
+    cmd = sweep.train_command(s, child)
+    assert "--config.eval.every=0" in cmd and "--config.data.train_scenarios=6" in cmd
+    assert "--config.checkpoint.branch_steps=(4, )" in sweep.train_command(s, parent)
+
+    def config(p: "sweep.Point"):
+        """The train command's config, with this test's cache and quick evaluation."""
+        args = sweep.train_command(s, p)
+        return run_config(
+            args[args.index("--config") + 1],
+            [
+                *args[args.index("--workdir") + 2 :],
+                f"--config.data.cache_dir={cache}",
+                "--config.data.synthetic_scenarios=64",  # several validation scenarios
+                "--config.checkpoint.async_save=False",
+                "--config.eval.batches=0",  # the whole split: several scenarios
+                "--config.eval.generate_batches=1",
+                "--config.eval.batch_size=8",
+                "--config.log.every=1",
+            ],
+        )
+
+    runs = Path(s.directory) / "runs"
+    assert not sweep.prepare_branch(s, child)  # the parent has not run
+    assert train.train(config(parent), runs / parent.run_id) == 0
+    assert (runs / parent.run_id / "branches" / "4").is_dir()
+    assert sweep.prepare_branch(s, child)
+    assert train.train(config(child), runs / child.run_id) == 0
+    c = config(child)  # the branch's length and warm-up, from step 0
+    assert c.optimizer.warmup_steps == 2 and c.steps == 5
+    assert train.train(c, tmp_path / "alone") == 0
+    (a, step_a), (b, step_b) = final_params(runs / child.run_id), final_params(tmp_path / "alone")
+    assert step_a == step_b == 5 and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+    rec = sweep.collect(s, child, 0, "")
+    assert rec["status"] == "ok" and rec["parent"] == parent.run_id and rec["branch_step"] == 4
+    assert [x[0] for x in rec["train_curve"]] == [1, 2, 3, 4, 5]  # the parent's 1-4, its own 5
+    assert rec["d_scenarios"] == 6 and rec["d_windows"] >= 6 and rec["loss_kind"] == "fit"
+    report = json.loads((runs / child.run_id / "eval_5.json").read_text())["split_loss"]
+    assert report["scenarios"] > 1 and report["fit"] == rec["val_loss"]
+    assert rec["val_loss_se"] == report["fit_se"] > 0 and "past_drop" in rec["flags"]

@@ -106,6 +106,18 @@ class ScenarioCache:
         return state
 
 
+SCENARIO_SUBSET_SEED = 20_240_102
+
+
+def nested_scenarios(records: np.ndarray, k: int, where: str) -> np.ndarray:
+    """The first `k` of the distinct records of `records` in one fixed permutation (not the run's
+    seed): the scenario subsets of an L(D) sweep nest, each in the next larger one."""
+    distinct = np.unique(records)
+    if k > len(distinct):
+        raise CacheError(f"{where}: {k} scenarios asked, the split has {len(distinct)}")
+    return np.random.default_rng(SCENARIO_SUBSET_SEED).permutation(distinct)[:k]
+
+
 class WindowSource:
     """grain RandomAccessDataSource of sample windows: item i -> {"scenario", "t0", "record", "plan"}.
 
@@ -118,7 +130,13 @@ class WindowSource:
     default) raises the ScenarioError, naming the record and the `data.on_error=skip` way out.
     """
 
-    def __init__(self, directory: str | Path, split: str = "train", on_error: str = "raise"):
+    def __init__(
+        self,
+        directory: str | Path,
+        split: str = "train",
+        on_error: str = "raise",
+        scenarios: int = 0,
+    ):
         if split not in SPLITS:
             raise CacheError(f"unknown split {split!r}; choose from {sorted(SPLITS)}")
         if on_error not in ("raise", "skip"):
@@ -139,6 +157,10 @@ class WindowSource:
         self.split = split
         if len(self.records) == 0:
             raise CacheError(f"{directory}: the {split!r} split has no windows")
+        if scenarios:
+            keep = nested_scenarios(self.records, scenarios, f"{directory} ({split!r} split)")
+            sel = np.isin(self.records, keep)
+            self.records, self.t0 = self.records[sel], self.t0[sel]
 
     def __len__(self) -> int:
         return len(self.records)

@@ -46,6 +46,7 @@ class PipelineConfig:
     on_error: str = "raise"  # or "skip" (see WindowSource)
     drop_remainder: bool = True  # False: the last batch of a finite pass may be short
     limit: int = 0  # keep only the first `limit` windows of one fixed permutation (0: all)
+    scenarios: int = 0  # keep only the windows of `scenarios` records, nested (0: all)
     sample: SampleConfig = SampleConfig()
 
 
@@ -99,7 +100,9 @@ def make_dataset(
         import jax
 
         process_index, process_count = jax.process_index(), jax.process_count()
-    source = WindowSource(config.cache_dir, config.split, on_error=config.on_error)
+    source = WindowSource(
+        config.cache_dir, config.split, on_error=config.on_error, scenarios=config.scenarios
+    )
     ds = grain.MapDataset.source(source)
     if config.limit:
         if config.limit > len(source):

@@ -238,13 +238,17 @@ def loss(
     *,
     proposals: jax.Array | None = None,
     context: jax.Array | None = None,
+    per_sample: bool = False,
 ) -> tuple[jax.Array, dict]:
     """Total loss and its parts (each weight 1, as the original):
     trajectory = MSE of x, y (per coordinate) + mean squared wrapped yaw error, over valid steps;
     key_points = MSE of the 5 key points' x, y over the valid ones; proposal (CPKS) = soft
     cross-entropy against softmax(-ADE) with proposals farther than `proposal_mask_m` masked;
     + balance_coef x load-balancing loss (HF Mixtral's, pooled over layers) + z_coef x router z-loss.
-    A masked target step never enters a term, whatever it holds (NaN included)."""
+    A masked target step never enters a term, whatever it holds (NaN included).
+
+    `per_sample` adds metrics["per_sample"]: each row's sums and counts [B] of the trajectory and
+    key-point terms (the evaluator pools them over a split and bootstraps them over scenarios)."""
     out = apply(config, params, batch, proposals=proposals, context=context)
     target, valid = _masked_target(batch)
     w = valid.astype(jnp.float32)
@@ -279,6 +283,13 @@ def loss(
         "ade8": (jnp.linalg.norm(err[..., :2], axis=-1) * w).sum() / n,
         "total": total,
     }
+    if per_sample:
+        metrics["per_sample"] = {
+            "trajectory_xy_sum": ((err[..., :2] ** 2).mean(-1) * w).sum(-1),
+            "trajectory_steps": w.sum(-1),
+            "key_points_sum": ((kp_err**2).mean(-1) * kp_w).sum(-1),
+            "key_points_count": kp_w.sum(-1),
+        }
     return total, metrics
 
 

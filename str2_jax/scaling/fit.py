@@ -4,12 +4,23 @@
         [--plot fig.png] [--bootstrap 1000] [--with-offset] [--holdout-largest K] \\
         [--n-count nonembed|total|active] [--at-d D] [--at-n N]
 
-Points: one per finished run (`status == "ok"`). `L_N` uses the runs at the largest D of each N
-(or at `--at-d`), `L_D` the runs of the largest N (or `--at-n`), `L_ND` every run and fits both
-Kaplan's and Chinchilla's joint laws. N is the non-embedding parameter count by default (Kaplan).
-95% intervals: percentiles of a bootstrap over runs (resampled with replacement, each refitted
-from the full-data optimum). `--holdout-largest K` refits without the K largest-x points
-and reports the relative error of its predictions for them.
+Points: one per finished full-budget run (`status == "ok"`; cooldown branches only enter the
+doubling test). `L_N` uses the runs at the largest D of each N (or at `--at-d`), `L_D` the runs of
+the largest N (or `--at-n`), `L_ND` every run and fits both Kaplan's and Chinchilla's joint laws.
+N is the non-embedding parameter count by default (Kaplan); L_N also reports alpha for the total
+and the active (MoE) counts.
+
+Convergence (scaling/convergence.py): results written by the sweep carry flags, and only the
+points whose flags all pass are fitted (`--all-points` fits every point); the JSON lists every
+point with its flags. Intervals (scaling/inference.py): 95 % percentiles of a parametric bootstrap
+over the measured noise (each point's scenario-bootstrap SE, the seeds' scatter, and what the
+residuals hold beyond them); `--interval resample` resamples runs instead. For L_N and L_D:
+- `--offset auto` (the default) fits with and without an irreducible E and keeps the one of lower
+  leave-one-out error;
+- the curvature test: the 95 % interval of c in ln L = a + b ln X + c (ln X)^2 must hold 0, or
+  the report says the law bends;
+- `--holdout-largest K` (default 1, pre-registered: the largest N or D) refits without the K
+  largest-x points and checks each lands in its 90 % prediction interval.
 """
 
 from __future__ import annotations
@@ -23,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from str2_jax import cli
-from str2_jax.scaling import laws
+from str2_jax.scaling import convergence, inference, laws
 
 REQUIRED = (
     "run_id",
@@ -74,6 +85,7 @@ def load(path: str | Path) -> list[dict[str, Any]]:
 def select(runs, law_name: str, n_count: str, at_d=None, at_n=None) -> list[dict]:
     """The runs that are the points of `law_name` (see the module docstring)."""
     key = f"n_params_{n_count}"
+    runs = [r for r in runs if not r.get("parent")]  # cooldown branches are other budgets
     if law_name == "L_N":
         out = []
         for n in sorted({r[key] for r in runs}):
@@ -124,13 +136,14 @@ def fit_with_intervals(
         disable=not progress or not bootstrap,
         leave=False,
     )
-    for _ in bar:
-        idx = rng.integers(0, n, n)
-        if len(np.unique(idx)) < len(lw.params):
-            continue  # a resample with too few distinct points cannot identify the law
-        f = laws.fit(lw, logN[idx], logD[idx], logL[idx], starts=[best.theta], check=False)
-        samples.append(lw.natural(f.theta))
-        thetas.append(f.theta.tolist())
+    with laws.one_blas_thread():
+        for _ in bar:
+            idx = rng.integers(0, n, n)
+            if len(np.unique(idx)) < len(lw.params):
+                continue  # a resample with too few distinct points cannot identify the law
+            f = laws.fit(lw, logN[idx], logD[idx], logL[idx], starts=[best.theta], check=False)
+            samples.append(lw.natural(f.theta))
+            thetas.append(f.theta.tolist())
     out: dict[str, Any] = {"converged": best.converged, "theta": best.theta.tolist()}
     for k, v in lw.natural(best.theta).items():
         out[k] = v
@@ -150,27 +163,98 @@ def fit_with_intervals(
     return out
 
 
-def holdout(lw: laws.Law, logN, logD, logL, x, k: int) -> dict[str, Any]:
-    """Refit without the k largest-x points; relative error of the predictions for them."""
+def holdout(
+    lw: laws.Law, logN, logD, logL, x, k: int, rel_se=None, seed_var: float = 0.0, draws: int = 0
+) -> dict[str, Any]:
+    """Refit without the k largest-x points; relative error of the predictions for them, and (with
+    `draws`) whether each lands in its 90 % prediction interval."""
     order = np.argsort(x)
     train, test = order[:-k], order[-k:]
     f = laws.fit(lw, logN[train], logD[train], logL[train])
     pred = np.exp(lw.log_pred(f.theta, logN[test], logD[test]))
     obs = np.exp(logL[test])
     rel = np.abs(pred - obs) / obs
-    return {
+    out: dict[str, Any] = {
         "k": k,
         "predicted": pred.tolist(),
         "observed": obs.tolist(),
         "relative_error": rel.tolist(),
         "mean_relative_error": float(rel.mean()),
     }
+    if draws and len(train) > len(lw.params):
+        rel_se = np.zeros(len(logL)) if rel_se is None else rel_se
+        nm = inference.noise(
+            lw, f.theta, logN[train], logD[train], logL[train], rel_se[train], seed_var
+        )
+        thetas = inference.parametric_bootstrap(
+            lw, f.theta, logN[train], logD[train], nm["sigma"], draws
+        )
+        new_var = nm["seed_var"] + nm["fit_var"] + nm["median_rel_se"] ** 2
+        pi = inference.prediction_interval(lw, thetas, logN[test], logD[test], new_var, 0.9)
+        out["interval_90"] = pi
+        out["inside_90"] = [bool(lo <= o <= hi) for o, (lo, hi) in zip(obs, pi, strict=True)]
+    return out
+
+
+def analyse(
+    lw: laws.Law, logN, logD, logL, rel_se, seed_var: float, draws: int, seed: int = 0
+) -> dict[str, Any]:
+    """Best fit, noise model and parametric-bootstrap 95 % intervals (scaling/inference.py)."""
+    best = laws.fit(lw, logN, logD, logL)
+    out: dict[str, Any] = {"converged": best.converged, "theta": best.theta.tolist()}
+    natural = lw.natural(best.theta)
+    out.update(natural)
+    resid = lw.log_pred(best.theta, logN, logD) - logL
+    out["residual_rms"] = float(np.sqrt(np.mean(resid**2)))
+    n = len(logL)
+    if n <= len(lw.params):
+        out["bootstrap"] = 0
+        out["intervals"] = (
+            f"undefined: {n} points for {len(lw.params)} parameters (an exact fit); "
+            "the law needs more points than parameters"
+        )
+        return out
+    nm = inference.noise(lw, best.theta, logN, logD, logL, rel_se, seed_var)
+    thetas = inference.parametric_bootstrap(lw, best.theta, logN, logD, nm["sigma"], draws, seed)
+    samples = [lw.natural(t) for t in thetas]
+    for k in natural:
+        vals = np.array([smp[k] for smp in samples])
+        if np.all(np.isfinite(vals)):
+            out[f"{k}_ci"] = inference.percentile_interval(vals, 0.95)
+            out[f"{k}_ci90"] = inference.percentile_interval(vals, 0.90)
+    out["bootstrap"] = draws
+    out["interval_method"] = "parametric"
+    out["noise"] = {
+        "seed_var": nm["seed_var"],
+        "fit_var": nm["fit_var"],
+        "median_rel_se": nm["median_rel_se"],
+        "sigma": nm["sigma"].tolist(),
+    }
+    out["_thetas"] = thetas
+    return out
 
 
 def run(a: argparse.Namespace) -> dict[str, Any]:
     runs = load(a.results)
+    flags = (
+        convergence.sweep_flags(runs, getattr(a, "gamma", None))
+        if any("flags" in r for r in runs)
+        else None
+    )
     points = select(runs, a.law, a.n_count, a.at_d, a.at_n)
+    law_for_flags = "L_D" if a.law == "L_D" else "L_N"
+    listed = []
+    for r in points:
+        f = flags.get(r["run_id"]) if flags else None
+        ok = f is None or convergence.eligible(f, law_for_flags)
+        listed.append({"run_id": r["run_id"], "eligible": ok, "flags": f})
+    if flags and not getattr(a, "all_points", False):
+        points = [r for r, item in zip(points, listed, strict=True) if item["eligible"]]
+    if not points:
+        raise ResultsError(f"{a.results}: no {a.law} point passes its convergence flags")
     logN, logD, logL = _arrays(points, a.n_count)
+    rel_se = np.array([float(r.get("val_loss_se") or 0.0) / r["val_loss"] for r in points])
+    seed_var, seed_dof = inference.seed_variance(points)
     names = ["kaplan", "chinchilla"] if a.law == "L_ND" else [a.law]
     out: dict[str, Any] = {
         "law": a.law,
@@ -178,6 +262,10 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
         "n_points": len(points),
         "runs": [r["run_id"] for r in points],
         "y": np.exp(logL).tolist(),
+        "y_se": [float(r.get("val_loss_se") or 0.0) for r in points],
+        "points": listed,
+        "fitted_only_eligible": bool(flags) and not getattr(a, "all_points", False),
+        "seed_noise": {"var": seed_var, "dof": seed_dof, "measured": seed_dof > 0},
     }
     if a.law == "L_ND":
         out["x"] = {"N": np.exp(logN).tolist(), "D": np.exp(logD).tolist()}
@@ -187,20 +275,46 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
             raise ResultsError(
                 f"{a.results}: the {a.law} points have a single x value; nothing to fit"
             )
+    offset = getattr(a, "offset", "without")
+    if a.law != "L_ND":
+        loo = {
+            "without_E": inference.loo_rms(laws.law(a.law, False), logN, logD, logL),
+            "with_E": inference.loo_rms(laws.law(a.law, True), logN, logD, logL),
+        }
+        if offset == "auto":
+            with_e = loo["with_E"] is not None and loo["with_E"] < (loo["without_E"] or np.inf)
+            offset = "with" if with_e else "without"
+        out["offset_choice"] = {"loo_rms_log": loo, "chosen": offset}
     for name in names:
-        lw = laws.law(name, a.with_offset)
-        result = fit_with_intervals(
-            lw, logN, logD, logL, a.bootstrap, a.seed, progress=not getattr(a, "quiet", False)
-        )
-        if a.holdout_largest:
+        lw = laws.law(name, offset == "with")
+        if getattr(a, "interval", "parametric") == "resample":
+            result = fit_with_intervals(
+                lw, logN, logD, logL, a.bootstrap, a.seed, progress=not getattr(a, "quiet", False)
+            )
+        else:
+            result = analyse(lw, logN, logD, logL, rel_se, seed_var, a.bootstrap, a.seed)
+            result.pop("_thetas", None)
+        if a.law != "L_ND":
+            x = logN if a.law == "L_N" else logD
+            sigma = np.array(result.get("noise", {}).get("sigma", np.full(len(x), 0.01)))
+            result["curvature"] = inference.curvature(x, logL, sigma, max(a.bootstrap, 1))
+        if a.holdout_largest and len(points) - a.holdout_largest >= len(lw.params):
             x = logN if a.law != "L_D" else logD
             if a.law == "L_ND":
                 x = logN + logD
-            result["holdout"] = holdout(lw, logN, logD, logL, x, a.holdout_largest)
+            result["holdout"] = holdout(
+                lw, logN, logD, logL, x, a.holdout_largest, rel_se, seed_var, a.bootstrap
+            )
         if a.law == "L_ND":
             out[name] = result
         else:
             out.update(result)
+    if a.law == "L_N":
+        out["alpha_by_count"] = {}
+        for count in ("nonembed", "total", "active"):
+            lN, lD, lL = _arrays(points, count)
+            f = laws.fit(laws.law("L_N", offset == "with"), lN, lD, lL)
+            out["alpha_by_count"][count] = float(f.theta[1])
     return out
 
 
@@ -272,8 +386,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--plot")
     p.add_argument("--bootstrap", type=int, default=1000)
-    p.add_argument("--with-offset", action="store_true", help="fit an irreducible loss E too")
-    p.add_argument("--holdout-largest", type=int, default=0)
+    p.add_argument(
+        "--offset",
+        choices=["auto", "with", "without"],
+        default="auto",
+        help="an irreducible loss E: by leave-one-out error (auto), always or never",
+    )
+    p.add_argument("--with-offset", action="store_true", help="the same as --offset with")
+    p.add_argument("--holdout-largest", type=int, default=1)
+    p.add_argument("--all-points", action="store_true", help="fit points that fail their flags too")
+    p.add_argument("--interval", choices=["parametric", "resample"], default="parametric")
+    p.add_argument("--gamma", type=float, help="the budget exponent of the doubling test")
     p.add_argument("--n-count", choices=["nonembed", "total", "active"], default="nonembed")
     p.add_argument("--at-d", type=float, help="L_N: the runs of this D (default: each N's largest)")
     p.add_argument("--at-n", type=float, help="L_D: the runs of this N (default: the largest)")
@@ -281,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--verbose", action="store_true", help=cli.VERBOSE_HELP)
     a = p.parse_args(argv)
+    if a.with_offset:
+        a.offset = "with"
     try:
         out = run(a)
     except (ResultsError, ValueError) as e:

@@ -13,6 +13,7 @@ Laws (N parameters, D training samples, L loss):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 from collections.abc import Callable
@@ -190,6 +191,27 @@ def huber(r: np.ndarray, delta: float = HUBER_DELTA) -> np.ndarray:
     return np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta))
 
 
+_ONE_THREAD_DEPTH = 0
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """BLAS on one thread, entered once however deeply nested. L-BFGS-B's vectors have a handful
+    of entries: a multi-threaded BLAS spends 10x the fit's time waking its threads (measured: 40
+    bootstrap fits of L_N, 5.5 s -> 0.5 s on one thread), and entering threadpool_limits costs
+    2 ms, a third of a fit, so a loop of fits enters it once around the loop."""
+    global _ONE_THREAD_DEPTH
+    if _ONE_THREAD_DEPTH:
+        yield
+        return
+    _ONE_THREAD_DEPTH += 1
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+    finally:
+        _ONE_THREAD_DEPTH -= 1
+
+
 @dataclasses.dataclass
 class Fit:
     theta: np.ndarray
@@ -229,9 +251,7 @@ def fit(
             options={"maxiter": 5000, "ftol": 1e-14, "gtol": 1e-10},
         )
 
-    # L-BFGS-B's vectors have a handful of entries: a multi-threaded BLAS spends 10x the fit's
-    # time waking its threads (measured: 40 bootstrap fits of L_N, 5.5 s -> 0.5 s on one thread)
-    with threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         best = min(
             (run(s) for s in (starts if starts is not None else lw.inits(logN, logD, logL))),
             key=lambda r: r.fun,

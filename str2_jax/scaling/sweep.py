@@ -14,6 +14,24 @@ early stopping on validation; `val_ade` / `val_fde` are the 8 s ADE / FDE of tha
 With `schedule = "wsd"` every point trains on warmup-stable-decay with no restarts and a warm-up of
 `warmup_fraction` of its steps, at most `warmup_cap` (optim.wsd); "" keeps the train config's.
 
+Cooldown branches (`branches`, WSD with a sample budget): for each fraction f < 1, a child of the
+full-budget run `<run_id>` trains f x budget samples. Up to its cooldown, at step
+t_f = f S - round(cooldown_fraction x f S), its WSD lr equals the parent's (the same warm-up, the
+same peak), so the parent keeps its checkpoint of step t_f (`checkpoint.branch_steps`) and the
+child `<run_id>_b<steps>` starts from a copy of it and runs only its cooldown: one run per size
+gives annealed losses at several budgets for 1 + sum_f cooldown_fraction f of its cost. A child
+starts as soon as its parent has passed t_f.
+
+D: training windows, or with `d_unit = "scenarios"` the windows of D scenarios (nested subsets);
+D = 0 trains on the whole training split ("fresh data" while the budget is under one epoch: the
+results say how many epochs each point saw). Every results line carries D in both units.
+
+Loss: with `loss = "fit"` (the default) the reported `val_loss` is the teacher-forced
+trajectory_xy + key_points pooled over the validation windows evaluated (the whole split with
+`eval__batches = 0`), with its bootstrap standard error over scenarios (`val_loss_se`); "trajectory_xy"
+is the older batch-mean trajectory loss. `--plan` times each size's train step on this machine
+and prints the cost of every pending point in CPU-hours before anything runs.
+
 Backends:
 - `local`: the points one after another, or `parallel` at a time, each pinned to its share of the
   cores (sched_setaffinity). Finished points (a status "ok" line in results.jsonl) are skipped;
@@ -33,6 +51,7 @@ import fcntl
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -52,10 +71,21 @@ class Point:
     seed: int
     steps: int
     eval_every: int
+    warmup: int = -1  # WSD warm-up steps (-1: the schedule rule's own)
+    branch_step: int = 0  # a cooldown branch: starts from its parent's checkpoint of this step
+    branch_steps: tuple[int, ...] = ()  # a parent: the steps whose checkpoints its branches take
+
+    @property
+    def base_id(self) -> str:
+        return f"{self.size}_d{self.d}_s{self.seed}"
 
     @property
     def run_id(self) -> str:
-        return f"{self.size}_d{self.d}_s{self.seed}"
+        return f"{self.base_id}_b{self.steps}" if self.branch_step else self.base_id
+
+    @property
+    def parent_id(self) -> str:
+        return self.base_id if self.branch_step else ""
 
 
 def base() -> ml_collections.ConfigDict:
@@ -79,6 +109,11 @@ def base() -> ml_collections.ConfigDict:
     c.schedule = ""  # "wsd": warmup-stable-decay for every point; "": the train config's schedule
     c.warmup_fraction = 0.05  # wsd: warm-up steps as a fraction of the point's steps ...
     c.warmup_cap = 500  # ... and at most this many
+    c.cooldown_fraction = 0.2  # wsd: the cooldown's share of each run
+    c.branches = ()  # wsd + budget: budget fractions < 1 trained as cooldown branches of the full run
+    c.d_unit = "windows"  # D counts training windows, or "scenarios" (the windows of D scenarios)
+    c.loss = "fit"  # val_loss: "fit" (trajectory_xy + key_points, pooled) or "trajectory_xy"
+    c.checkpoint_every = 0  # steps between checkpoints (0: at every evaluation)
     c.overrides = ml_collections.ConfigDict()  # train-config keys for every point; "__" for "."
     c.backend = "local"
     c.parallel = 1
@@ -88,12 +123,18 @@ def base() -> ml_collections.ConfigDict:
 
 
 def points(sweep: ml_collections.ConfigDict) -> list[Point]:
-    """The grid (or `sweep.points`, an explicit list of [size, D]) x seeds, in a stable order."""
+    """The grid (or `sweep.points`, an explicit list of [size, D]) x seeds, in a stable order; with
+    `branches`, each full-budget point followed by its cooldown branches."""
     pairs = (
         [tuple(p) for p in sweep.points]
         if sweep.get("points")
         else [(s, d) for s in sweep.sizes for d in sweep.data_sizes]
     )
+    fractions = sorted(float(f) for f in sweep.get("branches", ()))
+    if fractions and not (sweep.get("schedule") == "wsd" and sweep.get("budget_samples", 0) > 0):
+        raise SystemExit("error: sweep branches need schedule='wsd' and budget_samples > 0")
+    if any(not 0 < f < 1 for f in fractions):
+        raise SystemExit(f"error: sweep branches {fractions}: fractions of the budget in (0, 1)")
     out = []
     for size, d in pairs:
         if sweep.get("budget_samples", 0) > 0:
@@ -103,21 +144,49 @@ def points(sweep: ml_collections.ConfigDict) -> list[Point]:
                 min(max(sweep.epochs * d / sweep.batch_size, sweep.min_steps), sweep.max_steps)
             )
         every = max(steps // sweep.eval_points, 1)
-        out += [Point(size, int(d), int(seed), steps, every) for seed in sweep.seeds]
+        warmup = warmup_steps(sweep, steps) if sweep.get("schedule") == "wsd" else -1
+        children = []
+        for f in fractions:
+            child = round(f * steps)
+            start = child - round(float(sweep.cooldown_fraction) * child)
+            if start <= max(warmup, 0):
+                raise SystemExit(
+                    f"error: branch {f} of {size}: its cooldown would start at step {start}, "
+                    f"inside the {warmup}-step warm-up; use a larger budget or fraction"
+                )
+            children.append((child, start))
+        for seed in sweep.seeds:
+            parent = Point(
+                size, int(d), int(seed), steps, every, -1, 0, tuple(t for _, t in children)
+            )
+            out.append(parent)
+            out += [Point(size, int(d), int(seed), c, c, warmup, t) for c, t in children]
     return out
+
+
+def warmup_steps(sweep: ml_collections.ConfigDict, steps: int) -> int:
+    """min(warmup_cap, round(warmup_fraction x steps))."""
+    return min(int(sweep.warmup_cap), round(float(sweep.warmup_fraction) * steps))
 
 
 def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
     workdir = Path(sweep.directory) / "runs" / p.run_id
+    d_key = (
+        "data.train_scenarios"
+        if sweep.get("d_unit", "windows") == "scenarios"
+        else ("data.train_windows")
+    )
     over = {
         "seed": p.seed,
         "steps": p.steps,
         "batch_size": sweep.batch_size,
-        "data.train_windows": p.d,
-        "eval.every": p.eval_every,
-        "checkpoint.every": p.eval_every,
+        d_key: p.d,
+        # a branch evaluates once, at the end of its cooldown
+        "eval.every": 0 if p.branch_step else p.eval_every,
+        "checkpoint.every": sweep.get("checkpoint_every", 0) or p.eval_every,
         "log.progress": False,
-        **schedule_overrides(sweep, p.steps),
+        **schedule_overrides(sweep, p.steps, p.warmup),
+        **({"checkpoint.branch_steps": tuple(p.branch_steps)} if p.branch_steps else {}),
         **sweep.overrides.to_dict(),
     }
     return [
@@ -128,44 +197,118 @@ def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
         f"{sweep.train_config}:{p.size}",
         "--workdir",
         str(workdir),
-        *[f"--config.{k.replace('__', '.')}={v}" for k, v in over.items()],
+        *[f"--config.{k.replace('__', '.')}={_value(v)}" for k, v in over.items()],
     ]
 
 
-def schedule_overrides(sweep: ml_collections.ConfigDict, steps: int) -> dict[str, Any]:
+def _value(v: Any) -> str:
+    """A command-line value ml_collections parses back: tuples as '(a, b)'."""
+    if isinstance(v, tuple):
+        return "(" + "".join(f"{x}, " for x in v) + ")"
+    return str(v)
+
+
+def schedule_overrides(sweep: ml_collections.ConfigDict, steps: int, warmup: int = -1) -> dict:
     """The optimizer keys a point of `steps` steps trains with: for `schedule = "wsd"`, WSD with no
-    restarts and min(warmup_cap, round(warmup_fraction x steps)) warm-up steps; else none."""
+    restarts and min(warmup_cap, round(warmup_fraction x steps)) warm-up steps (`warmup` >= 0: that
+    many, a branch's parent's); else none."""
     kind = sweep.get("schedule", "")
     if not kind:
         return {}
     if kind != "wsd":
         raise SystemExit(f"error: sweep schedule {kind!r}: '' or 'wsd'")
-    warmup = min(int(sweep.warmup_cap), round(float(sweep.warmup_fraction) * steps))
     return {
         "optimizer.schedule": "wsd",
-        "optimizer.warmup_steps": warmup,
+        "optimizer.warmup_steps": warmup if warmup >= 0 else warmup_steps(sweep, steps),
         "optimizer.restart_period": 0,
+        "optimizer.cooldown_fraction": float(sweep.get("cooldown_fraction", 0.2)),
     }
+
+
+def prepare_branch(sweep: ml_collections.ConfigDict, p: Point) -> bool:
+    """A branch's start: a copy of its parent's kept checkpoint of `branch_step` as the branch's
+    first checkpoint (the train CLI resumes from it). False while the parent has not reached it."""
+    runs = Path(sweep.directory) / "runs"
+    own = runs / p.run_id / "checkpoints"
+    if own.is_dir() and any(x.name.isdigit() for x in own.iterdir()):
+        return True  # started before: it resumes from its own latest checkpoint
+    kept = runs / p.parent_id / "branches" / str(p.branch_step)
+    if not kept.is_dir():
+        return False
+    own.mkdir(parents=True, exist_ok=True)
+    tmp = own / f".{p.branch_step}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(kept, tmp)
+    tmp.rename(own / str(p.branch_step))
+    return True
+
+
+def train_config(path: str, size: str, overrides: dict[str, Any]) -> ml_collections.ConfigDict:
+    """A training config file's `get_config(size)` with the sweep's overrides ("a__b" for "a.b")."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_config", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"error: train_config {path}: not a Python config file")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    config = module.get_config(size)
+    for key, value in overrides.items():
+        *parents, leaf = key.split("__")
+        node = config
+        for name in parents:
+            node = node[name]
+        node[leaf] = value
+    return config
 
 
 def check_dropless(sweep: ml_collections.ConfigDict) -> None:
     """Sweeps need a dropless MoE (the original's): a token-dropping router trains and reports
     another N than the one counted. Raises SystemExit naming the size whose config drops."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("train_config", sweep.train_config)
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"error: train_config {sweep.train_config}: not a Python config file")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    override = sweep.overrides.to_dict().get("model__moe_strategy")
     for size in sorted({p.size for p in points(sweep)}):
-        strategy = override or module.get_config(size).model.moe_strategy
-        if strategy == "capacity":
+        config = train_config(sweep.train_config, size, sweep.overrides.to_dict())
+        if config.model.moe_strategy == "capacity":
             raise SystemExit(
                 f"error: {size}: model.moe_strategy='capacity' drops tokens; sweeps need a "
                 "dropless MoE (leave it at 'dropless')"
             )
+
+
+def plan(sweep: ml_collections.ConfigDict, todo: list[Point]) -> list[dict[str, Any]]:
+    """The cost of each pending point from its size's train step timed here (scaling/timing.py):
+    training (a branch: its cooldown only) plus its evaluations' forward passes (counted FLOPs:
+    a forward is a third of a train step; generation left out), in CPU-hours on this machine's
+    cores. Prints a table; returns its rows."""
+    from str2_jax import config as cfg
+    from str2_jax.scaling import timing
+
+    cores = len(os.sched_getaffinity(0))
+    rates, rows = {}, []
+    for size in dict.fromkeys(p.size for p in todo):
+        config = train_config(sweep.train_config, size, sweep.overrides.to_dict())
+        model = cfg.model_config(config)
+        rates[size] = timing.step_rate(model, sweep.batch_size)
+        rates[size]["eval_windows"] = config.eval.batches * config.eval.batch_size
+        print(
+            f"timed {size}: {rates[size]['samples_per_s']:.2f} samples/s on {cores} cores "
+            f"(compile {rates[size]['compile_s']:.0f} s)",
+            file=sys.stderr,
+        )
+    for p in todo:
+        r = rates[p.size]
+        trained = (p.steps - p.branch_step) * sweep.batch_size
+        evals = 1 if p.branch_step else max(p.steps // p.eval_every, 1)
+        eval_windows = r["eval_windows"] or 0
+        seconds = (trained + evals * eval_windows / 3) / r["samples_per_s"]
+        rows.append({"run_id": p.run_id, "samples": trained, "cpu_hours": seconds * cores / 3600})
+    total = sum(r["cpu_hours"] for r in rows)
+    for r in rows:
+        print(f"{r['run_id']:28s} {r['samples']:>9d} samples  {r['cpu_hours']:7.2f} CPU-h")
+    print(
+        f"total {total:.2f} CPU-hours on this machine ({cores} cores: about {total / cores:.2f} h "
+        "of wall time); evaluation windows of eval.batches = 0 (the whole split) are not counted"
+    )
+    return rows
 
 
 def read_results(path: Path) -> dict[str, dict]:
@@ -187,10 +330,14 @@ def append_result(path: Path, record: dict) -> None:
 
 
 def collect(sweep: ml_collections.ConfigDict, p: Point, returncode: int, stderr: str) -> dict:
-    """The results line of a finished (or failed) point."""
+    """The results line of a finished (or failed) point: its counts, D in windows and scenarios,
+    its validation curve and chosen loss, its training curve (a branch's begins with its
+    parent's) and its per-point convergence flags (scaling/convergence.py)."""
     from str2_jax.model import sizes
+    from str2_jax.scaling import convergence
 
-    workdir = Path(sweep.directory) / "runs" / p.run_id
+    runs = Path(sweep.directory) / "runs"
+    workdir = runs / p.run_id
     model = sizes.get(p.size)
     n = counting.counts(model)
     rec: dict[str, Any] = {
@@ -200,42 +347,103 @@ def collect(sweep: ml_collections.ConfigDict, p: Point, returncode: int, stderr:
         "n_params_active": n["active"],
         "n_params_nonembed": n["nonembed"],
         "d_samples": p.d,
-        "d_tokens": p.d * model.seq_len,
+        "d_unit": sweep.get("d_unit", "windows"),
         "steps": p.steps,
         "seed": p.seed,
+        "budget_samples": p.steps * sweep.batch_size,
+        "parent": p.parent_id,
+        "branch_step": p.branch_step,
         "compute_flops": p.steps
         * sweep.batch_size
         * counting.flops_per_sample(model)["forward_backward"],
         "workdir": str(workdir),
     }
-    evals = []
-    log = workdir / "metrics.jsonl"
-    if log.exists():
-        for line in log.read_text().splitlines():
-            r = json.loads(line)
-            if r["kind"] == "eval":
-                evals.append(r)
+    train, evals = _records(workdir / "metrics.jsonl")
+    if p.branch_step:
+        parent_train, _ = _records(runs / p.parent_id / "metrics.jsonl")
+        train = [r for r in parent_train if r["step"] <= p.branch_step] + train
     if returncode != 0 or not evals:
         rec.update(status="failed", returncode=returncode, error=stderr[-2000:])
         return rec
-    best = min(evals, key=lambda r: r["val/loss/trajectory_xy"])
-    rec.update(
-        status="ok",
-        val_loss=best["val/loss/trajectory_xy"],
-        val_loss_step=best["step"],
-        val_ade=best["val/ade_8s"],
-        val_fde=best["val/fde_8s"],
-        val_cv_ade=best["val/cv_ade_8s"],
-        val_curve=[[r["step"], r["val/loss/trajectory_xy"]] for r in evals],
-    )
     config_file = workdir / "config.json"
     if config_file.exists():
         rec["config"] = json.loads(config_file.read_text())
+        rec.update(data_counts(rec["config"]))
+    if not p.d and rec.get("d_windows"):
+        rec["d_samples"] = rec["d_windows"] if rec["d_unit"] == "windows" else rec["d_scenarios"]
+    if rec.get("d_windows"):
+        rec["epochs"] = rec["budget_samples"] / rec["d_windows"]
+    rec["d_tokens"] = rec.get("d_windows", p.d) * model.seq_len
+    key = "val/fit_loss" if sweep.get("loss", "fit") == "fit" else "val/loss/trajectory_xy"
+    best = min(evals, key=lambda r: r[key])
+    rec.update(
+        status="ok",
+        loss_kind=sweep.get("loss", "fit"),
+        val_loss=best[key],
+        val_loss_se=best.get("val/fit_loss_se") if key == "val/fit_loss" else None,
+        val_loss_step=best["step"],
+        val_trajectory_xy=best["val/loss/trajectory_xy"],
+        val_ade=best["val/ade_8s"],
+        val_fde=best["val/fde_8s"],
+        val_ols=best.get("val/ols"),
+        val_cv_ade=best["val/cv_ade_8s"],
+        val_curve=[[r["step"], r[key]] for r in evals],
+        train_curve=[
+            [r["step"], r["trajectory_xy"] + r["key_points"]]
+            for r in train
+            if "trajectory_xy" in r and "key_points" in r
+        ],
+        dropped_fraction=max((r.get("dropped_fraction", 0.0) for r in train), default=0.0),
+        warmup_steps=(rec.get("config") or {}).get("optimizer", {}).get("warmup_steps"),
+    )
+    rec["flags"] = convergence.point_flags(rec)
     return rec
 
 
+def _records(log: Path) -> tuple[list[dict], list[dict]]:
+    """(train records, eval records) of a metrics.jsonl."""
+    train, evals = [], []
+    if log.exists():
+        for line in log.read_text().splitlines():
+            r = json.loads(line)
+            (evals if r["kind"] == "eval" else train).append(r)
+    return train, evals
+
+
+def data_counts(config: dict) -> dict[str, int]:
+    """The training windows and scenarios a run's config trains on."""
+    from str2_jax import config as cfg
+    from str2_jax.data.cache_source import WindowSource
+
+    c = ml_collections.ConfigDict(config)
+    try:
+        source = WindowSource(
+            cfg.cache_dir(c), "train", scenarios=int(c.data.get("train_scenarios", 0))
+        )
+    except Exception:  # the cache is gone: the counts are unknown, not wrong
+        return {}
+    windows = int(c.data.train_windows) or len(source)
+    scenarios = (
+        len(set(source.records.tolist()))
+        if not c.data.train_windows
+        else len(set(source.records[_window_subset(len(source), windows)].tolist()))
+    )
+    return {"d_windows": windows, "d_scenarios": scenarios}
+
+
+def _window_subset(n: int, k: int):
+    """The indices `data.train_windows = k` keeps (pipeline.make_dataset's fixed permutation)."""
+    import grain
+
+    from str2_jax.data.pipeline import LIMIT_SEED
+
+    ds = grain.MapDataset.range(n).shuffle(seed=LIMIT_SEED)[:k]
+    return [ds[i] for i in range(k)]
+
+
 def run_local(sweep, todo: list[Point], parallel: int) -> int:
-    """Runs the points, `parallel` at a time, each on its share of the cores; returns #failed."""
+    """Runs the points, `parallel` at a time, each on its share of the cores; returns #failed. A
+    branch waits for its parent's kept checkpoint; one whose parent ended without it fails."""
     results = Path(sweep.directory) / "results.jsonl"
     cores = sorted(os.sched_getaffinity(0))
     parallel = max(1, min(parallel, len(cores), len(todo) or 1))
@@ -245,8 +453,29 @@ def run_local(sweep, todo: list[Point], parallel: int) -> int:
     failed = 0
     queue = list(todo)
     while queue or running:
-        while queue and free:
-            p, slot = queue.pop(0), free.pop(0)
+        for p in [q for q in queue if q.branch_step]:
+            parent_live = any(r[1].run_id == p.parent_id for r in running) or any(
+                q.run_id == p.parent_id for q in queue
+            )
+            if not parent_live and not prepare_branch(sweep, p):
+                queue.remove(p)
+                append_result(
+                    results,
+                    {
+                        "run_id": p.run_id,
+                        "size": p.size,
+                        "status": "failed",
+                        "parent": p.parent_id,
+                        "error": f"its parent {p.parent_id} ended without a checkpoint of step "
+                        f"{p.branch_step}",
+                    },
+                )
+                failed += 1
+                print(f"done {p.run_id}: FAILED (no parent checkpoint)", file=sys.stderr)
+        ready = [q for q in queue if not q.branch_step or prepare_branch(sweep, q)]
+        while ready and free:
+            p, slot = ready.pop(0), free.pop(0)
+            queue.remove(p)
             workdir = Path(sweep.directory) / "runs" / p.run_id
             workdir.mkdir(parents=True, exist_ok=True)
             err = (workdir / "stderr.log").open("w")
@@ -317,6 +546,7 @@ def main(argv: list[str] | None = None) -> int:
     flags.DEFINE_bool("retry_failed", False, "rerun the points whose last result is a failure")
     flags.DEFINE_bool("submit", False, "slurm: also sbatch the job array")
     flags.DEFINE_string("only", None, "run only this run_id (what each slurm task does)")
+    flags.DEFINE_bool("plan", False, "time each size here and print the pending points' cost")
     flags.mark_flags_as_required(["config"])
 
     def body() -> int:
@@ -342,6 +572,9 @@ def main(argv: list[str] | None = None) -> int:
                 )
             else:
                 todo.append(p)
+        if F.plan:
+            plan(sweep, todo)
+            return 0
         if backend == "print":
             for p in todo:
                 print(shlex.join(train_command(sweep, p)))

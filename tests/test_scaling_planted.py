@@ -1,0 +1,178 @@
+"""Planted-law tests of the sweep analysis (issue 14): a simulated sweep with a planted
+L(N) = (Nc/N)^alpha, the measured noise model and cooldown branches. The convergence flags reject
+the points planted as under-trained (or otherwise unsound) and keep the rest; the parametric 90 %
+intervals cover the planted exponent at their nominal rate; the fit CLI fits the eligible points
+only and its pre-registered holdout lands in its prediction interval."""
+
+import json
+
+import numpy as np
+import pytest
+
+from str2_jax.scaling import convergence, fit, laws
+
+ALPHA, NC = 0.3, 1e3
+SIZES = np.geomspace(2.5e4, 2.5e6, 6)  # non-embedding N: 2 decades, as the issue asks
+STEPS, LOG_EVERY, GAMMA = 4000, 20, 1.0
+
+
+def curve(final: float, drop_step: int, steps: int, rng, plateau: float = 120.0) -> list:
+    """A training curve: the initial transient, a plateau until `drop_step`, then a decay to
+    `final`, with the multiplicative noise of batch-8 losses."""
+    out = []
+    for s in range(LOG_EVERY, steps + 1, LOG_EVERY):
+        if s < 60:
+            v = 800.0
+        elif s < drop_step:
+            v = plateau
+        else:
+            v = final + (0.15 * plateau - final) * np.exp(-(s - drop_step) / 150.0)
+        out.append([s, float(v * np.exp(rng.normal(0, 0.15)))])
+    return out
+
+
+def planted_sweep(rng, under_trained=(), sigma=0.02, unsound=None):
+    """Results lines of a sweep: per size a full run at STEPS and branches at STEPS/2, STEPS/4,
+    whose annealed losses follow L(N) + A (steps)^-GAMMA. `under_trained`: size indices whose
+    drop comes at STEPS/4 (so the budget is 4x, not 8x, the drop step)."""
+    runs = []
+    for i, n in enumerate(SIZES):
+        law = (NC / n) ** ALPHA
+        drop_step = STEPS // 4 if i in under_trained else 300
+        # the branches of a run share its validation windows: their sampling noise is common to
+        # them, and differences between budgets carry only a small independent part
+        shared = rng.normal(0, sigma)
+        for steps in (STEPS, STEPS // 2, STEPS // 4):
+            excess = 0.02 * law * (STEPS / steps) ** GAMMA
+            loss = (law + excess) * np.exp(shared + rng.normal(0, sigma / 10))
+            rid = f"s{i}_d0_s0" + ("" if steps == STEPS else f"_b{steps}")
+            rec = {
+                "run_id": rid,
+                "size": f"s{i}",
+                "status": "ok",
+                "n_params_nonembed": float(n),
+                "n_params_total": float(1.3 * n + 2e4),
+                "n_params_active": float(0.4 * n + 2e4),
+                "d_samples": 50_000,
+                "steps": steps,
+                "seed": 0,
+                "parent": "" if steps == STEPS else f"s{i}_d0_s0",
+                "warmup_steps": 100,
+                "val_loss": float(loss),
+                "val_loss_se": float(sigma * loss),
+                "val_curve": [[steps, float(loss)]],
+                "train_curve": curve(loss, drop_step, steps, rng),
+                "val_ade": 1.0,
+                "val_cv_ade": 3.0,
+                "dropped_fraction": 0.0,
+            }
+            if unsound and unsound[0] == i:
+                rec.update(unsound[1])
+            rec["flags"] = convergence.point_flags(rec)
+            runs.append(rec)
+    return runs
+
+
+def test_flags_reject_the_planted_under_trained_points_and_keep_the_rest():
+    runs = planted_sweep(np.random.default_rng(0), under_trained=(0, 3))
+    flags = convergence.sweep_flags(runs)
+    assert set(flags) == {f"s{i}_d0_s0" for i in range(6)}  # the full-budget runs
+    assert flags["s1_d0_s0"]["drop_step"] == pytest.approx(300, abs=60)
+    assert flags["s0_d0_s0"]["drop_step"] == pytest.approx(STEPS // 4, abs=60)
+    eligible = {k for k, f in flags.items() if convergence.eligible(f, "L_N")}
+    assert eligible == {"s1_d0_s0", "s2_d0_s0", "s4_d0_s0", "s5_d0_s0"}
+    for k in ("s0_d0_s0", "s3_d0_s0"):
+        assert not flags[k]["past_drop"] and flags[k]["sane"] and flags[k]["doubling"]
+    # the budget exponent, measured on the branches, is the planted one
+    assert convergence.gamma_from_branches(runs) == pytest.approx(GAMMA, abs=0.35)
+
+
+@pytest.mark.parametrize(
+    "change, flag",
+    [
+        ({"val_ade": 3.5}, "sane"),  # worse than constant velocity
+        ({"dropped_fraction": 0.05}, "sane"),  # a router that drops tokens
+        ({"val_curve": [[2000, float("nan")], [4000, 1.0]]}, "sane"),
+    ],
+)
+def test_flags_reject_unsound_points(change, flag):
+    runs = planted_sweep(np.random.default_rng(1), unsound=(2, change))
+    flags = convergence.sweep_flags(runs)
+    assert not flags["s2_d0_s0"][flag]
+    assert all(convergence.eligible(f, "L_N") for k, f in flags.items() if k != "s2_d0_s0")
+
+
+def test_flags_reject_a_spike_a_crossing_and_an_unconverged_budget():
+    rng = np.random.default_rng(2)
+    runs = planted_sweep(rng)
+    by_id = {r["run_id"]: r for r in runs}
+    spiked = by_id["s1_d0_s0"]
+    for c in spiked["train_curve"][120:140]:  # steps 2420-2800: 3x the converged loss
+        c[1] *= 3.0
+    crossing = by_id["s4_d0_s0"]  # ends below its larger neighbour although it started above
+    crossing["train_curve"] = [
+        [s, v * (1.2 if s < 2000 else 0.8)] for s, v in by_id["s5_d0_s0"]["train_curve"]
+    ]
+    far = by_id["s3_d0_s0_b2000"]  # a half budget much worse: the excess is over 5 %
+    far["val_loss"] *= 1.5
+    flags = convergence.sweep_flags(runs)
+    assert not flags["s1_d0_s0"]["no_spike"] and not flags["s1_d0_s0"]["sane"]
+    assert not flags["s4_d0_s0"]["no_crossing"] and not flags["s5_d0_s0"]["no_crossing"]
+    assert flags["s3_d0_s0"]["no_crossing"]
+    assert not flags["s3_d0_s0"]["doubling"] and flags["s2_d0_s0"]["doubling"]
+
+
+def test_an_l_d_point_counts_only_when_early_stopped():
+    rec = planted_sweep(np.random.default_rng(3))[0]
+    rec["val_curve"] = [[1000, 2.0], [2000, 1.5], [3000, 1.7], [4000, 1.9]]  # overfits
+    assert convergence.point_flags(rec)["early_stopped"]
+    rec["val_curve"] = [[1000, 2.0], [2000, 1.5], [3000, 1.4], [4000, 1.3]]  # still improving
+    assert not convergence.point_flags(rec)["early_stopped"]
+
+
+def test_parametric_intervals_cover_the_planted_exponent_at_their_nominal_rate():
+    """60 simulated 6-point sweeps with 3 % scenario-bootstrap SEs: the 90 % interval of alpha
+    covers the planted 0.3 in 80-98 % of them (90 % +- 2.5 binomial SDs)."""
+    rng = np.random.default_rng(4)
+    lw = laws.law("L_N")
+    logN = np.log(SIZES)
+    covered, trials = 0, 60
+    for t in range(trials):
+        sigma = 0.03
+        logL = ALPHA * (np.log(NC) - logN) + rng.normal(0, sigma, len(logN))
+        out = fit.analyse(lw, logN, np.zeros_like(logN), logL, np.full(6, sigma), 0.0, 60, seed=t)
+        lo, hi = out["alpha_ci90"]
+        covered += lo <= ALPHA <= hi
+    assert 0.80 <= covered / trials <= 0.98, f"covered {covered}/{trials}"
+
+
+def test_the_fit_cli_fits_eligible_points_and_checks_its_holdout(tmp_path):
+    runs = planted_sweep(np.random.default_rng(5), under_trained=(2,))
+    res = tmp_path / "results.jsonl"
+    res.write_text("".join(json.dumps(r) + "\n" for r in runs))
+    out = tmp_path / "fit.json"
+    argv = ["--results", str(res), "--law", "L_N", "--out", str(out), "--bootstrap", "60"]
+    assert fit.main([*argv, "--quiet"]) == 0
+    f = json.loads(out.read_text())
+    assert f["fitted_only_eligible"] and f["n_points"] == 5
+    assert "s2_d0_s0" not in f["runs"] and all("_b" not in r for r in f["runs"])
+    listed = {p["run_id"]: p for p in f["points"]}
+    assert not listed["s2_d0_s0"]["eligible"] and not listed["s2_d0_s0"]["flags"]["past_drop"]
+    lo, hi = f["alpha_ci"]
+    assert lo <= ALPHA <= hi
+    assert f["offset_choice"]["chosen"] in ("with", "without")
+    assert f["curvature"]["bends"] is False  # a straight planted law does not bend
+    assert f["holdout"]["k"] == 1 and f["holdout"]["inside_90"] == [True]
+    assert set(f["alpha_by_count"]) == {"nonembed", "total", "active"}
+    assert fit.main([*argv, "--quiet", "--all-points"]) == 0
+    assert json.loads(out.read_text())["n_points"] == 6
+
+
+def test_the_curvature_test_finds_a_bending_law():
+    from str2_jax.scaling import inference
+
+    rng = np.random.default_rng(6)
+    x = np.log(SIZES)
+    logL = 0.3 * (np.log(NC) - x) + 0.08 * (x - x.mean()) ** 2 + rng.normal(0, 0.005, 6)
+    got = inference.curvature(x, logL, np.full(6, 0.005), 200)
+    assert got["bends"] and got["c"] == pytest.approx(0.08, abs=0.02)
