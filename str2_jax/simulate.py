@@ -68,9 +68,7 @@ def run_config(spec: str, overrides: list[str]):
     values = flags.FlagValues()
     argv = ["simulate", f"--config={spec}", *overrides]
     # ml_collections reads the overrides from sys.argv unless it is given the argv
-    config_flags.DEFINE_config_file(
-        "config", None, "run config", flag_values=values, sys_argv=argv
-    )
+    config_flags.DEFINE_config_file("config", None, "run config", flag_values=values, sys_argv=argv)
     try:
         values(argv)
         config = values.config

@@ -189,7 +189,11 @@ def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
     assert c.optimizer.warmup_steps == 2 and c.steps == 5
     assert train.train(c, tmp_path / "alone") == 0
     (a, step_a), (b, step_b) = final_params(runs / child.run_id), final_params(tmp_path / "alone")
-    assert step_a == step_b == 5 and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    assert (
+        step_a == step_b == 5
+        and a.keys() == b.keys()
+        and all(np.array_equal(a[k], b[k]) for k in a)
+    )
 
     rec = sweep.collect(s, child, 0, "")
     assert rec["status"] == "ok" and rec["parent"] == parent.run_id and rec["branch_step"] == 4
