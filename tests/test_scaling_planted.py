@@ -176,3 +176,77 @@ def test_the_curvature_test_finds_a_bending_law():
     logL = 0.3 * (np.log(NC) - x) + 0.08 * (x - x.mean()) ** 2 + rng.normal(0, 0.005, 6)
     got = inference.curvature(x, logL, np.full(6, 0.005), 200)
     assert got["bends"] and got["c"] == pytest.approx(0.08, abs=0.02)
+
+
+def test_the_lr_rule_recovers_a_planted_width_exponent():
+    """ln L a parabola in ln lr around lr*(d) = 0.5 d^-0.7 at 2 widths: the rule's a and b."""
+    from str2_jax.scaling import lr_rule
+
+    runs = []
+    for d in (32, 64):
+        star = 0.5 * d**-0.7
+        for lr in (star / 3, star, star * 2.5):
+            loss = np.exp(0.2 * np.log(lr / star) ** 2) * (64 / d) ** 0.2
+            runs.append({"run_id": f"{d}-{lr}", "lr": lr, "d_model": d, "val_loss": loss})
+    rule = lr_rule.fit_rule(runs)
+    assert rule["b"] == pytest.approx(-0.7, abs=1e-6) and np.exp(rule["a"]) == pytest.approx(0.5)
+    assert all(w["interior"] for w in rule["widths"].values())
+    edge = [r for r in runs if r["d_model"] == 32 and r["lr"] < 0.5 * 32**-0.7 * 2]  # no upper lr
+    assert (
+        lr_rule.optimum(np.array([r["lr"] for r in edge]), np.array([r["val_loss"] for r in edge]))[
+            "method"
+        ]
+        == "best tried"
+    )
+
+
+def test_sweep_lrs_and_the_lr_rule_set_each_points_lr():
+    from str2_jax.scaling import sweep
+
+    c = sweep.base()
+    c.sizes, c.data_sizes, c.lrs = ("ladder-0", "ladder-2"), (0,), (1e-3, 3e-3)
+    pts = sweep.points(c)
+    assert [p.run_id for p in pts] == [
+        "ladder-0_d0_s0_lr0.001",
+        "ladder-0_d0_s0_lr0.003",
+        "ladder-2_d0_s0_lr0.001",
+        "ladder-2_d0_s0_lr0.003",
+    ]
+    assert "--config.optimizer.lr=0.003" in sweep.train_command(c, pts[1])
+    c.lrs, c.lr_rule = (), (np.log(0.5), -0.7)
+    cmd = sweep.train_command(c, sweep.points(c)[1])  # ladder-2: d_model 64
+    assert f"--config.optimizer.lr={float(f'{0.5 * 64**-0.7:.4g}')}" in cmd
+
+
+def test_the_isoflop_mode_recovers_a_planted_compute_optimal_allocation(tmp_path):
+    """Runs on 3 IsoFLOP budgets of a planted L = E + A N^-a + B D^-b with C = 6 N D: the
+    profiles' frontier and the joint law both give N_opt ~ C^(b / (a + b))."""
+    E, A, B, a, b = 1.0, 400.0, 2000.0, 0.34, 0.28
+    rows = []
+    for c in (1e13, 1e14, 1e15):
+        for n in np.geomspace(1e4, 1e7, 9):
+            d = c / (6 * n)
+            rows.append(
+                {
+                    "run_id": f"c{c:.0e}_n{n:.0f}",
+                    "status": "ok",
+                    "n_params_nonembed": n,
+                    "n_params_total": n,
+                    "n_params_active": n,
+                    "d_samples": d,
+                    "budget_samples": d,
+                    "compute_flops": c,
+                    "val_loss": E + A * n**-a + B * d**-b,
+                }
+            )
+    res = tmp_path / "results.jsonl"
+    res.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "iso.json"
+    assert fit.main(["--results", str(res), "--law", "isoflop", "--out", str(out)]) == 0
+    f = json.loads(out.read_text())
+    assert [len(p["runs"]) for p in f["profiles"]] == [9, 9, 9]
+    assert all(p["interior"] for p in f["profiles"])
+    want = b / (a + b)
+    assert f["frontier"]["n_star_exponent"] == pytest.approx(want, abs=0.03)
+    assert f["frontier"]["d_star_exponent"] == pytest.approx(1 - want, abs=0.03)
+    assert f["chinchilla"]["n_opt_exponent"] == pytest.approx(want, abs=1e-3)

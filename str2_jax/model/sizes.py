@@ -39,7 +39,11 @@ SIZES: dict[str, ModelConfig] = {
     "torch-ref-d128": _size(128, 4, 8, 4, 512, 4),
     "torch-ref-d256": _size(256, 8, 8, 8, 1024, 6),
     "torch-ref-100m": dataclasses.replace(_size(320, 16, 16, 8, 1280, 12), vit_width=160),
-    # CPU sweep ladder: 0.2M to 22M parameters in total (0.06M to 21M non-embedding)
+    # CPU sweep ladder: 0.2M to 22M parameters in total (0.06M to 21M non-embedding); ladder-00
+    # and ladder-01 (17k and 37k non-embedding at 32 px patches) start the cpu_scaling sweep's
+    # 2 decades near 25k
+    "ladder-00": _size(16, 1, 2, 1, 32, 1),
+    "ladder-01": _size(24, 1, 2, 1, 48, 1),
     "ladder-0": _size(32, 1, 2, 1, 64, 1),
     "ladder-1": _size(48, 2, 4, 2, 128, 1),
     "ladder-2": _size(64, 2, 4, 2, 256, 2),

@@ -1,6 +1,6 @@
 """Fit a scaling law to a sweep's results:
 
-    python -m str2_jax.scaling.fit --results results.jsonl --law L_N|L_D|L_ND --out fit.json \\
+    python -m str2_jax.scaling.fit --results results.jsonl --law L_N|L_D|L_ND|isoflop --out fit.json \\
         [--plot fig.png] [--bootstrap 1000] [--with-offset] [--holdout-largest K] \\
         [--n-count nonembed|total|active] [--at-d D] [--at-n N]
 
@@ -21,6 +21,13 @@ residuals hold beyond them); `--interval resample` resamples runs instead. For L
   the report says the law bends;
 - `--holdout-largest K` (default 1, pre-registered: the largest N or D) refits without the K
   largest-x points and checks each lands in its 90 % prediction interval.
+
+`isoflop` (Hoffmann et al.'s approaches 2 and 3; scaling/isoflop.py): the runs, cooldown branches
+included, grouped by compute budget (within a factor ISOFLOP_TOLERANCE of each other); per
+budget with 3 or more sizes the parabola vertex N*(C); the frontier N* = k C^a over the interior
+minima, and D*(C) = C / (FLOPs per sample at N*); beside it Chinchilla's joint law
+L = E + A N^-alpha + B D^-beta fitted to the same runs and its compute-optimal allocation
+N_opt ~ C^(beta / (alpha + beta)), D_opt ~ C^(alpha / (alpha + beta)).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from str2_jax import cli
-from str2_jax.scaling import convergence, inference, laws
+from str2_jax.scaling import convergence, inference, isoflop, laws
 
 REQUIRED = (
     "run_id",
@@ -234,7 +241,82 @@ def analyse(
     return out
 
 
+ISOFLOP_TOLERANCE = 1.1  # runs within this factor of compute form one budget
+
+
+def budgets(runs: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
+    """The runs grouped by compute (sorted; a new group where the next run's compute exceeds the
+    group's first by more than ISOFLOP_TOLERANCE)."""
+    groups: list[list[dict]] = []
+    for r in sorted(runs, key=lambda r: r["compute_flops"]):
+        if groups and r["compute_flops"] <= ISOFLOP_TOLERANCE * groups[-1][0]["compute_flops"]:
+            groups[-1].append(r)
+        else:
+            groups.append([r])
+    return groups
+
+
+def run_isoflop(a: argparse.Namespace) -> dict[str, Any]:
+    """The `isoflop` analysis (module docstring)."""
+    runs = [r for r in load(a.results) if "compute_flops" in r]
+    key = f"n_params_{a.n_count}"
+    profiles = []
+    for group in budgets(runs):
+        c = float(np.exp(np.mean(np.log([r["compute_flops"] for r in group]))))
+        n = np.array([float(r[key]) for r in group])
+        loss = np.array([float(r["val_loss"]) for r in group])
+        entry: dict[str, Any] = {"compute_flops": c, "runs": [r["run_id"] for r in group]}
+        if len(np.unique(n)) >= 3:
+            m = isoflop.minimum(n, loss)
+            entry.update(n_star=m.n, loss_star=m.loss, convex=m.convex, interior=m.interior)
+        profiles.append(entry)
+    out: dict[str, Any] = {"law": "isoflop", "n_count": a.n_count, "profiles": profiles}
+    used = [p for p in profiles if p.get("interior")]
+    if len(used) >= 2:
+        c = np.log([p["compute_flops"] for p in used])
+        slope, log_k = np.polyfit(c, np.log([p["n_star"] for p in used]), 1)
+        # FLOPs per sample interpolated (log-log) over the sizes at their N
+        per_sample = sorted(
+            {
+                (float(r[key]), r["compute_flops"] / r["budget_samples"])
+                for r in runs
+                if r.get("budget_samples")
+            }
+        )
+        d_star = []
+        for p in used:
+            fps = np.exp(np.interp(np.log(p["n_star"]), *np.log(np.array(per_sample)).T))
+            d_star.append(p["compute_flops"] / fps)
+        d_slope = float(np.polyfit(c, np.log(d_star), 1)[0])
+        out["frontier"] = {
+            "n_star_exponent": float(slope),
+            "n_star_k": float(np.exp(log_k)),
+            "d_star_exponent": d_slope,
+            "d_star": [float(d) for d in d_star],
+            "budgets_used": len(used),
+        }
+    else:
+        out["frontier"] = {
+            "note": f"{len(used)} budget(s) with an interior minimum; the frontier needs 2"
+        }
+    pts = [r for r in runs if r.get("d_samples")]
+    if len(pts) > 5:
+        logN, logD, logL = _arrays(pts, a.n_count)
+        lw = laws.law("chinchilla")
+        f = laws.fit(lw, logN, logD, logL)
+        nat = lw.natural(f.theta)
+        total = nat["alpha"] + nat["beta"]
+        out["chinchilla"] = nat | {
+            "n_opt_exponent": nat["beta"] / total,
+            "d_opt_exponent": nat["alpha"] / total,
+            "converged": f.converged,
+        }
+    return out
+
+
 def run(a: argparse.Namespace) -> dict[str, Any]:
+    if a.law == "isoflop":
+        return run_isoflop(a)
     runs = load(a.results)
     flags = (
         convergence.sweep_flags(runs, getattr(a, "gamma", None))
@@ -382,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m str2_jax.scaling.fit", description=__doc__.split("\n\n")[0]
     )
     p.add_argument("--results", required=True)
-    p.add_argument("--law", required=True, choices=["L_N", "L_D", "L_ND"])
+    p.add_argument("--law", required=True, choices=["L_N", "L_D", "L_ND", "isoflop"])
     p.add_argument("--out", required=True)
     p.add_argument("--plot")
     p.add_argument("--bootstrap", type=int, default=1000)
@@ -412,6 +494,28 @@ def main(argv: list[str] | None = None) -> int:
         return cli.bad_input(e, a.verbose)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(_finite(out), indent=1, allow_nan=False))
+    if a.law == "isoflop":
+        for prof in out["profiles"]:
+            star = (
+                f"N* {prof['n_star']:.3g}" + ("" if prof["interior"] else " (not interior)")
+                if "n_star" in prof
+                else "fewer than 3 sizes"
+            )
+            print(f"budget {prof['compute_flops']:.3g} FLOPs: {len(prof['runs'])} runs, {star}")
+        fr = out["frontier"]
+        print(
+            f"frontier: N* ~ C^{fr['n_star_exponent']:.3f}, D* ~ C^{fr['d_star_exponent']:.3f}"
+            if "n_star_exponent" in fr
+            else f"frontier: {fr['note']}"
+        )
+        if "chinchilla" in out:
+            ch = out["chinchilla"]
+            print(
+                f"chinchilla: alpha {ch['alpha']:.3g}, beta {ch['beta']:.3g}: N_opt ~ "
+                f"C^{ch['n_opt_exponent']:.3f}, D_opt ~ C^{ch['d_opt_exponent']:.3f}"
+            )
+        print(f"-> {a.out}")
+        return 0
     if a.plot:
         plot(out, a.plot)
     for name, res in (

@@ -48,7 +48,9 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import itertools
 import json
+import math
 import os
 import shlex
 import shutil
@@ -74,10 +76,12 @@ class Point:
     warmup: int = -1  # WSD warm-up steps (-1: the schedule rule's own)
     branch_step: int = 0  # a cooldown branch: starts from its parent's checkpoint of this step
     branch_steps: tuple[int, ...] = ()  # a parent: the steps whose checkpoints its branches take
+    lr: float = 0.0  # > 0: this peak lr (an lr calibration point); 0: the sweep's rule or config
 
     @property
     def base_id(self) -> str:
-        return f"{self.size}_d{self.d}_s{self.seed}"
+        lr = f"_lr{self.lr:g}" if self.lr else ""
+        return f"{self.size}_d{self.d}_s{self.seed}{lr}"
 
     @property
     def run_id(self) -> str:
@@ -114,6 +118,10 @@ def base() -> ml_collections.ConfigDict:
     c.d_unit = "windows"  # D counts training windows, or "scenarios" (the windows of D scenarios)
     c.loss = "fit"  # val_loss: "fit" (trajectory_xy + key_points, pooled) or "trajectory_xy"
     c.checkpoint_every = 0  # steps between checkpoints (0: at every evaluation)
+    c.lrs = ()  # an lr calibration: every point at each of these peak lrs
+    # the lr per width, lr = exp(a) d_model^b (scaling/lr_rule.py fits it on a calibration); ():
+    # the train config's lr for every size
+    c.lr_rule = ()
     c.overrides = ml_collections.ConfigDict()  # train-config keys for every point; "__" for "."
     c.backend = "local"
     c.parallel = 1
@@ -155,12 +163,12 @@ def points(sweep: ml_collections.ConfigDict) -> list[Point]:
                     f"inside the {warmup}-step warm-up; use a larger budget or fraction"
                 )
             children.append((child, start))
-        for seed in sweep.seeds:
-            parent = Point(
-                size, int(d), int(seed), steps, every, -1, 0, tuple(t for _, t in children)
-            )
-            out.append(parent)
-            out += [Point(size, int(d), int(seed), c, c, warmup, t) for c, t in children]
+        for lr, seed in itertools.product(sweep.get("lrs", ()) or (0.0,), sweep.seeds):
+            kept = tuple(t for _, t in children)
+            out.append(Point(size, int(d), int(seed), steps, every, -1, 0, kept, float(lr)))
+            out += [
+                Point(size, int(d), int(seed), c, c, warmup, t, (), float(lr)) for c, t in children
+            ]
     return out
 
 
@@ -188,6 +196,7 @@ def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
         **schedule_overrides(sweep, p.steps, p.warmup),
         **({"checkpoint.branch_steps": tuple(p.branch_steps)} if p.branch_steps else {}),
         **sweep.overrides.to_dict(),
+        **lr_override(sweep, p),
     }
     return [
         sys.executable,
@@ -199,6 +208,20 @@ def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
         str(workdir),
         *[f"--config.{k.replace('__', '.')}={_value(v)}" for k, v in over.items()],
     ]
+
+
+def lr_override(sweep: ml_collections.ConfigDict, p: Point) -> dict[str, float]:
+    """The point's peak lr: its own (a calibration point), else the sweep's rule
+    exp(a) d_model^b for its size, else none (the train config's)."""
+    if p.lr:
+        return {"optimizer.lr": p.lr}
+    rule = tuple(sweep.get("lr_rule", ()))
+    if not rule:
+        return {}
+    from str2_jax.model import sizes
+
+    a, b = (float(x) for x in rule)
+    return {"optimizer.lr": float(f"{math.exp(a) * sizes.get(p.size).d_model ** b:.4g}")}
 
 
 def _value(v: Any) -> str:
@@ -353,6 +376,7 @@ def collect(sweep: ml_collections.ConfigDict, p: Point, returncode: int, stderr:
         "budget_samples": p.steps * sweep.batch_size,
         "parent": p.parent_id,
         "branch_step": p.branch_step,
+        "d_model": model.d_model,
         "compute_flops": p.steps
         * sweep.batch_size
         * counting.flops_per_sample(model)["forward_backward"],
@@ -395,6 +419,7 @@ def collect(sweep: ml_collections.ConfigDict, p: Point, returncode: int, stderr:
         ],
         dropped_fraction=max((r.get("dropped_fraction", 0.0) for r in train), default=0.0),
         warmup_steps=(rec.get("config") or {}).get("optimizer", {}).get("warmup_steps"),
+        lr=(rec.get("config") or {}).get("optimizer", {}).get("lr"),
     )
     rec["flags"] = convergence.point_flags(rec)
     return rec
