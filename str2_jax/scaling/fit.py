@@ -335,7 +335,11 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
     if not points:
         raise ResultsError(f"{a.results}: no {a.law} point passes its convergence flags")
     logN, logD, logL = _arrays(points, a.n_count)
-    rel_se = np.array([float(r.get("val_loss_se") or 0.0) / r["val_loss"] for r in points])
+    # an unmeasured SE (none, or NaN from a single validation scenario) counts as 0: the residual
+    # term of the noise model then carries the scatter
+    rel_se = np.nan_to_num(
+        np.array([float(r.get("val_loss_se") or 0.0) / r["val_loss"] for r in points])
+    )
     seed_var, seed_dof = inference.seed_variance(points)
     names = ["kaplan", "chinchilla"] if a.law == "L_ND" else [a.law]
     out: dict[str, Any] = {
@@ -344,7 +348,7 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
         "n_points": len(points),
         "runs": [r["run_id"] for r in points],
         "y": np.exp(logL).tolist(),
-        "y_se": [float(r.get("val_loss_se") or 0.0) for r in points],
+        "y_se": (rel_se * np.exp(logL)).tolist(),
         "points": listed,
         "fitted_only_eligible": bool(flags) and not getattr(a, "all_points", False),
         "seed_noise": {"var": seed_var, "dof": seed_dof, "measured": seed_dof > 0},

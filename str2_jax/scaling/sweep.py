@@ -102,6 +102,7 @@ def base() -> ml_collections.ConfigDict:
     c.data_sizes = (1000, 4000)  # D: training windows (samples)
     c.points = ()  # instead of the grid: explicit (size, D) pairs
     c.seeds = (0,)
+    c.extra_seeds = ()  # ((size, (seed, ...)), ...): more seeds for these sizes' points
     c.batch_size = 8
     c.epochs = 4.0  # passes over D per run ...
     c.min_steps = 100  # ... but at least this many steps
@@ -163,7 +164,9 @@ def points(sweep: ml_collections.ConfigDict) -> list[Point]:
                     f"inside the {warmup}-step warm-up; use a larger budget or fraction"
                 )
             children.append((child, start))
-        for lr, seed in itertools.product(sweep.get("lrs", ()) or (0.0,), sweep.seeds):
+        more = dict((k, tuple(v)) for k, v in sweep.get("extra_seeds", ())).get(size, ())
+        seeds = tuple(sweep.seeds) + tuple(x for x in more if x not in sweep.seeds)
+        for lr, seed in itertools.product(sweep.get("lrs", ()) or (0.0,), seeds):
             kept = tuple(t for _, t in children)
             out.append(Point(size, int(d), int(seed), steps, every, -1, 0, kept, float(lr)))
             out += [

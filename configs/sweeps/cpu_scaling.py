@@ -1,0 +1,63 @@
+"""The CPU scaling sweep of issue 14 (results/cpu_scaling/): L(N) on fresh data and L(D) on nested
+scenario subsets, in the cpu_scaling family (32 px patches, 285 tokens; cpu_scaling_lr.py),
+every width at the lr of the calibrated rule.
+
+    bash results/cpu_scaling/run.sh        # calibration, rule, sweep, fits: resumable
+
+L(N): 6 sizes, ladder-00 .. ladder-3 (17k to 2.9M non-embedding parameters, 2.2 decades), each
+trained on BUDGET samples of the whole 31k-window training split (D = 0: about half an epoch, so
+every sample is fresh), with cooldown branches at 1/4 and 1/2 of the budget: the annealed losses
+at 3 budgets give the doubling test and IsoFLOP profiles.
+L(D): ladder-0 on the windows of 6 nested scenario subsets (30 .. 960 scenarios, 1.5 decades),
+BUDGET samples each (many epochs of the small subsets), 8 evaluations, Kaplan's early stopping.
+The smallest size has 3 seeds: the seed noise the fits' parametric bootstrap uses.
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+
+from str2_jax.scaling.sweep import base
+
+_spec = importlib.util.spec_from_file_location(
+    "cpu_scaling_lr", Path(__file__).with_name("cpu_scaling_lr.py")
+)
+_calibration = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_calibration)
+family = _calibration.family  # the family's settings, shared with the calibration
+
+RULE = Path("results/cpu_scaling/lr_rule.json")  # written by the calibration (run.sh)
+BUDGET = 16_000  # samples per L(N) point: 2000 steps of 8
+L_N_SIZES = ("ladder-00", "ladder-01", "ladder-0", "ladder-1", "ladder-2", "ladder-3")
+L_D_SIZE, L_D_SCENARIOS = "ladder-0", (30, 60, 120, 240, 480, 960)
+
+
+def lr_rule() -> tuple[float, float]:
+    if not RULE.exists():
+        raise SystemExit(
+            f"error: {RULE}: no lr rule yet; run the calibration first "
+            "(configs/sweeps/cpu_scaling_lr.py, then python -m str2_jax.scaling.lr_rule)"
+        )
+    rule = json.loads(RULE.read_text())
+    return (rule["a"], rule["b"])
+
+
+def get_config(arg: str = "L_N"):
+    """arg: "L_N" or "L_D" (two sweeps in two folders: their points differ in D's unit)."""
+    c = family(base())
+    c.lr_rule = lr_rule()
+    c.budget_samples = BUDGET
+    if arg == "L_N":
+        c.directory = "sweeps/cpu_scaling_n"
+        c.points = tuple((size, 0) for size in L_N_SIZES)
+        c.extra_seeds = ((L_N_SIZES[0], (1, 2)),)
+        c.branches = (0.25, 0.5)
+        c.eval_points = 1
+    elif arg == "L_D":
+        c.directory = "sweeps/cpu_scaling_d"
+        c.d_unit = "scenarios"
+        c.points = tuple((L_D_SIZE, d) for d in L_D_SCENARIOS)
+        c.eval_points = 8
+    else:
+        raise SystemExit(f"error: cpu_scaling: 'L_N' or 'L_D', not {arg!r}")
+    return c

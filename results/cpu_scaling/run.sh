@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The CPU scaling sweep of issue 14, end to end; resumable (finished points, the cache and the
+# rule are kept), so rerun it after a kill or to extend a sweep.
+#   bash results/cpu_scaling/run.sh
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PY=.venv/bin/python
+OUT=results/cpu_scaling
+[ -f cache/synthetic-n3000-v04/manifest.json ] || $PY -m str2_jax.data.cache --source synthetic \
+  --num-scenarios 3000 --seed 0 --val-fraction 0.04 --output cache/synthetic-n3000-v04 --no-progress
+# 1. the lr calibration (3 lrs x 2 widths) and its rule ln lr* = a + b ln d_model
+$PY -m str2_jax.scaling.sweep --config configs/sweeps/cpu_scaling_lr.py
+cp sweeps/cpu_scaling_lr/results.jsonl $OUT/lr_calibration.jsonl
+$PY -m str2_jax.scaling.lr_rule --results $OUT/lr_calibration.jsonl --out $OUT/lr_rule.json
+# 2. L(N) on fresh data with cooldown branches, then L(D) on nested scenario subsets
+for law in L_N L_D; do
+  dir=sweeps/cpu_scaling_$( [ $law = L_N ] && echo n || echo d )
+  $PY -m str2_jax.scaling.sweep --config configs/sweeps/cpu_scaling.py:$law || true
+  [ -f $dir/results.jsonl ] && cp $dir/results.jsonl $OUT/results_$law.jsonl
+done
+# 3. the fits (only the points whose convergence flags pass), the IsoFLOP profiles
+if [ -f $OUT/results_L_N.jsonl ]; then
+  $PY -m str2_jax.scaling.fit --results $OUT/results_L_N.jsonl --law L_N --out $OUT/fit_L_N.json \
+    --plot $OUT/fit_L_N.png --quiet || true
+  $PY -m str2_jax.scaling.fit --results $OUT/results_L_N.jsonl --law isoflop --out $OUT/isoflop.json || true
+fi
+if [ -f $OUT/results_L_D.jsonl ]; then
+  $PY -m str2_jax.scaling.fit --results $OUT/results_L_D.jsonl --law L_D --out $OUT/fit_L_D.json \
+    --plot $OUT/fit_L_D.png --quiet || true
+fi
