@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -117,3 +119,104 @@ for name, single, joint, k in rows:
 print(
     f"residual RMS (log L): L(N) {fN['residual_rms']:.3f}, L(D) {fD['residual_rms']:.3f}, joint {fJ['residual_rms']:.3f}"
 )
+
+# %% [markdown]
+# ## Convergence flags (`str2_jax/scaling/convergence.py`)
+#
+# A sweep written by `python -m str2_jax.scaling.sweep` carries per-point flags; the fit takes only
+# the points whose flags all pass. `STR2_SWEEP_RESULTS` names a sweep with cooldown branches (default:
+# the CPU sweep's L(N) results, when they exist).
+
+# %%
+from str2_jax.scaling import convergence  # noqa: E402
+
+SWEEP = Path(
+    os.environ.get("STR2_SWEEP_RESULTS", ROOT / "results" / "cpu_scaling" / "results_L_N.jsonl")
+)
+if SWEEP.exists():
+    sweep_runs = fit.load(SWEEP)
+    flags = convergence.sweep_flags(sweep_runs)
+    names = ("past_drop", "sane", "doubling", "no_crossing")
+    print(
+        f"{'run':24} {'N':>9} {'drop step':>9} {'excess':>8} " + " ".join(f"{n:>11}" for n in names)
+    )
+    for r in sorted(
+        (r for r in sweep_runs if r["run_id"] in flags), key=lambda r: r["n_params_nonembed"]
+    ):
+        f = flags[r["run_id"]]
+        excess = "-" if f["excess_loss"] is None else f"{f['excess_loss']:.3g}"
+        print(
+            f"{r['run_id']:24} {r['n_params_nonembed']:9.3g} {f['drop_step']!s:>9} {excess:>8} "
+            + " ".join(f"{f[n]!s:>11}" for n in names)
+        )
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for r in sorted(sweep_runs, key=lambda r: r["n_params_nonembed"]):
+        if r["run_id"] in flags:
+            c = np.array(r["train_curve"])
+            style = "-" if convergence.eligible(flags[r["run_id"]], "L_N") else ":"
+            ax.semilogy(
+                c[:, 0], convergence.smooth(c[:, 1]), style, label=f"N={r['n_params_nonembed']:.2g}"
+            )
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss, smoothed (m²)")
+    ax.set_title("dotted: a point that fails a flag")
+    ax.legend(fontsize=7)
+    plt.show()
+else:
+    print(f"{SWEEP}: not written yet (bash results/cpu_scaling/run.sh)")
+
+# %% [markdown]
+# ## IsoFLOP profiles and the compute-optimal frontier (`--law isoflop`)
+#
+# Runs grouped by compute budget; per budget the parabola in ln N and its vertex N*; the frontier
+# N* = k C^a. `STR2_ISOFLOP_RESULTS` names the results (default: the one-GPU sweep's, when committed).
+
+# %%
+ISO = Path(os.environ.get("STR2_ISOFLOP_RESULTS", ROOT / "results" / "gpu15" / "results.jsonl"))
+if ISO.exists():
+    import argparse
+
+    iso = fit.run_isoflop(argparse.Namespace(results=str(ISO), n_count=N_COUNT))
+    iso_runs = {r["run_id"]: r for r in fit.load(ISO)}
+    fig, (axp, axf) = plt.subplots(1, 2, figsize=(11, 4))
+    for prof in iso["profiles"]:
+        rs = [iso_runs[i] for i in prof["runs"]]
+        n = np.array([r[f"n_params_{N_COUNT}"] for r in rs])
+        loss = np.array([r["val_loss"] for r in rs])
+        line = axp.semilogx(n, loss, "o", label=f"C={prof['compute_flops']:.1e}")[0]
+        if prof.get("convex"):
+            a, b, c = np.polyfit(np.log(n), loss, 2)
+            grid = np.geomspace(n.min(), n.max(), 50)
+            axp.semilogx(
+                grid, a * np.log(grid) ** 2 + b * np.log(grid) + c, "-", color=line.get_color()
+            )
+            axp.semilogx([prof["n_star"]], [prof["loss_star"]], "k*")
+    axp.set_xlabel(f"N ({N_COUNT})")
+    axp.set_ylabel("validation loss")
+    axp.legend(fontsize=7)
+    used = [p for p in iso["profiles"] if p.get("interior")]
+    if "n_star_exponent" in iso["frontier"]:
+        cs = np.array([p["compute_flops"] for p in used])
+        axf.loglog(cs, [p["n_star"] for p in used], "o", label="N* per budget")
+        fr = iso["frontier"]
+        axf.loglog(
+            cs,
+            fr["n_star_k"] * cs ** fr["n_star_exponent"],
+            "-",
+            label=f"N* ~ C^{fr['n_star_exponent']:.3f}",
+        )
+        print(f"frontier: N* ~ C^{fr['n_star_exponent']:.3f}, D* ~ C^{fr['d_star_exponent']:.3f}")
+    else:
+        print(f"frontier: {iso['frontier']['note']}")
+    if "chinchilla" in iso:
+        ch = iso["chinchilla"]
+        print(
+            f"Chinchilla's joint law: N_opt ~ C^{ch['n_opt_exponent']:.3f}, D_opt ~ C^{ch['d_opt_exponent']:.3f}"
+        )
+    axf.set_xlabel("compute C (FLOPs)")
+    axf.set_ylabel("N*")
+    axf.legend(fontsize=7)
+    fig.tight_layout()
+    plt.show()
+else:
+    print(f"{ISO}: not written yet (python -m str2_jax.scaling.gpu_sweep on a GPU)")

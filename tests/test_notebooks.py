@@ -30,6 +30,9 @@ def test_notebook_runs_and_is_paired(name, monkeypatch):
     monkeypatch.setenv(
         "STR2_RESULTS", str(ROOT / "tests" / "fixtures" / "scaling" / "results.jsonl")
     )
+    fixtures = ROOT / "tests" / "fixtures" / "scaling"
+    monkeypatch.setenv("STR2_SWEEP_RESULTS", str(fixtures / "branches.jsonl"))
+    monkeypatch.setenv("STR2_ISOFLOP_RESULTS", str(fixtures / "isoflop.jsonl"))
     monkeypatch.setenv("STR2_BOOTSTRAP", "20")
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     monkeypatch.setenv("XLA_FLAGS", faults.xla_flags(1))
@@ -45,3 +48,4 @@ def test_notebook_runs_and_is_paired(name, monkeypatch):
     if name == "scaling_laws":
         text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
         assert "12 finished runs" in text and "alpha_N" in text
+        assert "s1_d0_s0" in text and "frontier: N* ~ C^" in text  # the flags table, the frontier

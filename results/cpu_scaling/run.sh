@@ -18,11 +18,11 @@ for law in L_N L_D; do
   $PY -m str2_jax.scaling.sweep --config configs/sweeps/cpu_scaling.py:$law || true
   [ -f $dir/results.jsonl ] && cp $dir/results.jsonl $OUT/results_$law.jsonl
 done
-# 3. the fits (only the points whose convergence flags pass), the IsoFLOP profiles
+# 3. the fits (only the points whose convergence flags pass). Every L(N) point trains the same
+# samples, so these runs make no IsoFLOP profile (configs/sweeps/gpu15.py's do)
 if [ -f $OUT/results_L_N.jsonl ]; then
   $PY -m str2_jax.scaling.fit --results $OUT/results_L_N.jsonl --law L_N --out $OUT/fit_L_N.json \
     --plot $OUT/fit_L_N.png --quiet || true
-  $PY -m str2_jax.scaling.fit --results $OUT/results_L_N.jsonl --law isoflop --out $OUT/isoflop.json || true
 fi
 if [ -f $OUT/results_L_D.jsonl ]; then
   $PY -m str2_jax.scaling.fit --results $OUT/results_L_D.jsonl --law L_D --out $OUT/fit_L_D.json \
