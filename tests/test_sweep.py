@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from str2_jax import config as cfg
 
@@ -202,3 +203,26 @@ def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
     report = json.loads((runs / child.run_id / "eval_5.json").read_text())["split_loss"]
     assert report["scenarios"] > 1 and report["fit"] == rec["val_loss"]
     assert rec["val_loss_se"] == report["fit_se"] > 0 and "past_drop" in rec["flags"]
+
+
+def test_the_plan_costs_each_point_from_its_sizes_measured_rate(monkeypatch, capsys):
+    """--plan: training samples (a branch: its cooldown only) plus a third of a step per evaluated
+    window, at the size's timed rate, times the cores."""
+    from str2_jax.scaling import sweep, timing
+
+    monkeypatch.setattr(
+        timing, "step_rate", lambda model, batch: {"samples_per_s": 10.0, "compile_s": 1.0}
+    )
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    s = sweep.base()
+    s.train_config = str(ROOT / "configs" / "ladder.py")
+    s.sizes, s.data_sizes, s.batch_size = ("ladder-0",), (0,), 8
+    s.budget_samples, s.schedule, s.branches, s.eval_points = 8000, "wsd", (0.5,), 2
+    s.overrides.eval__batches, s.overrides.eval__batch_size = 10, 6  # 60 windows per evaluation
+    rows = sweep.plan(s, sweep.points(s))
+    parent, branch = rows
+    assert parent["samples"] == 8000 and branch["samples"] == 8 * (500 - 400)
+    # (8000 samples + 2 evaluations x 60 windows / 3) / 10 per s x 2 cores
+    assert parent["cpu_hours"] == pytest.approx((8000 + 40) / 10 * 2 / 3600)
+    assert branch["cpu_hours"] == pytest.approx((800 + 20) / 10 * 2 / 3600)
+    assert "total" in capsys.readouterr().out
