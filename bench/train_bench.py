@@ -28,14 +28,12 @@ import jax  # noqa: E402
 from machine import describe  # noqa: E402
 from model_bench import BATCH, TORCH_SAMPLES_PER_S, timed  # noqa: E402
 
-from str2_jax import config as cfg  # noqa: E402
-from str2_jax import optim, parallel, train  # noqa: E402
 from str2_jax.data import cache, pipeline  # noqa: E402
 from str2_jax.model import (  # noqa: E402
     counting,
     sizes,
-    str2,
 )
+from str2_jax.scaling import timing  # noqa: E402
 
 PEAK_FLOPS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}  # dense bf16 per chip
 
@@ -45,14 +43,7 @@ def peak(device) -> float | None:
     return next((v for k, v in PEAK_FLOPS.items() if k in kind), None)
 
 
-def train_step_setup(model: str2.ModelConfig, batch_size: int) -> tuple[dict, object, dict]:
-    """(state, jitted train step, random batch) of str2_jax.train's step on one device."""
-    opt = cfg.base().optimizer
-    tx = optim.make(opt, 1000)
-    mesh = parallel.make_mesh(parallel.MeshConfig(), devices=jax.devices()[:1])
-    state = train.init_state(model, tx, 0, mesh)
-    step = train.make_train_step(model, tx, optim.schedule(opt, 1000), mesh)
-    return state, step, str2.example_batch(model, batch_size)
+train_step_setup = timing.train_step_setup  # (state, jitted train step, random batch)
 
 
 def step_rate(name: str, steps: int) -> dict:

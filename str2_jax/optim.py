@@ -66,15 +66,18 @@ def wsd(opt: ml_collections.ConfigDict, total_steps: int) -> optax.Schedule:
     return optax.join_schedules(parts, bounds)
 
 
-def make(opt: ml_collections.ConfigDict, total_steps: int) -> optax.GradientTransformation:
+def make(
+    opt: ml_collections.ConfigDict, total_steps: int, lr: optax.Schedule | None = None
+) -> optax.GradientTransformation:
     """clip (global norm) -> AdamW(schedule). Weight decay applies to matrices only, not to biases,
-    norm scales or the 1-D learned vectors: what the Hugging Face Trainer of the original does."""
+    norm scales or the 1-D learned vectors: what the Hugging Face Trainer of the original does.
+    `lr`: another schedule than the config's (scaling/gpu_sweep.py's, traced per member)."""
     parts = []
     if opt.grad_clip > 0:
         parts.append(optax.clip_by_global_norm(opt.grad_clip))
     parts.append(
         optax.adamw(
-            schedule(opt, total_steps),
+            schedule(opt, total_steps) if lr is None else lr,
             b1=opt.b1,
             b2=opt.b2,
             eps=opt.eps,

@@ -37,7 +37,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from str2_jax import cli
+from str2_jax import cli, optim
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
 from str2_jax.evaluate import split_loss
@@ -77,17 +77,7 @@ def make_step(model: str2.ModelConfig, opt: ml_collections.ConfigDict):
         def schedule(count):
             return lr * wsd_fraction(count, total, warmup, opt.cooldown_fraction, opt.end_lr_ratio)
 
-        return optax.chain(
-            optax.clip_by_global_norm(opt.grad_clip),
-            optax.adamw(
-                schedule,
-                b1=opt.b1,
-                b2=opt.b2,
-                eps=opt.eps,
-                weight_decay=opt.weight_decay,
-                mask=lambda p: jax.tree.map(lambda x: x.ndim >= 2, p),
-            ),
-        )
+        return optim.make(opt, 0, lr=schedule)
 
     def one(params, opt_state, lr, total, warmup, batch):
         (_, parts), grads = jax.value_and_grad(lambda p: str2.loss(model, p, batch), has_aux=True)(

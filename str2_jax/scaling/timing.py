@@ -16,15 +16,20 @@ from str2_jax import optim, parallel, train
 from str2_jax.model import counting, str2
 
 
-def step_rate(model: str2.ModelConfig, batch_size: int, steps: int = 3) -> dict[str, float]:
-    """{"compile_s": the first call, "step_s": the best of `steps` more, "samples_per_s",
-    "flops_per_s": counted model FLOPs per second} of one train step on the first device."""
+def train_step_setup(model: str2.ModelConfig, batch_size: int) -> tuple[dict, object, dict]:
+    """(state, jitted train step, random batch) of str2_jax.train's step on the first device."""
     opt = cfg.base().optimizer
     tx = optim.make(opt, 1000)
     mesh = parallel.make_mesh(parallel.MeshConfig(), devices=jax.devices()[:1])
     state = train.init_state(model, tx, 0, mesh)
     step = train.make_train_step(model, tx, optim.schedule(opt, 1000), mesh)
-    batch = str2.example_batch(model, batch_size)
+    return state, step, str2.example_batch(model, batch_size)
+
+
+def step_rate(model: str2.ModelConfig, batch_size: int, steps: int = 3) -> dict[str, float]:
+    """{"compile_s": the first call, "step_s": the best of `steps` more, "samples_per_s",
+    "flops_per_s": counted model FLOPs per second} of one train step on the first device."""
+    state, step, batch = train_step_setup(model, batch_size)
     t = time.perf_counter()
     state, scalars = step(state, batch, None)
     jax.block_until_ready(scalars["total"])
