@@ -5,7 +5,7 @@
 
 1. training: a tiny training SIGKILLed at `--kills` moments drawn from the seed (spread over
    start-up, steps and the asynchronous checkpoint writes every 2 steps), each attempt resuming
-   the last; the final checkpoint's every item (parameters, optimizer state, step, rng, the data
+   the last; the final checkpoint's every item (parameters, optimizer state, step, the data
    iterator state, meta) is compared bit for bit with an uninterrupted run;
 2. the cache build and 3. a 2-point sweep, killed and rerun: compared with uninterrupted ones;
 4. the input fuzzer (tests/helpers/fuzz.py) over every reader: outcome counts per target;

@@ -2,7 +2,8 @@
 
 One checkpoint (`<workdir>/checkpoints/<step>/`) holds five items:
 - `params`, `opt_state`: the sharded arrays (orbax StandardSave: each process writes its shards).
-- `train`: {"step", "rng"}.
+- `train`: {"step"}. Checkpoints written before 2026-12-17 also hold an unused "rng" there; they
+  restore as they are (the key is read and dropped).
 - `data`: the grain iterator's state, one JSON file per process (grain's CheckpointHandler).
 - `meta`: JSON: the step and the resolved model config, checked on resume and by `evaluate`.
 
@@ -162,13 +163,13 @@ def save(
     data_state: dict,
     meta: dict,
 ) -> None:
-    """Starts saving `state` {"params", "opt_state", "step", "rng"} and the iterator state at `step`."""
+    """Starts saving `state` {"params", "opt_state", "step"} and the iterator state at `step`."""
     mngr.save(
         step,
         args=ocp.args.Composite(
             params=ocp.args.StandardSave(state["params"]),
             opt_state=ocp.args.StandardSave(state["opt_state"]),
-            train=ocp.args.StandardSave({"step": state["step"], "rng": state["rng"]}),
+            train=ocp.args.StandardSave({"step": state["step"]}),
             data=grain.checkpoint.CheckpointSave(IteratorState(data_state)),
             meta=ocp.args.JsonSave({**meta, "step": int(step)}),
         ),
@@ -234,14 +235,20 @@ def restore(
     `like_state` (shapes, dtypes and shardings: the current mesh's)."""
     try:
         check_params(mngr, step, like_state["params"])
+        train_like = {"step": like_state["step"]}
+        stored = mngr.item_metadata(step)["train"]
+        if stored is not None and "rng" in stored:  # an older checkpoint's unused key
+            train_like["rng"] = jax.ShapeDtypeStruct(
+                tuple(stored["rng"].shape),
+                stored["rng"].dtype,
+                sharding=like_state["step"].sharding,
+            )
         r = mngr.restore(
             step,
             args=ocp.args.Composite(
                 params=ocp.args.StandardRestore(_abstract(like_state["params"])),
                 opt_state=ocp.args.StandardRestore(_abstract(like_state["opt_state"])),
-                train=ocp.args.StandardRestore(
-                    _abstract({"step": like_state["step"], "rng": like_state["rng"]})
-                ),
+                train=ocp.args.StandardRestore(_abstract(train_like)),
                 data=grain.checkpoint.CheckpointRestore(IteratorState()),
                 meta=ocp.args.JsonRestore(),
             ),
@@ -254,7 +261,6 @@ def restore(
         "params": r["params"],
         "opt_state": r["opt_state"],
         "step": r["train"]["step"],
-        "rng": r["train"]["rng"],
     }
     return state, r["data"].state, r["meta"]
 

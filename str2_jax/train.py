@@ -11,7 +11,7 @@ Reading the scalars one step late lets the host fetch and transfer the next batc
 computes (as MaxText's metric logger does).
 
 Run the same command again and it resumes from the latest checkpoint in `WORKDIR/checkpoints`:
-parameters, optimizer state, step, rng and the data iterator come back, so it continues with the
+parameters, optimizer state, step and the data iterator come back, so it continues with the
 exact batches and reaches the same parameters as a run that was never stopped. SIGTERM / SIGINT
 save a checkpoint after the current step and exit 0 (what a preempted cluster job wants). A loss or
 gradient norm that is not finite stops the run (exit 3) before anything is saved, leaving the last
@@ -54,8 +54,9 @@ EXIT_SAVE_FAILED = 1  # the environment (a full disk, a lost mount), not the inp
 
 # ---------------------------------------------------------------------- state and step
 def init_state(model: str2.ModelConfig, tx, seed: int, mesh) -> dict[str, Any]:
-    """{"params", "opt_state", "step", "rng"}, each array laid out on `mesh` (params by their
-    logical axes; the optimizer moments follow their parameters)."""
+    """{"params", "opt_state", "step"}, each array laid out on `mesh` (params by their
+    logical axes; the optimizer moments follow their parameters). No random key: nothing in a
+    step draws one (no dropout; the data's randomness is the pipeline's, in its own state)."""
     p_sh = jax.tree.map(lambda s: s.sharding, str2.abstract_params(model, mesh))
     params = jax.jit(lambda: str2.init(model, jax.random.key(seed)), out_shardings=p_sh)()
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
@@ -73,7 +74,6 @@ def init_state(model: str2.ModelConfig, tx, seed: int, mesh) -> dict[str, Any]:
         "params": params,
         "opt_state": opt_state,
         "step": jax.device_put(jnp.zeros((), jnp.int32), replicated),
-        "rng": jax.device_put(jax.random.key_data(jax.random.key(seed + 1)), replicated),
     }
 
 
@@ -116,7 +116,6 @@ def make_train_step(model: str2.ModelConfig, tx, lr_schedule, mesh, accumulation
             ),
             "opt_state": opt_state,
             "step": state["step"] + 1,
-            "rng": state["rng"],
         }
         gnorm = optax.tree.norm(grads)
         scalars = {

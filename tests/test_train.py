@@ -508,3 +508,38 @@ def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(
         "to resume from it"
     )
     assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 6
+
+
+def test_a_checkpoint_with_the_older_unused_rng_still_restores(tmp_path):
+    """Checkpoints written before the state dropped its never-used random key hold train =
+    {"step", "rng"}: they restore, the key is dropped, everything else comes back as saved."""
+    import grain
+
+    from str2_jax.model import sizes
+
+    model = sizes.get("ladder-00", patch=32)
+    opt = cfg.base().optimizer
+    tx = optim.make(opt, 10)
+    mesh = parallel.make_mesh(parallel.MeshConfig(), devices=jax.devices()[:1])
+    state = train.init_state(model, tx, 3, mesh)
+    assert set(state) == {"params", "opt_state", "step"}
+    mngr = checkpoint.manager(tmp_path / "ckpt", async_save=False)
+    old_key = jax.random.key_data(jax.random.key(4))
+    mngr.save(  # the older layout, as checkpoint.save wrote it
+        7,
+        args=checkpoint.ocp.args.Composite(
+            params=checkpoint.ocp.args.StandardSave(state["params"]),
+            opt_state=checkpoint.ocp.args.StandardSave(state["opt_state"]),
+            train=checkpoint.ocp.args.StandardSave({"step": state["step"] + 7, "rng": old_key}),
+            data=grain.checkpoint.CheckpointSave(checkpoint.IteratorState({"position": 3})),
+            meta=checkpoint.ocp.args.JsonSave({"step": 7}),
+        ),
+    )
+    mngr.wait_until_finished()
+    like = train.init_state(model, tx, 0, mesh)
+    got, data, meta = checkpoint.restore(mngr, 7, like)
+    assert set(got) == {"params", "opt_state", "step"} and int(got["step"]) == 7
+    assert data == {"position": 3} and meta["step"] == 7
+    for a, b in zip(jax.tree.leaves(got["params"]), jax.tree.leaves(state["params"]), strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    mngr.close()

@@ -57,7 +57,7 @@ def train_cmd(workdir: Path, cache: str, steps: int = 8, every: int = 2, **kw) -
 
 
 def checkpoint_items(workdir: Path, step: int | None = None) -> tuple[int, dict[str, object]]:
-    """(step, every item of a checkpoint as plain values): params, opt_state, train (step, rng)
+    """(step, every item of a checkpoint as plain values): params, opt_state, train (step)
     as numpy arrays by path, and the data (iterator state) and meta items as parsed JSON."""
     import jax
     import orbax.checkpoint as ocp
