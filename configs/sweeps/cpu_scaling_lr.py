@@ -1,4 +1,4 @@
-"""The lr calibration of the cpu_scaling sweep (issue 14): 3 peak lrs x 2 widths (ladder-0, d 32,
+"""The lr calibration of the cpu_scaling sweep (issue 14): 4 peak lrs x 2 widths (ladder-0, d 32,
 and ladder-2, d 64) on WSD, fresh data, the cpu_scaling family (32 px patches: 285 tokens).
 
     python -m str2_jax.data.cache --source synthetic --num-scenarios 3000 --seed 0 \\
@@ -43,5 +43,5 @@ def get_config():
     c.data_sizes = (0,)  # the whole training split: 6400 samples are under a quarter epoch
     c.budget_samples = 6400  # 800 steps
     c.eval_points = 1
-    c.lrs = (7e-4, 2e-3, 6e-3)
+    c.lrs = (7e-4, 2e-3, 6e-3, 1.8e-2)  # 1.8e-2 added: ladder-0 still improved at 6e-3
     return c
