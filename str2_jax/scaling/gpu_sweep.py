@@ -17,7 +17,12 @@ Steps, all within `budget_s` of wall time (start-up included):
    fits: L(N) at C and the IsoFLOP profiles over the three budgets.
 
 Writes DIR/results.jsonl, DIR/timing.json, DIR/fit_L_N.json, DIR/isoflop.json. `--dry-run`
-shrinks everything (2 sizes, tiny data, a 90 s budget) to prove the path on a CPU.
+shrinks everything (2 sizes, tiny data, a 60 s budget) to prove the path on a CPU.
+
+Generation is left out to keep the 8 minutes for training, so the `sane` flag's ADE test cannot
+pass: the L(N) fit takes every point (`--all-points`) and its JSON lists each point's flags, the
+past-the-drop one included. Branches continue on the batches after the full run's, not on the
+ones the full run saw at their steps (fresh data: the same distribution, not the same bits).
 """
 
 from __future__ import annotations
