@@ -141,7 +141,7 @@ def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
     cooldown the lr does not depend on the run's length); its results line joins the parent's
     training curve and carries D in windows and scenarios, and the flags."""
     from str2_jax import train
-    from str2_jax.scaling import sweep
+    from str2_jax.scaling import results, sweep
     from str2_jax.simulate import run_config
 
     cache = tmp_path / "cache"
@@ -196,7 +196,7 @@ def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
         and all(np.array_equal(a[k], b[k]) for k in a)
     )
 
-    rec = sweep.collect(s, child, 0, "")
+    rec = results.collect(s, child, 0, "")
     assert rec["status"] == "ok" and rec["parent"] == parent.run_id and rec["branch_step"] == 4
     assert [x[0] for x in rec["train_curve"]] == [1, 2, 3, 4, 5]  # the parent's 1-4, its own 5
     assert rec["d_scenarios"] == 6 and rec["d_windows"] >= 6 and rec["loss_kind"] == "fit"

@@ -241,64 +241,11 @@ def analyse(
     return out
 
 
-ISOFLOP_TOLERANCE = 1.1  # runs within this factor of compute form one budget
-
-
-def budgets(runs: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
-    """The runs grouped by compute (sorted; a new group where the next run's compute exceeds the
-    group's first by more than ISOFLOP_TOLERANCE)."""
-    groups: list[list[dict]] = []
-    for r in sorted(runs, key=lambda r: r["compute_flops"]):
-        if groups and r["compute_flops"] <= ISOFLOP_TOLERANCE * groups[-1][0]["compute_flops"]:
-            groups[-1].append(r)
-        else:
-            groups.append([r])
-    return groups
-
-
 def run_isoflop(a: argparse.Namespace) -> dict[str, Any]:
     """The `isoflop` analysis (module docstring)."""
     runs = [r for r in load(a.results) if "compute_flops" in r]
-    key = f"n_params_{a.n_count}"
-    profiles = []
-    for group in budgets(runs):
-        c = float(np.exp(np.mean(np.log([r["compute_flops"] for r in group]))))
-        n = np.array([float(r[key]) for r in group])
-        loss = np.array([float(r["val_loss"]) for r in group])
-        entry: dict[str, Any] = {"compute_flops": c, "runs": [r["run_id"] for r in group]}
-        if len(np.unique(n)) >= 3:
-            m = isoflop.minimum(n, loss)
-            entry.update(n_star=m.n, loss_star=m.loss, convex=m.convex, interior=m.interior)
-        profiles.append(entry)
-    out: dict[str, Any] = {"law": "isoflop", "n_count": a.n_count, "profiles": profiles}
-    used = [p for p in profiles if p.get("interior")]
-    if len(used) >= 2:
-        c = np.log([p["compute_flops"] for p in used])
-        slope, log_k = np.polyfit(c, np.log([p["n_star"] for p in used]), 1)
-        # FLOPs per sample interpolated (log-log) over the sizes at their N
-        per_sample = sorted(
-            {
-                (float(r[key]), r["compute_flops"] / r["budget_samples"])
-                for r in runs
-                if r.get("budget_samples")
-            }
-        )
-        d_star = []
-        for p in used:
-            fps = np.exp(np.interp(np.log(p["n_star"]), *np.log(np.array(per_sample)).T))
-            d_star.append(p["compute_flops"] / fps)
-        d_slope = float(np.polyfit(c, np.log(d_star), 1)[0])
-        out["frontier"] = {
-            "n_star_exponent": float(slope),
-            "n_star_k": float(np.exp(log_k)),
-            "d_star_exponent": d_slope,
-            "d_star": [float(d) for d in d_star],
-            "budgets_used": len(used),
-        }
-    else:
-        out["frontier"] = {
-            "note": f"{len(used)} budget(s) with an interior minimum; the frontier needs 2"
-        }
+    out: dict[str, Any] = {"law": "isoflop", "n_count": a.n_count}
+    out.update(isoflop.analyse(runs, f"n_params_{a.n_count}"))
     pts = [r for r in runs if r.get("d_samples")]
     if len(pts) > 5:
         logN, logD, logL = _arrays(pts, a.n_count)

@@ -9,12 +9,15 @@ and read the compute-optimal model size off each profile.
   vertex outside the sampled sizes).
 - `frontier(c, n, loss)`: `minimum` per budget, then ln N* = ln k + alpha ln C by least squares
   over the budgets whose minimum is interior: N* = k C^alpha.
+- `analyse(runs, key)`: the same on a sweep's results lines, grouped by compute (`budgets`), with
+  D*(C) beside N*(C) (`python -m str2_jax.scaling.fit --law isoflop`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -84,3 +87,65 @@ def frontier(c: np.ndarray, n: np.ndarray, loss: np.ndarray) -> Frontier:
         np.log(budgets[used]), np.log([m.n for m, u in zip(minima, used, strict=True) if u]), 1
     )
     return Frontier(budgets, minima, float(alpha), float(np.exp(log_k)), used)
+
+
+ISOFLOP_TOLERANCE = 1.1  # runs within this factor of compute form one budget
+
+
+def budgets(runs: list[dict[str, Any]]) -> list[list[dict[str, Any]]]:
+    """The runs grouped by compute (sorted; a new group where the next run's compute exceeds the
+    group's first by more than ISOFLOP_TOLERANCE)."""
+    groups: list[list[dict]] = []
+    for r in sorted(runs, key=lambda r: r["compute_flops"]):
+        if groups and r["compute_flops"] <= ISOFLOP_TOLERANCE * groups[-1][0]["compute_flops"]:
+            groups[-1].append(r)
+        else:
+            groups.append([r])
+    return groups
+
+
+def analyse(runs: list[dict[str, Any]], key: str) -> dict[str, Any]:
+    """IsoFLOP profiles of finished runs (results.jsonl lines with `compute_flops`, the parameter
+    count under `key`, `val_loss`): per budget (`budgets`) with 3 or more sizes its `minimum`;
+    the frontier N* = k C^a over the interior minima, and D*(C) = C / (FLOPs per sample at N*,
+    interpolated log-log over the sizes)."""
+    profiles = []
+    for group in budgets(runs):
+        c = float(np.exp(np.mean(np.log([r["compute_flops"] for r in group]))))
+        n = np.array([float(r[key]) for r in group])
+        loss = np.array([float(r["val_loss"]) for r in group])
+        entry: dict[str, Any] = {"compute_flops": c, "runs": [r["run_id"] for r in group]}
+        if len(np.unique(n)) >= 3:
+            m = minimum(n, loss)
+            entry.update(n_star=m.n, loss_star=m.loss, convex=m.convex, interior=m.interior)
+        profiles.append(entry)
+    out: dict[str, Any] = {"profiles": profiles}
+    used = [p for p in profiles if p.get("interior")]
+    if len(used) >= 2:
+        c = np.log([p["compute_flops"] for p in used])
+        slope, log_k = np.polyfit(c, np.log([p["n_star"] for p in used]), 1)
+        # FLOPs per sample interpolated (log-log) over the sizes at their N
+        per_sample = sorted(
+            {
+                (float(r[key]), r["compute_flops"] / r["budget_samples"])
+                for r in runs
+                if r.get("budget_samples")
+            }
+        )
+        d_star = []
+        for p in used:
+            fps = np.exp(np.interp(np.log(p["n_star"]), *np.log(np.array(per_sample)).T))
+            d_star.append(p["compute_flops"] / fps)
+        d_slope = float(np.polyfit(c, np.log(d_star), 1)[0])
+        out["frontier"] = {
+            "n_star_exponent": float(slope),
+            "n_star_k": float(np.exp(log_k)),
+            "d_star_exponent": d_slope,
+            "d_star": [float(d) for d in d_star],
+            "budgets_used": len(used),
+        }
+    else:
+        out["frontier"] = {
+            "note": f"{len(used)} budget(s) with an interior minimum; the frontier needs 2"
+        }
+    return out
