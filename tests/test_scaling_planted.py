@@ -54,6 +54,7 @@ def planted_sweep(rng, under_trained=(), sigma=0.02, unsound=None):
                 "n_params_total": float(1.3 * n + 2e4),
                 "n_params_active": float(0.4 * n + 2e4),
                 "d_samples": 50_000,
+                "epochs": steps * 8 / 50_000,
                 "steps": steps,
                 "seed": 0,
                 "parent": "" if steps == STEPS else f"s{i}_d0_s0",
@@ -83,6 +84,7 @@ def test_flags_reject_the_planted_under_trained_points_and_keep_the_rest():
     assert eligible == {"s1_d0_s0", "s2_d0_s0", "s4_d0_s0", "s5_d0_s0"}
     for k in ("s0_d0_s0", "s3_d0_s0"):
         assert not flags[k]["past_drop"] and flags[k]["sane"] and flags[k]["doubling"]
+    assert all(f["fresh"] for f in flags.values())  # 4000 steps of 8 on 50k windows
     # the budget exponent, measured on the branches, is the planted one
     assert convergence.gamma_from_branches(runs) == pytest.approx(GAMMA, abs=0.35)
 
@@ -93,6 +95,7 @@ def test_flags_reject_the_planted_under_trained_points_and_keep_the_rest():
         ({"val_ade": 3.5}, "sane"),  # worse than constant velocity
         ({"dropped_fraction": 0.05}, "sane"),  # a router that drops tokens
         ({"val_curve": [[2000, float("nan")], [4000, 1.0]]}, "sane"),
+        ({"epochs": 2.5}, "fresh"),  # the budget saw each window more than once
     ],
 )
 def test_flags_reject_unsound_points(change, flag):

@@ -10,6 +10,8 @@ Per point (`point_flags`, stored in results.jsonl by the sweep):
 4. `sane`: finite losses; the generated 8 s ADE beats constant velocity; no spike (the smoothed
    training loss never climbs above SPIKE_FACTOR x its running minimum after the drop); the
    routed tokens' dropped fraction at most MAX_DROPPED.
+6. `fresh` (L(N) points, trained at D = infinity): the budget is at most one epoch of the training
+   windows (`epochs` <= 1), so no sample was seen twice.
 3. `early_stopped` (L(D) points): the validation curve's minimum lies before its last evaluation,
    so the point is data-limited and its minimum is Kaplan's early-stopped loss.
 
@@ -43,7 +45,7 @@ CROSSING_T = 3.0
 
 # the flags each law's points must pass
 LAW_FLAGS = {
-    "L_N": ("past_drop", "sane", "doubling", "no_crossing"),
+    "L_N": ("past_drop", "sane", "fresh", "doubling", "no_crossing"),
     "L_D": ("past_drop", "sane", "early_stopped"),
 }
 
@@ -85,6 +87,8 @@ def point_flags(rec: dict[str, Any]) -> dict[str, Any]:
     dropless = rec.get("dropped_fraction", 0.0) <= MAX_DROPPED
     out.update(finite=finite, beats_cv=bool(beats_cv), no_spike=not spike, dropless=dropless)
     out["sane"] = bool(finite and beats_cv and not spike and dropless)
+    epochs = rec.get("epochs")
+    out["fresh"] = bool(epochs is not None and epochs <= 1.0)
     val = rec.get("val_curve") or []
     out["early_stopped"] = bool(len(val) > 1 and int(np.argmin([v[1] for v in val])) < len(val) - 1)
     return out

@@ -149,7 +149,14 @@ def sweep(config: ml_collections.ConfigDict, out: Path, started: float) -> dict[
         cache, "val", batch_size=config.eval_batch_size, shuffle=False, num_epochs=1,
         drop_remainder=False,
     )  # fmt: skip
-    timing: dict[str, Any] = {"data_s": time.perf_counter() - started, "sizes": {}}
+    from str2_jax.data.cache_source import WindowSource
+
+    train_windows = len(WindowSource(cache, "train"))
+    timing: dict[str, Any] = {
+        "data_s": time.perf_counter() - started,
+        "train_windows": train_windows,
+        "sizes": {},
+    }
     compiled = {}
     for size in config.sizes:
         model = sizes.get(size, patch=config.patch, **config.model_overrides.to_dict())
@@ -225,6 +232,7 @@ def sweep(config: ml_collections.ConfigDict, out: Path, started: float) -> dict[
                     "d_model": model.d_model,
                     "d_samples": b * batch,
                     "budget_samples": b * batch,
+                    "epochs": b * batch / train_windows,
                     "steps": b,
                     "seed": seed,
                     "lr": lr,
