@@ -173,3 +173,32 @@ def test_build_map_packs_elements():
     assert m.successors_of(0).tolist() == [1]
     assert m.of_type(MapType.CROSSWALK).tolist() == [1]
     assert TrafficLight.RED == 1 and DT == 0.1
+
+
+def test_a_spurious_ast_error_while_decoding_is_retried(scenario, monkeypatch):
+    """CPython gh-106905: numpy's header parse (ast.literal_eval) can raise a spurious SystemError
+    while other threads parse too. Decoding retries it; any other SystemError, or one that keeps
+    coming, is a named bad record."""
+    import numpy as np
+
+    from str2_jax.data import scenario as module
+
+    data = scenario.to_bytes()
+    real, calls = np.load, {"n": 0}
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] <= fails:
+            raise SystemError(message)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(np, "load", flaky)
+    fails, message = 2, "AST constructor recursion depth mismatch (before=78, after=75)"
+    back = Scenario.from_bytes(data, "shard[217]")
+    assert calls["n"] == 3 and back.metadata == scenario.metadata
+    calls["n"], fails = 0, module.SPURIOUS_RETRIES + 1  # it keeps coming
+    with pytest.raises(ScenarioError, match=r"shard\[217\].*recursion depth mismatch"):
+        Scenario.from_bytes(data, "shard[217]")
+    calls["n"], fails, message = 0, 1, "another interpreter error"
+    with pytest.raises(ScenarioError, match="another interpreter error"):
+        Scenario.from_bytes(data, "shard[217]")

@@ -5,8 +5,8 @@ every width at the lr of the calibrated rule.
     bash results/cpu_scaling/run.sh        # calibration, rule, sweep, fits: resumable
 
 L(N): 6 sizes, ladder-00 .. ladder-3 (17k to 2.9M non-embedding parameters, 2.2 decades), each
-trained on BUDGET samples of the whole 31k-window training split (D = 0: about half an epoch, so
-every sample is fresh), with cooldown branches at 1/4 and 1/2 of the budget: the annealed losses
+trained on BUDGET samples of the whole 31k-window training split (D = 0: 0.76 epochs, so every
+sample is fresh), with cooldown branches at 1/4 and 1/2 of the budget: the annealed losses
 at 3 budgets give the doubling test and IsoFLOP profiles.
 L(D): ladder-0 on the windows of 6 nested scenario subsets (30 .. 960 scenarios, 1.5 decades),
 BUDGET samples each (many epochs of the small subsets), 8 evaluations, Kaplan's early stopping.
@@ -27,7 +27,10 @@ _spec.loader.exec_module(_calibration)
 family = _calibration.family  # the family's settings, shared with the calibration
 
 RULE = Path("results/cpu_scaling/lr_rule.json")  # written by the calibration (run.sh)
-BUDGET = 16_000  # samples per L(N) point: 2000 steps of 8
+# samples per point: 3000 steps of 8. The calibration's ladder-0 and ladder-2 runs drop below 20 %
+# of their plateau at steps 290-320 (results/cpu_scaling/README.md), and the past-the-drop flag asks
+# for 8x that; 24k samples are 0.76 epochs of the 31k training windows, so L(N) still sees fresh data
+BUDGET = 24_000
 L_N_SIZES = ("ladder-00", "ladder-01", "ladder-0", "ladder-1", "ladder-2", "ladder-3")
 L_D_SIZE, L_D_SCENARIOS = "ladder-0", (30, 60, 120, 240, 480, 960)
 

@@ -109,6 +109,10 @@ class DrivableRule(enum.IntEnum):
     EVEN_ODD = 1  # inside an odd number of rings: outer outlines with holes (nuScenes road outline)
 
 
+_SPURIOUS_AST = "AST constructor recursion depth mismatch"
+SPURIOUS_RETRIES = 3
+
+
 class ScenarioError(ValueError):
     """A record that cannot be used, naming the source file, the record and the offending field."""
 
@@ -359,12 +363,21 @@ class Scenario:
         cls, data: bytes, where: str = "<bytes>"
     ) -> tuple[Scenario, dict[str, np.ndarray]]:
         """(Scenario, the extra arrays stored with it) from `to_bytes` output."""
-        try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-            header = json.loads(arrays.pop("header").tobytes())
-        except Exception as e:  # zipfile / json / numpy format errors all mean "not a record"
-            raise ScenarioError(where, "?", "<record>", f"undecodable record: {e}") from e
+        for attempt in range(SPURIOUS_RETRIES + 1):
+            try:
+                with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                    arrays = {k: z[k] for k in z.files}
+                header = json.loads(arrays.pop("header").tobytes())
+                break
+            except SystemError as e:
+                # CPython < 3.11.8 / 3.12.1 (gh-106905): ast.literal_eval, which numpy uses to read
+                # each array's header, can fail spuriously while other threads parse too (grain's
+                # read threads do). Seen once in ~50k training windows; the same bytes decode on
+                # a retry, so it is not the record's fault
+                if _SPURIOUS_AST not in str(e) or attempt == SPURIOUS_RETRIES:
+                    raise ScenarioError(where, "?", "<record>", f"undecodable record: {e}") from e
+            except Exception as e:  # zipfile / json / numpy format errors all mean "not a record"
+                raise ScenarioError(where, "?", "<record>", f"undecodable record: {e}") from e
         extra = {
             k.removeprefix("extra."): arrays.pop(k) for k in list(arrays) if k.startswith("extra.")
         }
