@@ -274,3 +274,12 @@ def test_isoflop_plan_spends_each_budget():
         assert abs(d * per_sample[s] - c) <= per_sample[s] / 2  # D rounds C / (FLOPs per sample)
     with pytest.raises(ValueError, match="less than one sample"):
         isoflop.plan([1.0], ["ladder-0"], per_sample.__getitem__)
+
+
+def test_a_failed_points_line_is_skipped_not_refused(tmp_path):
+    """The sweep's line for a failed point has no loss; the file still loads, without it."""
+    p = tmp_path / "results.jsonl"
+    rows = [row(i, 10**4 * (i + 1), 1000, 1.0 / (i + 1)) for i in range(3)]
+    rows.append({"run_id": "broken", "size": "ladder-0", "status": "failed", "error": "exit 2"})
+    write_results(p, rows)
+    assert [r["run_id"] for r in fit.load(p)] == [r["run_id"] for r in rows[:3]]

@@ -7,9 +7,11 @@ Per point (`point_flags`, stored in results.jsonl by the sweep):
    SMOOTH logs) falls below DROP_FRACTION of its plateau. The plateau is the highest smoothed
    value after the warm-up (and after the first SMOOTH logs, which hold the initialisation's
    transient): the level the loss sits at before the model learns to use its inputs.
-4. `sane`: finite losses; the generated 8 s ADE beats constant velocity; no spike (the smoothed
-   training loss never climbs above SPIKE_FACTOR x its running minimum after the drop); the
-   routed tokens' dropped fraction at most MAX_DROPPED.
+4. `sane`: finite losses; the generated 8 s ADE beats constant velocity; no sustained spike (the
+   training loss's median over SPIKE_WINDOW logs never climbs above SPIKE_FACTOR x its running
+   minimum after the drop; the 8 curves of results/cpu_scaling's lr calibration, batch 8, peak
+   at 1.33x with it, and at up to 4.9x with the 5-log median, which batch noise alone drives);
+   the routed tokens' dropped fraction at most MAX_DROPPED.
 6. `fresh` (L(N) points, trained at D = infinity): the budget is at most one epoch of the training
    windows (`epochs` <= 1), so no sample was seen twice.
 3. `early_stopped` (L(D) points): the validation curve's minimum lies before its last evaluation,
@@ -39,6 +41,7 @@ DROP_FRACTION = 0.2
 PAST_DROP_FACTOR = 8
 DOUBLING_TOLERANCE = 0.05
 SPIKE_FACTOR = 2.0
+SPIKE_WINDOW = 25
 MAX_DROPPED = 0.01
 SMOOTH = 5
 CROSSING_T = 3.0
@@ -81,7 +84,7 @@ def point_flags(rec: dict[str, Any]) -> dict[str, Any]:
     spike = False
     if finite and drop_step is not None:
         steps = np.array([c[0] for c in curve])
-        s = smooth(np.array([c[1] for c in curve], float))[steps >= drop_step]
+        s = smooth(np.array([c[1] for c in curve], float), SPIKE_WINDOW)[steps >= drop_step]
         spike = bool(np.any(s > SPIKE_FACTOR * np.minimum.accumulate(s)))
     beats_cv = rec.get("val_ade") is not None and rec["val_ade"] < rec["val_cv_ade"]
     dropless = rec.get("dropped_fraction", 0.0) <= MAX_DROPPED

@@ -73,7 +73,9 @@ def load(path: str | Path) -> list[dict[str, Any]]:
             raise ResultsError(f"{path}:{i}: not a JSON line ({e.msg})") from e
         if not isinstance(r, dict):
             raise ResultsError(f"{path}:{i}: expected a JSON object")
-        missing = [k for k in REQUIRED if k not in r]
+        # a failed point's line (the sweep's own) holds no loss: only a finished one needs it all
+        needed = REQUIRED if r.get("status") == "ok" else ("run_id", "status")
+        missing = [k for k in needed if k not in r]
         if missing:
             raise ResultsError(f"{path}:{i}: missing field(s) {', '.join(missing)}")
         runs[r["run_id"]] = r | {"_line": i}
