@@ -312,7 +312,9 @@ def plan(sweep: ml_collections.ConfigDict, todo: list[Point]) -> list[dict[str, 
         config = train_config(sweep.train_config, size, sweep.overrides.to_dict())
         model = cfg.model_config(config)
         rates[size] = timing.step_rate(model, sweep.batch_size)
-        rates[size]["eval_windows"] = config.eval.batches * config.eval.batch_size
+        rates[size]["eval_windows"] = config.eval.batches * config.eval.batch_size or _val_windows(
+            config
+        )
         print(
             f"timed {size}: {rates[size]['samples_per_s']:.2f} samples/s on {cores} cores "
             f"(compile {rates[size]['compile_s']:.0f} s)",
@@ -330,9 +332,21 @@ def plan(sweep: ml_collections.ConfigDict, todo: list[Point]) -> list[dict[str, 
         print(f"{r['run_id']:28s} {r['samples']:>9d} samples  {r['cpu_hours']:7.2f} CPU-h")
     print(
         f"total {total:.2f} CPU-hours on this machine ({cores} cores: about {total / cores:.2f} h "
-        "of wall time); evaluation windows of eval.batches = 0 (the whole split) are not counted"
+        "of wall time; generation in the evaluations not counted)"
     )
     return rows
+
+
+def _val_windows(config: ml_collections.ConfigDict) -> int:
+    """The validation split's windows (what eval.batches = 0 evaluates); 0 if its cache is not
+    built yet."""
+    from str2_jax import config as cfg
+    from str2_jax.data.cache_source import CacheError, WindowSource
+
+    try:
+        return len(WindowSource(cfg.cache_dir(config), "val"))
+    except CacheError:
+        return 0
 
 
 def run_local(sweep, todo: list[Point], parallel: int) -> int:
