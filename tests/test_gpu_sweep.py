@@ -60,14 +60,16 @@ def test_the_dry_run_writes_every_output(tmp_path, monkeypatch):
     code = gpu_sweep.main(["--config", "configs/sweeps/gpu15.py", "--out", str(out), "--dry-run"])
     assert code == 0
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
-    # ladder-00 as a vmap of 2 lrs, ladder-01 alone; 3 budgets each (12 steps, branches at 3, 6)
-    assert len(rows) == 9 and sorted({r["steps"] for r in rows}) == [3, 6, 12]
-    assert {r["run_id"] for r in rows if r["size"] == "ladder-00" and r["steps"] == 12} == {
-        f"ladder-00_s0_lr{lr:.3g}" for lr in (2e-3, 4e-3)
+    # ladder-00 as a vmap of 2 lrs, ladder-01 alone; 3 budgets each (8 steps, branches at 2, 4)
+    assert len(rows) == 9 and sorted({r["steps"] for r in rows}) == [2, 4, 8]
+    config = gpu_sweep.load_config("configs/sweeps/gpu15.py", dry_run=True)
+    lr = gpu_sweep.rule_lr(config, "ladder-00")  # the calibrated rule's, or 2e-3 without one
+    assert {r["run_id"] for r in rows if r["size"] == "ladder-00" and r["steps"] == 8} == {
+        f"ladder-00_s0_lr{lr * f:.3g}" for f in (1.0, 2.0)
     }
     for r in rows:
         assert r["val_loss"] > 0 and r["val_loss_se"] > 0 and "past_drop" in r["flags"]
-        assert (r["parent"] == "") == (r["steps"] == 12)
+        assert (r["parent"] == "") == (r["steps"] == 8)
     timing = json.loads((out / "timing.json").read_text())
     assert set(timing["sizes"]) == {"ladder-00", "ladder-01"} and timing["compute_flops"] > 0
     assert json.loads((out / "fit_L_N.json").read_text())["n_points"] == 3

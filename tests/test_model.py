@@ -400,7 +400,7 @@ def test_evaluation_shares_one_context_pass():
 
     def both(p, b):
         shared = evaluate_batch(model, inference, p, b, None)
-        alone = (str2.generate(inference, p, b), str2.loss(model, p, b)[1])
+        alone = (str2.generate(inference, p, b), str2.loss(model, p, b, per_sample=True)[1])
         return shared, alone
 
     shared, alone = jax.jit(both)(params, batch)

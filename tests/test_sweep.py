@@ -151,6 +151,7 @@ def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
     s.sizes, s.data_sizes, s.batch_size = ("ladder-0",), (6,), 8  # 8: the suite's 8 devices
     s.budget_samples, s.schedule, s.branches = 80, "wsd", (0.5,)  # 10 steps; a 5-step branch
     s.warmup_fraction, s.d_unit, s.eval_points = 0.2, "scenarios", 1
+    s.overrides.model__patch = 32  # the cpu_scaling family's 285 tokens: a quicker compile
     parent, child = sweep.points(s)
     assert (parent.steps, parent.branch_steps) == (10, (4,))  # 5 - round(0.2 x 5) = 4
     assert (child.run_id, child.steps, child.branch_step, child.warmup) == (
@@ -163,9 +164,9 @@ def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
     assert "--config.eval.every=0" in cmd and "--config.data.train_scenarios=6" in cmd
     assert "--config.checkpoint.branch_steps=(4, )" in sweep.train_command(s, parent)
 
-    def config(p: "sweep.Point"):
-        """The train command's config, with this test's cache and quick evaluation."""
-        args = sweep.train_command(s, p)
+    def config(p: "sweep.Point", evaluate: bool = True):
+        """The train command's config, with this test's cache and quick evaluation (or none)."""
+        args = sweep.train_command(s, p) + ([] if evaluate else ["--config.eval.every=-1"])
         return run_config(
             args[args.index("--config") + 1],
             [
@@ -182,11 +183,11 @@ def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
 
     runs = Path(s.directory) / "runs"
     assert not sweep.prepare_branch(s, child)  # the parent has not run
-    assert train.train(config(parent), runs / parent.run_id) == 0
+    assert train.train(config(parent, evaluate=False), runs / parent.run_id) == 0
     assert (runs / parent.run_id / "branches" / "4").is_dir()
     assert sweep.prepare_branch(s, child)
     assert train.train(config(child), runs / child.run_id) == 0
-    c = config(child)  # the branch's length and warm-up, from step 0
+    c = config(child, evaluate=False)  # the branch's length and warm-up, from step 0
     assert c.optimizer.warmup_steps == 2 and c.steps == 5
     assert train.train(c, tmp_path / "alone") == 0
     (a, step_a), (b, step_b) = final_params(runs / child.run_id), final_params(tmp_path / "alone")

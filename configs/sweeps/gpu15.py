@@ -11,6 +11,7 @@ says which.
 """
 
 import json
+import os
 from pathlib import Path
 
 import ml_collections
@@ -37,6 +38,7 @@ def get_config(arg: str = ""):
     c.batch_size = 64
     c.eval_batch_size = 64
     c.scenarios = 4000  # generated on the host's cores
+    c.data_workers = min(os.cpu_count() or 1, 16)  # cache-building processes (0: in the sweep's)
     c.val_fraction = 0.05
     c.workers = 8  # grain worker processes feeding the step
     c.budget_s = 480.0  # the whole run, start-up included
@@ -49,7 +51,7 @@ def get_config(arg: str = ""):
         c.sizes, c.vmap_sizes = ("ladder-00", "ladder-01"), ("ladder-00",)
         c.seeds, c.lr_factors = (0,), (1.0, 2.0)
         c.patch, c.batch_size, c.eval_batch_size = 32, 8, 16
-        c.scenarios, c.val_fraction, c.workers = 40, 0.2, 0
+        c.scenarios, c.val_fraction, c.workers, c.data_workers = 40, 0.2, 0, 0
         c.budget_s, c.eval_reserve_s = 60.0, 15.0
-        c.timing_steps, c.min_steps, c.log_every = 1, 12, 2
+        c.timing_steps, c.min_steps, c.log_every = 1, 8, 2
     return c

@@ -45,7 +45,7 @@ import optax
 from str2_jax import cli, optim
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
-from str2_jax.evaluate import split_loss
+from str2_jax.evaluate import _pad, split_loss
 from str2_jax.model import counting, sizes, str2
 from str2_jax.scaling import convergence
 
@@ -114,11 +114,14 @@ def evaluate(eval_fn, params, val_batches) -> list[dict[str, Any]]:
     """Each member's pooled validation loss (evaluate.split_loss) over the host batches."""
     sums: dict[str, list] = {}
     scenario = []
+    size = len(val_batches[0]["target"])
     for batch in val_batches:
-        out = eval_fn(params, {k: batch[k] for k in pipeline.MODEL_KEYS})
+        # a short last batch padded to the others' rows (one compiled shape), the padding cut
+        padded, real = _pad(batch, size)
+        out = eval_fn(params, {k: padded[k] for k in pipeline.MODEL_KEYS})
         for k, v in out.items():
-            sums.setdefault(k, []).append(np.asarray(v))  # [M, B]
-        scenario.append(np.asarray(batch["record"]))
+            sums.setdefault(k, []).append(np.asarray(v)[:, :real])  # [M, B]
+        scenario.append(np.asarray(batch["record"])[:real])
     scenario = np.concatenate(scenario)
     stacked = {k: np.concatenate(v, axis=1) for k, v in sums.items()}
     m = next(iter(stacked.values())).shape[0]
@@ -126,15 +129,26 @@ def evaluate(eval_fn, params, val_batches) -> list[dict[str, Any]]:
 
 
 def build_data(config: ml_collections.ConfigDict, out: Path) -> str:
+    """The synthetic cache, built by the cache CLI's worker processes on the host's cores (up to
+    16; in this process when `config.data_workers` is 0, as the dry run does)."""
     directory = out / "cache"
-    if not (directory / "manifest.json").exists():
-        cmd = [
-            sys.executable, "-m", "str2_jax.data.cache", "--source", "synthetic",
-            "--num-scenarios", str(config.scenarios), "--seed", "0", "--val-fraction",
-            str(config.val_fraction), "--output", str(directory), "--no-progress",
-            "--workers", str(max(1, min(os.cpu_count() or 1, 16))),
-        ]  # fmt: skip
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    if (directory / "manifest.json").exists():
+        return str(directory)
+    if not config.data_workers:
+        from str2_jax.data import cache
+
+        settings = cache.Settings(
+            "synthetic", None, config.scenarios, 0, 8, config.val_fraction, "raise"
+        )
+        cache.build(settings, directory, progress=False)
+        return str(directory)
+    cmd = [
+        sys.executable, "-m", "str2_jax.data.cache", "--source", "synthetic",
+        "--num-scenarios", str(config.scenarios), "--seed", "0", "--val-fraction",
+        str(config.val_fraction), "--output", str(directory), "--no-progress",
+        "--workers", str(config.data_workers),
+    ]  # fmt: skip
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return str(directory)
 
 
@@ -256,6 +270,18 @@ def sweep(config: ml_collections.ConfigDict, out: Path, started: float) -> dict[
     return {"rows": rows, "timing": timing}
 
 
+def load_config(path: str, dry_run: bool = False) -> ml_collections.ConfigDict:
+    """A sweep file's get_config("dry-run" or "")."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("sweep_config", path)
+    if spec is None or spec.loader is None:
+        raise ValueError(f"{path}: not a Python config file")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config("dry-run" if dry_run else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m str2_jax.scaling.gpu_sweep", description=__doc__.split("\n\n")[0]
@@ -270,14 +296,10 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     if not a.out:
         p.error("--out (or $OUT) is required")
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("sweep_config", a.config)
-    if spec is None or spec.loader is None:
-        return cli.bad_input(ValueError(f"{a.config}: not a Python config file"), a.verbose)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    config = module.get_config("dry-run" if a.dry_run else "")
+    try:
+        config = load_config(a.config, a.dry_run)
+    except (OSError, ValueError) as e:
+        return cli.bad_input(e, a.verbose)
     out = Path(a.out)
     result = sweep(config, out, started)
     with (out / "results.jsonl").open("w") as f:
