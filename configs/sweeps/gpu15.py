@@ -45,6 +45,7 @@ def get_config(arg: str = ""):
     c.eval_reserve_s = 60.0
     c.timing_steps = 3
     c.min_steps = 40
+    c.max_steps = 1_000_000  # the time budget decides
     c.log_every = 10
     c.warmup_fraction, c.warmup_cap, c.cooldown_fraction = 0.05, 500, 0.2
     if arg == "dry-run":  # a CPU proof of the whole path
@@ -53,5 +54,6 @@ def get_config(arg: str = ""):
         c.patch, c.batch_size, c.eval_batch_size = 32, 8, 16
         c.scenarios, c.val_fraction, c.workers, c.data_workers = 40, 0.2, 0, 0
         c.budget_s, c.eval_reserve_s = 60.0, 15.0
-        c.timing_steps, c.min_steps, c.log_every = 1, 8, 2
+        # 8 steps whatever the machine's speed: the tests check the points
+        c.timing_steps, c.min_steps, c.max_steps, c.log_every = 1, 8, 8, 2
     return c

@@ -201,7 +201,7 @@ def sweep(config: ml_collections.ConfigDict, out: Path, started: float) -> dict[
     val_batches = list(iter(pipeline.make_dataset(val_cfg, 0, 1)))
     for size, (model, step, init, eval_fn, _, fps) in compiled.items():
         mem = members(config, size)
-        total = max(int(c_max / (fps * batch)), config.min_steps)
+        total = min(max(int(c_max / (fps * batch)), config.min_steps), config.max_steps)
         warmup = min(config.warmup_cap, round(config.warmup_fraction * total))
         params, opt_state = init(jnp.array([s for s, _ in mem]))
         lrs = jnp.array([lr for _, lr in mem])
