@@ -223,7 +223,7 @@ def sweep(config: ml_collections.ConfigDict, out: Path, started: float) -> dict[
                     i,
                     s,
                 )
-        budgets[total] = (params, [curve_k for curve_k in curve], s)
+        budgets[total] = (params, curve, s)
         for b, (p0, o0, i0, sb) in kept.items():
             p, o = p0, o0
             for _ in range(i0, b):
