@@ -1,13 +1,16 @@
 """Training throughput: the whole train step against the input pipeline, on this machine.
 
-    python bench/train_bench.py [--sizes ladder-0,ladder-2,...] [--steps 3] [--pipeline-batches 20]
+    python bench/train_bench.py [--sizes ladder-0,ladder-2,...] [--attention xla,cpu_fused]
+        [--torch-python .venv-torch-anchor/bin/python] [--steps 3] [--pipeline-batches 20]
 
 1. The train step of str2_jax.train (forward + backward + clipping + AdamW, jitted, donated state,
    float32, one device) on random inputs in the pipeline's format, per named size: samples/s,
    tokens/s (samples x sequence length), model FLOP/s (params.flops_per_sample: the 6ND-style count
    of the matmuls and attention), MFU where the device has a known peak, and the original PyTorch
-   code's whole-step rate on this machine class beside it (issue 6: the same sizes, float32,
-   2 threads, random inputs).
+   code's whole-step rate beside it: measured in the same run by the anchor harness
+   (../shared/anchors/str_torch_bench.py: the same sizes, float32, 2 threads, random inputs) when
+   `--torch-python` names its interpreter, else the figures recorded on this machine class,
+   labelled so. One row per `--attention` implementation (model.attention_impl).
 2. The input pipeline (grain, synthetic cache, rasterizing on the fly) with 0 and 2 worker
    processes, in samples/s, so the slower of the two stages is visible.
 """
@@ -15,6 +18,8 @@
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -46,8 +51,29 @@ def peak(device) -> float | None:
 train_step_setup = timing.train_step_setup  # (state, jitted train step, random batch)
 
 
-def step_rate(name: str, steps: int) -> dict:
-    model = sizes.get(name)
+ANCHOR = ROOT.parent / "shared" / "anchors" / "str_torch_bench.py"
+ANCHOR_SIZES = {  # the anchor's names for the torch-ref sizes
+    "torch-ref-d64": "tiny",
+    "torch-ref-d128": "ladder-s",
+    "torch-ref-d256": "ladder-m",
+    "torch-ref-100m": "100m",
+}
+
+
+def anchor_rate(python: str, name: str, batch: int, steps: int) -> float:
+    """The PyTorch original's samples/s at this size, measured now by the anchor harness."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "anchor.jsonl"
+        command = [python, str(ANCHOR), "--size", ANCHOR_SIZES[name], "--batch", str(batch)]
+        command += ["--steps", str(max(steps, 3)), "--json", str(out)]
+        done = subprocess.run(command, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"error: the anchor failed at {name}:\n{done.stderr[-1500:]}")
+        return json.loads(out.read_text().splitlines()[-1])["samples_per_s"]
+
+
+def step_rate(name: str, steps: int, attention_impl: str | None = None) -> dict:
+    model = sizes.get(name, attention_impl=attention_impl)
     B = BATCH.get(name, 8)
     state, step, batch = train_step_setup(model, B)
     holder = {"state": state}
@@ -86,30 +112,37 @@ def main() -> None:
     p.add_argument(
         "--sizes", default="ladder-0,ladder-2,ladder-4,torch-ref-d64,torch-ref-d128,torch-ref-d256"
     )
+    p.add_argument("--attention", default="xla", help="attention_impl per row: xla,cpu_fused")
+    p.add_argument("--torch-python", help="the anchor's interpreter: measure PyTorch in this run")
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--pipeline-batches", type=int, default=20)
     a = p.parse_args()
+    if a.torch_python and not ANCHOR.exists():
+        raise SystemExit(f"error: --torch-python: no anchor harness at {ANCHOR}")
     dev = jax.devices()[0]
     print(describe(f"jax {jax.__version__} on {dev.platform} ({getattr(dev, 'device_kind', '')})"))
     pk = peak(dev)
 
     print(
         "\n1. train step (fwd + bwd + clip + AdamW), float32, CKS, 1 device\n"
-        "   size              batch  params   samples/s   tokens/s   model GFLOP/s"
+        "   size              attention   batch  params   samples/s   tokens/s   model GFLOP/s"
         + ("   MFU" if pk else "")
         + "   PyTorch samples/s   ratio"
     )
     rates = {}
     for name in a.sizes.split(","):
-        r = step_rate(name, a.steps)
-        rates[name] = r["rate"]
-        ref = TORCH_SAMPLES_PER_S.get(name)
-        print(
-            f"   {name:<16} {r['batch']:>5} {r['params'] / 1e6:6.2f}M {r['rate']:11.2f} {r['tokens']:10.0f} "
-            f"{r['flops'] / 1e9:15.1f}"
-            + (f" {r['flops'] / pk:6.1%}" if pk else "")
-            + (f" {ref:19.2f} {r['rate'] / ref:6.2f}x" if ref else "")
-        )
+        ref, label = TORCH_SAMPLES_PER_S.get(name), "recorded"
+        for impl in a.attention.split(","):
+            r = step_rate(name, a.steps, None if impl == "xla" else impl)
+            rates[name, impl] = r["rate"]
+            if ref and a.torch_python and label == "recorded":
+                ref, label = anchor_rate(a.torch_python, name, r["batch"], a.steps), "measured"
+            print(
+                f"   {name:<16}  {impl:<10} {r['batch']:>5} {r['params'] / 1e6:6.2f}M "
+                f"{r['rate']:11.2f} {r['tokens']:10.0f} {r['flops'] / 1e9:15.1f}"
+                + (f" {r['flops'] / pk:6.1%}" if pk else "")
+                + (f" {ref:10.2f} {label:<8} {r['rate'] / ref:6.2f}x" if ref else "")
+            )
 
     with tempfile.TemporaryDirectory() as tmp:
         settings = cache.Settings("synthetic", None, 40, 0, 2, 0.1, "raise")

@@ -52,7 +52,9 @@ def get_config(arg: str = "L_N"):
     c.budget_samples = BUDGET
     if arg == "L_N":
         c.directory = "sweeps/cpu_scaling_n"
-        c.points = tuple((size, 0) for size in L_N_SIZES)
+        # the longest runs first: on 2 slots the sweep's wall time is then close to half its
+        # CPU time, and a session that must stop leaves the short points (cheap to resume) undone
+        c.points = tuple((size, 0) for size in reversed(L_N_SIZES))
         c.extra_seeds = ((L_N_SIZES[0], (1, 2)),)
         c.branches = (0.25, 0.5)
         c.eval_points = 1

@@ -1,7 +1,8 @@
 """Multi-head attention with grouped-query heads, RoPE and an optional KV cache.
 
 x [B, T, d] -> q [B, T, heads, head_dim], k / v [B, T, kv_heads, head_dim] -> jax.nn.dot_product_attention
-(`implementation`: None lets XLA choose; "cudnn" on GPUs) -> [B, T, d]. With a cache (k, v of
+(`implementation`: None lets XLA choose; "cudnn" on GPUs; "cpu_fused" the fused XLA:CPU kernel of
+cpu_attention.py) -> [B, T, d]. With a cache (k, v of
 [B, S, kv_heads, head_dim]), the chunk's keys and values are written at `index` and the chunk attends
 to every cached position at or before its own (positions index ... index + T - 1).
 
@@ -16,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from str2_jax.model import layers
+from str2_jax.model import cpu_attention, layers
 
 _normal = jax.nn.initializers.variance_scaling(
     1.0, "fan_in", "truncated_normal", in_axis=0, out_axis=(1, 2)
@@ -63,6 +64,11 @@ def apply(
         positions = jnp.arange(T) + index
     if rope_theta is not None:
         q, k = layers.rope(q, positions, rope_theta), layers.rope(k, positions, rope_theta)
+    if implementation == "cpu_fused":
+        if cache is None:
+            out = cpu_attention.attention(q, k, v, causal=causal)
+            return jnp.einsum("btnh,nhd->btd", out, p["o"].astype(dt)), None
+        implementation = None  # a KV-cached step: XLA's attention over the cache
     if cache is None and causal and block and T > block and implementation != "cudnn":
         out = _blockwise_causal(q, k, v, block, implementation)
         return jnp.einsum("btnh,nhd->btd", out, p["o"].astype(dt)), None

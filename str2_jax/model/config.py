@@ -14,6 +14,7 @@ KEY_POINT_STEPS = (79, 39, 19, 9, 4)
 FUTURE = 80
 EGO_FEATURES = 7
 MOE_STRATEGIES = ("dropless", "blocked", "ragged", "dense", "capacity")
+ATTENTION_IMPLS = (None, "xla", "cudnn", "cpu_fused")  # "xla" = None, jax's name for it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,7 +25,9 @@ class ModelConfig:
     heads: int = 4
     kv_heads: int = 2
     rope_theta: float = 10_000.0
-    attention_impl: str | None = None  # jax.nn.dot_product_attention's implementation
+    # None: XLA's attention (jax.nn.dot_product_attention's choice); "cudnn": its GPU flash kernel
+    # (backbone); "cpu_fused": the fused XLA:CPU kernel of cpu_attention.py (backbone and ViT)
+    attention_impl: str | None = None
     attention_block: int | None = 128  # query rows per block of causal attention (None: dense)
     # mixture of experts (moe.py)
     mlp: int = 256  # expert hidden width
@@ -64,6 +67,10 @@ class ModelConfig:
             )
         if self.image % self.patch or self.vit_width % self.vit_heads:
             raise ValueError("the patch size must divide the image, and vit_heads the ViT width")
+        if self.attention_impl not in ATTENTION_IMPLS:
+            raise ValueError(
+                f"attention_impl must be one of {ATTENTION_IMPLS}, not {self.attention_impl!r}"
+            )
         if self.remat not in ("none", "dots", "full"):
             raise ValueError(f"remat must be 'none', 'dots' or 'full', not {self.remat!r}")
         if self.moe_strategy not in MOE_STRATEGIES:

@@ -92,10 +92,16 @@ def encode(params: dict, tokens: jax.Array, config: ModelConfig) -> jax.Array:
     """Patch embeddings [N, P, width] -> + position table -> blocks -> LayerNorm -> [N, P, width].
     With `config.scan_layers` the blocks run as one `lax.scan` (see transformer.apply)."""
     x = tokens + params["pos_embed"].astype(tokens.dtype)
+    # the fused CPU kernel serves the ViT too; cuDNN's stays on the backbone (bf16, larger heads)
+    impl = "cpu_fused" if config.attention_impl == "cpu_fused" else None
 
     def block(x, b):
         h, _ = attention.apply(
-            b["attn"], layers.layer_norm(b["norm1"], x), causal=False, rope_theta=None
+            b["attn"],
+            layers.layer_norm(b["norm1"], x),
+            causal=False,
+            rope_theta=None,
+            implementation=impl,
         )
         x = x + h
         h = layers.dense(
