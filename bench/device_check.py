@@ -17,12 +17,11 @@ Sections, each skipped (and said so in the JSON) once the budget is spent:
 5. `largest_batch`: doubling the batch of the 100m and 800m backbones (one GPU: the FSDP axis is 1)
    until the step runs out of memory.
 
-`--dry-run` runs every section on this CPU with tiny budgets (ladder-0 in place of each size, run
-once; batch 2; one step; 2 pipeline batches; batches up to 4), so the script stands ready for a GPU.
-Measured on an idle 2-core CPU: 4.1 min in float32 (`--dtype float32`), 1.8 min with the suite's
-XLA settings (LLVM optimisation off, the persistent cache), and 7.7 min in bf16 beside another job.
-That is too long for the suite while each compile of the step takes 10-40 s there (issue 17's scanned
-layers are what would shorten it), so it is run by hand for now.
+`--dry-run` runs every section on this CPU with tiny budgets, so the script stands ready for a GPU:
+DRY_MODEL (ladder-00 on 32 px images, 4 patches a canvas) in place of each size, run once; batch 2;
+one step; 2 pipeline batches; batches up to 4. `tests/test_device_check.py` runs it. With ladder-0 at
+224 px it took 4 min on the 2-core CPU, nearly all of it the 7 compiles of the step; the figures of
+a dry run measure the plumbing, not the model.
 """
 
 from __future__ import annotations
@@ -94,10 +93,21 @@ def step_figures(model: str2.ModelConfig, batch_size: int, steps: int) -> dict:
     }
 
 
+_TIMED: dict[tuple, dict] = {}  # (model, batch) -> figures: a config two sections share runs once
+
+
 def guarded(fn, *args) -> dict:
-    """fn's figures, or what stopped it (out of memory, an implementation the backend lacks)."""
+    """fn's figures, or what stopped it (out of memory, an implementation the backend lacks). A
+    step_figures call for a (model, batch) already timed returns those figures (the 100m default of
+    `train_step` is the XLA row of `attention`; in a dry run more sections coincide)."""
+    key = (fn, *args[:2]) if fn is step_figures else None
+    if key in _TIMED:
+        return _TIMED[key]
     try:
-        return fn(*args)
+        figures = fn(*args)
+        if key is not None:
+            _TIMED[key] = figures
+        return figures
     except Exception as e:  # recorded, not raised: the other sections still run
         kind = "out_of_memory" if out_of_memory(e) else "unavailable"
         return {kind: f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
@@ -117,6 +127,9 @@ def largest_batch(model: str2.ModelConfig, start: int, cap: int, deadline: float
     return {"largest": ok, "tried": tried}
 
 
+DRY_MODEL = dataclasses.replace(sizes.get("ladder-00"), image=32)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--out", default=os.environ.get("OUT") or str(ROOT / "bench/device_check_out"))
@@ -132,7 +145,7 @@ def main() -> None:
     dtype = a.dtype
 
     def size(name: str, **kw) -> str2.ModelConfig:
-        base = sizes.get("ladder-0" if dry else name)
+        base = DRY_MODEL if dry else sizes.get(name)
         return dataclasses.replace(base, dtype=dtype, **kw)
 
     def batch_of(name: str) -> int:
