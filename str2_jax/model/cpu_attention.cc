@@ -90,19 +90,32 @@ void transpose(const float* x, int64_t T, int64_t D, float* xt) {  // [T, D] -> 
     for (int64_t d = 0; d < D; ++d) xt[d * T + t] = x[t * D + d];
 }
 
-// s[r, j] = scale q[i0 + r] . k[j] for j < limit (kt: [D, S])
+// 8 floats in one vector register (GCC / Clang vector extension; AVX2 here, SSE pairs without it);
+// aligned(4): loads and stores at any float offset
+typedef float v8 __attribute__((vector_size(32), aligned(4)));
+
+// s[r, j] = scale q[i0 + r] . k[j] for r < rows, j < limit (kt: [D, S]). A tile of R rows x 8 keys
+// accumulates in R registers over d, so each loaded key vector serves all R rows
 void logits(const float* q, const float* kt, int64_t i0, int64_t rows, int64_t limit, int64_t S,
             int64_t D, float scale, float* s) {
-  for (int64_t r = 0; r < rows; ++r) {
-    float* sr = s + r * S;
-    std::fill(sr, sr + limit, 0.0f);
-    const float* qr = q + (i0 + r) * D;
+  std::vector<float> qs(R * D, 0.0f);  // the block's rows, scaled; zero past the last row
+  for (int64_t r = 0; r < rows; ++r)
+    for (int64_t d = 0; d < D; ++d) qs[r * D + d] = q[(i0 + r) * D + d] * scale;
+  int64_t j0 = 0;
+  for (; j0 + 8 <= limit; j0 += 8) {
+    v8 acc[R] = {};
     for (int64_t d = 0; d < D; ++d) {
-      const float a = qr[d] * scale;
-      const float* kd = kt + d * S;
-      for (int64_t j = 0; j < limit; ++j) sr[j] += a * kd[j];
+      const v8 kv = *reinterpret_cast<const v8*>(kt + d * S + j0);
+      for (int64_t r = 0; r < R; ++r) acc[r] += qs[r * D + d] * kv;
     }
+    for (int64_t r = 0; r < rows; ++r) *reinterpret_cast<v8*>(s + r * S + j0) = acc[r];
   }
+  for (int64_t r = 0; r < rows; ++r)
+    for (int64_t j = j0; j < limit; ++j) {
+      float acc = 0.0f;
+      for (int64_t d = 0; d < D; ++d) acc += qs[r * D + d] * kt[d * S + j];
+      s[r * S + j] = acc;
+    }
 }
 
 inline int64_t row_limit(bool causal, int64_t i, int64_t S) { return causal ? i + 1 : S; }
@@ -174,8 +187,9 @@ ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<f
   float *dQ = dq->typed_data(), *dK = dk->typed_data(), *dV = dv->typed_data();
   parallel_for(pool, n.B * n.KH, [&](int64_t task) {
     const int64_t b = task / n.KH, g = task % n.KH, T = n.T, S = n.S, D = n.D;
-    std::vector<float> kb(S * D), kt(D * S), vt(D * S), vb(S * D), dkb(S * D, 0.0f),
-        dvb(S * D, 0.0f), qh(T * D), oh(T * D), doh(T * D), dqh(T * D), p(R * S), ds(R * S);
+    std::vector<float> kb(S * D), kt(D * S), vt(D * S), vb(S * D), dkb(S * D), dvb(S * D),
+        dkt(D * S, 0.0f), dvt(D * S, 0.0f), qh(T * D), oh(T * D), doh(T * D), dqh(T * D),
+        p(R * S), ds(R * S);
     gather(K, b, g, S, n.KH, D, kb.data());
     transpose(kb.data(), S, D, kt.data());
     gather(V, b, g, S, n.KH, D, vb.data());
@@ -206,27 +220,36 @@ ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<f
           std::fill(pr + lim, pr + limit, 0.0f);
           std::fill(dsr + lim, dsr + limit, 0.0f);
         }
-        float* dqb = dqh.data() + i0 * D;
-        std::fill(dqb, dqb + rows * D, 0.0f);
-        for (int64_t j = 0; j < limit; ++j) {
-          const float* kj = kb.data() + j * D;
-          float* dkj = dkb.data() + j * D;
-          float* dvj = dvb.data() + j * D;
+        // dQ[r, d] = sum_j dS[r, j] K[j, d]: a dot over the keys (contiguous in kt); dK and dV
+        // accumulate transposed, [D, S], so every update runs along the keys too: long unit-stride
+        // loops instead of ones of D (8 to 32) floats
+        for (int64_t r = 0; r < rows; ++r) {
+          const float* dsr = ds.data() + r * S;
+          for (int64_t d = 0; d < D; ++d) {
+            const float* kd = kt.data() + d * S;
+            float acc = 0.0f;
+            for (int64_t j = 0; j < limit; ++j) acc += dsr[j] * kd[j];
+            dqh[(i0 + r) * D + d] = acc;
+          }
+        }
+        for (int64_t d = 0; d < D; ++d) {
+          float* __restrict dkd = dkt.data() + d * S;
+          float* __restrict dvd = dvt.data() + d * S;
           for (int64_t r = 0; r < rows; ++r) {
-            const float pj = p[r * S + j], dsj = ds[r * S + j];
-            const float* qr = qh.data() + (i0 + r) * D;
-            const float* dor = doh.data() + (i0 + r) * D;
-            float* dqr = dqb + r * D;
-            for (int64_t d = 0; d < D; ++d) {
-              dqr[d] += dsj * kj[d];
-              dkj[d] += dsj * qr[d];
-              dvj[d] += pj * dor[d];
+            const float a = qh[(i0 + r) * D + d], c = doh[(i0 + r) * D + d];
+            const float* __restrict dsr = ds.data() + r * S;
+            const float* __restrict pr = p.data() + r * S;
+            for (int64_t j = 0; j < limit; ++j) {
+              dkd[j] += a * dsr[j];
+              dvd[j] += c * pr[j];
             }
           }
         }
       }
       scatter(dqh.data(), b, h, T, n.H, D, dQ);
     }
+    transpose(dkt.data(), D, S, dkb.data());  // [D, S] -> [S, D]
+    transpose(dvt.data(), D, S, dvb.data());
     scatter(dkb.data(), b, g, S, n.KH, D, dK);
     scatter(dvb.data(), b, g, S, n.KH, D, dV);
   });
