@@ -31,7 +31,7 @@ import jax
 import numpy as np
 from machine import describe
 
-from str2_jax import simulate
+from str2_jax import cli, simulate
 from str2_jax.data.raster import RasterConfig, prepare_map
 from str2_jax.data.sources import synthetic
 from str2_jax.sim import metrics
@@ -104,7 +104,7 @@ def main() -> None:
     if set(a.planners) & set(simulate.LEARNED):
         from str2_jax.sim import str2_loop
 
-        predict, _ = str2_loop.checkpoint_predictor(simulate.run_config(a.config, []), a.checkpoint)
+        predict, _ = str2_loop.checkpoint_predictor(cli.run_config(a.config, []), a.checkpoint)
     rows = []
     print(f"{'planner':>18s} {'agents':>10s} {'batch':>5s} {'compile s':>9s} {'scen-steps/s':>12s}"
           f" {'x devkit':>8s}  stages (s)")  # fmt: skip

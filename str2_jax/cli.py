@@ -108,3 +108,25 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
         if e.code not in (None, 0):
             raise
     return result["code"]
+
+
+def run_config(spec: str, overrides: list[str]):
+    """A run config as train, evaluate and simulate read `--config` (`configs/X.py[:arg]` and
+    `--config.key=value` overrides, ml_collections' parsing); a bad one raises ValueError in one line."""
+    from absl import flags
+    from ml_collections import config_flags
+
+    from str2_jax import config as cfg
+
+    values = flags.FlagValues()
+    argv = ["str2_jax", f"--config={spec}", *overrides]
+    # ml_collections reads the overrides from sys.argv unless it is given the argv
+    config_flags.DEFINE_config_file("config", None, "run config", flag_values=values, sys_argv=argv)
+    try:
+        values(argv)
+        config = values.config
+        config.get("model_name")  # a config file's load error surfaces on first use
+        cfg.validate(config)
+    except (flags.Error, KeyError, AttributeError, ValueError, TypeError, OSError) as e:
+        raise ValueError(flag_error(e)) from e
+    return config

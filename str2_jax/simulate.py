@@ -57,28 +57,6 @@ def _scenes(cache_dir: str, split: str, limit: int | None):
     return ids, scenes, buckets, scenarios, plans
 
 
-def run_config(spec: str, overrides: list[str]):
-    """A run config as train and evaluate read `--config` (`configs/X.py[:arg]` and
-    `--config.key=value` overrides, ml_collections' parsing); a bad one raises ValueError in one line."""
-    from absl import flags
-    from ml_collections import config_flags
-
-    from str2_jax import config as cfg
-
-    values = flags.FlagValues()
-    argv = ["simulate", f"--config={spec}", *overrides]
-    # ml_collections reads the overrides from sys.argv unless it is given the argv
-    config_flags.DEFINE_config_file("config", None, "run config", flag_values=values, sys_argv=argv)
-    try:
-        values(argv)
-        config = values.config
-        config.get("model_name")  # a config file's load error surfaces on first use
-        cfg.validate(config)
-    except (flags.Error, KeyError, AttributeError, ValueError, TypeError, OSError) as e:
-        raise ValueError(cli.flag_error(e)) from e
-    return config
-
-
 def _runner(planner: str, reactive: bool, sequential: bool, steps: int | None = None):
     """jit(vmap(scene -> (scores, samples)))."""
     import jax
@@ -277,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     try:
         ids, scenes, buckets, scenarios, plans = _scenes(a.cache, a.split, a.limit)
-        config = run_config(a.config, overrides) if learned else None
+        config = cli.run_config(a.config, overrides) if learned else None
     except (ValueError, OSError) as e:  # CacheError, ScenarioError, SceneError, config errors
         return cli.bad_input(e, a.verbose)
 

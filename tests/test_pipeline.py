@@ -254,3 +254,20 @@ def test_device_put_onto_the_batch_sharding(cache_dir):
     frames = jax.jit(raster.frame_images)(dev["raster_high"])
     assert frames.shape == (8, 4, 224, 224, 34) and frames.dtype == bool
     assert pipeline.host_to_device_bytes(host) / 8 < 0.75e6
+
+
+def test_a_window_limit_counts_the_scenarios_it_keeps(cache_dir):
+    """`data.train_windows = k` keeps a fixed subset (the same whatever the seed, nested across k);
+    the sweep's d_scenarios counts the scenarios of exactly those windows."""
+    from str2_jax.scaling import results
+
+    source = WindowSource(cache_dir, "train")
+    kept = {}
+    for k in (5, 12):
+        ds = pipeline.fixed_subset(grain.MapDataset.source(source), k)
+        kept[k] = [(w["record"], w["t0"]) for w in (ds[i] for i in range(k))]
+    assert set(kept[5]) <= set(kept[12]) and len(set(kept[12])) == 12
+    config = {"data": {"source": "cache", "cache_dir": str(cache_dir), "train_windows": 12}}
+    counts = results.data_counts(config)
+    assert counts == {"d_windows": 12, "d_scenarios": len({r for r, _ in kept[12]})}
+    assert counts["d_scenarios"] < len(set(source.records.tolist()))  # a real subset of them

@@ -141,8 +141,8 @@ def test_a_cooldown_branch_equals_a_run_of_its_length(tmp_path):
     cooldown the lr does not depend on the run's length); its results line joins the parent's
     training curve and carries D in windows and scenarios, and the flags."""
     from str2_jax import train
+    from str2_jax.cli import run_config
     from str2_jax.scaling import results, sweep
-    from str2_jax.simulate import run_config
 
     cache = tmp_path / "cache"
     s = sweep.base()

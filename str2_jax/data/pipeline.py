@@ -92,6 +92,12 @@ def _worker_init(worker_index: int, worker_count: int) -> None:
     cv2.setNumThreads(0)
 
 
+def fixed_subset(ds: grain.MapDataset, k: int) -> grain.MapDataset:
+    """The first k items of `ds` in one permutation that does not depend on the run's seed
+    (LIMIT_SEED): the windows `data.train_windows = k` keeps; smaller subsets nest in larger ones."""
+    return ds.shuffle(seed=LIMIT_SEED)[:k]
+
+
 def make_dataset(
     config: PipelineConfig, process_index: int | None = None, process_count: int | None = None
 ) -> grain.IterDataset:
@@ -109,8 +115,7 @@ def make_dataset(
             raise ValueError(
                 f"limit {config.limit} > the {len(source)} windows of the {config.split!r} split"
             )
-        # a permutation that does not depend on the run's seed: smaller subsets nest in larger ones
-        ds = ds.shuffle(seed=LIMIT_SEED)[: config.limit]
+        ds = fixed_subset(ds, config.limit)
     ds = ds.seed(config.seed)
     if config.shuffle:
         ds = ds.shuffle()

@@ -141,11 +141,11 @@ def data_counts(config: dict) -> dict[str, int]:
     return {"d_windows": windows, "d_scenarios": scenarios}
 
 
-def _window_subset(n: int, k: int):
-    """The indices `data.train_windows = k` keeps (pipeline.make_dataset's fixed permutation)."""
+def _window_subset(n: int, k: int) -> list[int]:
+    """The indices `data.train_windows = k` keeps of n windows (the pipeline's own subset)."""
     import grain
 
-    from str2_jax.data.pipeline import LIMIT_SEED
+    from str2_jax.data.pipeline import fixed_subset
 
-    ds = grain.MapDataset.range(n).shuffle(seed=LIMIT_SEED)[:k]
+    ds = fixed_subset(grain.MapDataset.range(n), k)
     return [ds[i] for i in range(k)]
