@@ -40,12 +40,7 @@ from str2_jax.model import (  # noqa: E402
 )
 from str2_jax.scaling import timing  # noqa: E402
 
-PEAK_FLOPS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}  # dense bf16 per chip
-
-
-def peak(device) -> float | None:
-    kind = getattr(device, "device_kind", "")
-    return next((v for k, v in PEAK_FLOPS.items() if k in kind), None)
+peak = counting.peak_flops  # the chip's dense bf16 peak, or None
 
 
 train_step_setup = timing.train_step_setup  # (state, jitted train step, random batch)

@@ -105,6 +105,9 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
     c.log.every = 10  # steps between scalar records
     c.log.progress = True  # the tqdm bar
     c.log.tensorboard = True
+    # FLOP/s per device for the logged mfu (model FLOP/s over devices x this); 0: the chip's known
+    # dense bf16 peak (counting.PEAK_FLOPS), no mfu where it is unknown (CPUs)
+    c.log.peak_flops = 0.0
 
     c.profile = ml_collections.ConfigDict()
     c.profile.start = -1  # first profiled step (-1: off)

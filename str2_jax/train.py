@@ -349,6 +349,8 @@ def loop(run: Run, state, it, start: int, step_fn, writer: Writer, stop: _Stop) 
     )
     branch_steps = {int(s) for s in config.checkpoint.branch_steps}
     flops = counting.flops_per_sample(run.model)["forward_backward"]
+    peak = config.log.peak_flops or counting.peak_flops(run.mesh.devices.flat[0])
+    mfu = (lambda rate: {"mfu": rate * flops / (peak * run.mesh.size)}) if peak else (lambda _: {})
     bar = None
     if primary and config.log.progress:
         from tqdm import tqdm
@@ -391,6 +393,7 @@ def loop(run: Run, state, it, start: int, step_fn, writer: Writer, stop: _Stop) 
                     "step_time_s": dt,
                     "data_time_s": pending.data_time_s,
                     "model_flops_per_s": rate * flops,
+                    **mfu(rate),
                     "data_skipped_windows": skipped,
                 },
             )

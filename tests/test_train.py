@@ -105,8 +105,10 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
     moments), resume: every item of the final checkpoint (parameters, optimizer state, step, rng,
     the data iterator's state, meta) equals an uninterrupted run's, bit for bit. bench/
     fault_bench.py does this at 20 moments drawn from a seed."""
-    ref = run(tmp_path / "ref", cache)
+    ref = run(tmp_path / "ref", cache, **{"log.peak_flops": 1e9})  # a peak: the run logs its mfu
     assert ref.returncode == 0, ref.stderr
+    logged = [json.loads(x) for x in (tmp_path / "ref/metrics.jsonl").read_text().splitlines()]
+    assert all(r["mfu"] == pytest.approx(r["model_flops_per_s"] / 1e9) for r in logged)  # 1 device
 
     workdir = tmp_path / "killed"
     cmd = cli("str2_jax.train", "--config", TINY, "--workdir", str(workdir), *overrides(cache))
@@ -133,6 +135,7 @@ def test_resume_after_sigkill_is_exact(cache, tmp_path):
     records = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == list(range(1, 7))
     assert all(r["data_skipped_windows"] == 0 for r in records)  # a clean cache skips nothing
+    assert not any("mfu" in r for r in records)  # a CPU has no known peak
     assert list((workdir / "tensorboard").iterdir())
     assert json.loads((workdir / "config.json").read_text())["steps"] == 6
 

@@ -128,3 +128,22 @@ def flops_per_sample(config: ModelConfig) -> dict[str, float]:
         "vit_forward": float(vit_fwd),
         "backbone_forward": float(backbone_fwd),
     }
+
+
+# dense bf16 matmul peak per chip, FLOP/s (vendor figures), by a substring of jax's device_kind
+PEAK_FLOPS = {
+    "H100": 989e12,
+    "H200": 989e12,
+    "B200": 2250e12,
+    "A100": 312e12,
+    "TPU v4": 275e12,
+    "TPU v5 lite": 197e12,
+    "TPU v5p": 459e12,
+    "TPU v6 lite": 918e12,
+}
+
+
+def peak_flops(device: jax.Device) -> float | None:
+    """The chip's dense bf16 peak in FLOP/s, or None for a kind not in PEAK_FLOPS (CPUs)."""
+    kind = getattr(device, "device_kind", "")
+    return next((v for k, v in PEAK_FLOPS.items() if k in kind), None)
