@@ -226,4 +226,30 @@ def test_the_plan_costs_each_point_from_its_sizes_measured_rate(monkeypatch, cap
     # (8000 samples + 2 evaluations x 60 windows / 3) / 10 per s x 2 cores
     assert parent["cpu_hours"] == pytest.approx((8000 + 40) / 10 * 2 / 3600)
     assert branch["cpu_hours"] == pytest.approx((800 + 20) / 10 * 2 / 3600)
-    assert "total" in capsys.readouterr().out
+    wall = ((8000 + 40) + (800 + 20)) / 10 / 3600  # one slot of both cores
+    assert f"about {wall:.2f} h of wall time with 1 point(s) at a time" in capsys.readouterr().out
+
+    # 2 points at a time: each size timed in a process pinned to one slot's core
+    pinned = []
+
+    def pinned_rate(path, size, overrides, batch, cores):
+        pinned.append((size, cores, overrides["eval__batch_size"]))
+        return {"samples_per_s": 6.0, "compile_s": 1.0}
+
+    monkeypatch.setattr(timing, "pinned_step_rate", pinned_rate)
+    s.parallel = 2
+    parent, branch = sweep.plan(s, sweep.points(s))
+    assert pinned == [("ladder-0", [0], 6)]
+    assert parent["cpu_hours"] == pytest.approx((8000 + 40) / 6 * 1 / 3600)  # x 1 core
+    wall = ((8000 + 40) + (800 + 20)) / 6 / 2 / 3600
+    assert f"about {wall:.2f} h of wall time with 2 point(s)" in capsys.readouterr().out
+
+
+def test_a_pinned_timing_runs_on_the_slots_cores():
+    """The plan's timing of a parallel sweep: a child process pinned to the slot's cores."""
+    from str2_jax.scaling import timing
+
+    r = timing.pinned_step_rate(
+        str(ROOT / "configs" / "ladder.py"), "ladder-00", {"model__image": 32}, 2, [0]
+    )
+    assert r["cores"] == 1 and r["samples_per_s"] > 0 and r["compile_s"] > 0

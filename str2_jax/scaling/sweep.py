@@ -299,25 +299,34 @@ def check_dropless(sweep: ml_collections.ConfigDict) -> None:
 
 
 def plan(sweep: ml_collections.ConfigDict, todo: list[Point]) -> list[dict[str, Any]]:
-    """The cost of each pending point from its size's train step timed here (scaling/timing.py):
-    training (a branch: its cooldown only) plus its evaluations' forward passes (counted FLOPs:
-    a forward is a third of a train step; generation left out), in CPU-hours on this machine's
-    cores. Prints a table; returns its rows."""
+    """The cost of each pending point from its size's train step timed here (scaling/timing.py)
+    as the local backend will run it: with `parallel` points at a time, in a process pinned to one
+    slot's share of the cores. Training (a branch: its cooldown only) plus its evaluations'
+    forward passes (counted FLOPs: a forward is a third of a train step; generation left out), in
+    CPU-hours (seconds x the slot's cores) and the wall time of `parallel` slots. Prints a table;
+    returns its rows."""
     from str2_jax import config as cfg
     from str2_jax.scaling import timing
 
-    cores = len(os.sched_getaffinity(0))
+    cores = sorted(os.sched_getaffinity(0))
+    parallel = max(1, min(int(sweep.get("parallel", 1)), len(cores)))
+    share = cores[::parallel]  # the first slot's, as run_local deals them out
     rates, rows = {}, []
     for size in dict.fromkeys(p.size for p in todo):
-        config = train_config(sweep.train_config, size, sweep.overrides.to_dict())
-        model = cfg.model_config(config)
-        rates[size] = timing.step_rate(model, sweep.batch_size)
+        overrides = sweep.overrides.to_dict()
+        config = train_config(sweep.train_config, size, overrides)
+        if parallel == 1:
+            rates[size] = timing.step_rate(cfg.model_config(config), sweep.batch_size)
+        else:
+            rates[size] = timing.pinned_step_rate(
+                sweep.train_config, size, overrides, sweep.batch_size, share
+            )
         rates[size]["eval_windows"] = config.eval.batches * config.eval.batch_size or _val_windows(
             config
         )
         print(
-            f"timed {size}: {rates[size]['samples_per_s']:.2f} samples/s on {cores} cores "
-            f"(compile {rates[size]['compile_s']:.0f} s)",
+            f"timed {size}: {rates[size]['samples_per_s']:.2f} samples/s on {len(share)} of "
+            f"{len(cores)} cores (compile {rates[size]['compile_s']:.0f} s)",
             file=sys.stderr,
         )
     for p in todo:
@@ -326,13 +335,22 @@ def plan(sweep: ml_collections.ConfigDict, todo: list[Point]) -> list[dict[str, 
         evals = 1 if p.branch_step else max(p.steps // p.eval_every, 1)
         eval_windows = r["eval_windows"] or 0
         seconds = (trained + evals * eval_windows / 3) / r["samples_per_s"]
-        rows.append({"run_id": p.run_id, "samples": trained, "cpu_hours": seconds * cores / 3600})
+        rows.append(
+            {
+                "run_id": p.run_id,
+                "samples": trained,
+                "seconds": seconds,
+                "cpu_hours": seconds * len(share) / 3600,
+            }
+        )
     total = sum(r["cpu_hours"] for r in rows)
+    wall = sum(r["seconds"] for r in rows) / parallel / 3600
     for r in rows:
         print(f"{r['run_id']:28s} {r['samples']:>9d} samples  {r['cpu_hours']:7.2f} CPU-h")
     print(
-        f"total {total:.2f} CPU-hours on this machine ({cores} cores: about {total / cores:.2f} h "
-        "of wall time; generation in the evaluations not counted)"
+        f"total {total:.2f} CPU-hours on this machine: about {wall:.2f} h of wall time with "
+        f"{parallel} point(s) at a time on {len(share)} core(s) each (a lower bound: the slots "
+        "are not always full; generation in the evaluations not counted)"
     )
     return rows
 

@@ -7,6 +7,10 @@ batch of the sweep's batch size; the first call (compile and run) is timed apart
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import time
 
 import jax
@@ -47,3 +51,30 @@ def step_rate(model: str2.ModelConfig, batch_size: int, steps: int = 3) -> dict[
         "samples_per_s": batch_size / best,
         "flops_per_s": batch_size * flops / best,
     }
+
+
+def pinned_step_rate(
+    train_config: str, size: str, overrides: dict, batch_size: int, cores: list[int]
+) -> dict[str, float]:
+    """step_rate of a sweep point's model measured the way the sweep's local backend runs it: in
+    a process pinned to `cores` (one slot's share). A step on 1 of 2 cores is not half the
+    2-core one (XLA:CPU does not scale linearly), so the plan times what will run."""
+    command = [sys.executable, "-m", "str2_jax.scaling.timing", train_config, size]
+    command += [json.dumps(overrides), str(batch_size)]
+    done = subprocess.run(
+        command,
+        capture_output=True,
+        text=True,
+        preexec_fn=lambda: os.sched_setaffinity(0, cores),
+    )
+    if done.returncode != 0:
+        raise SystemExit(f"error: timing {size} on cores {cores} failed:\n{done.stderr[-1500:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+if __name__ == "__main__":  # pinned_step_rate's child: <train config> <size> <overrides> <batch>
+    from str2_jax.scaling.sweep import train_config as load
+
+    path, name, extra, batch = sys.argv[1:5]
+    rate = step_rate(cfg.model_config(load(path, name, json.loads(extra))), int(batch))
+    print(json.dumps({**rate, "cores": len(os.sched_getaffinity(0))}))
