@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from str2_jax.machine import cpu_name
+
 SOURCE = Path(__file__).with_name("cpu_attention.cc")
 FLAGS = (
     "-O3",
@@ -64,22 +66,12 @@ def _compiler() -> str:
     )
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
 def library_path() -> Path:
     """Where this machine's build of the kernel lives (built or not)."""
     import jaxlib
 
     key = "\n".join(
-        (SOURCE.read_text(), " ".join(FLAGS), jaxlib.__version__, platform.machine(), _cpu_model())
+        (SOURCE.read_text(), " ".join(FLAGS), jaxlib.__version__, platform.machine(), cpu_name())
     )
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     root = Path(os.environ.get("STR2_JAX_CACHE", Path.home() / ".cache" / "str2_jax"))
