@@ -32,7 +32,7 @@ from str2_jax.model import str2
 from str2_jax.proposals import load_proposals
 
 
-def _pad(batch: dict[str, np.ndarray], size: int) -> tuple[dict[str, np.ndarray], int]:
+def pad_batch(batch: dict[str, np.ndarray], size: int) -> tuple[dict[str, np.ndarray], int]:
     """A short last batch padded to `size` rows by repeating its last row; and its real rows.
     (The padded rows' loss terms enter the mean loss of that batch only; their metrics are cut.)"""
     real = len(batch["target"])
@@ -150,7 +150,7 @@ class Evaluator:
         losses: list[dict[str, float]] = []
         n = 0
         for batch in batches:
-            batch, real = _pad(batch, self.batch_size)
+            batch, real = pad_batch(batch, self.batch_size)
             x = pipeline.model_inputs(batch, self.sharding)
             generating = not self.generate_batches or n < self.generate_batches
             if generating:

@@ -45,7 +45,7 @@ import optax
 from str2_jax import cli, optim
 from str2_jax import config as cfg
 from str2_jax.data import pipeline
-from str2_jax.evaluate import _pad, split_loss
+from str2_jax.evaluate import pad_batch, split_loss
 from str2_jax.model import counting, sizes, str2
 from str2_jax.scaling import convergence
 
@@ -117,7 +117,7 @@ def evaluate(eval_fn, params, val_batches) -> list[dict[str, Any]]:
     size = len(val_batches[0]["target"])
     for batch in val_batches:
         # a short last batch padded to the others' rows (one compiled shape), the padding cut
-        padded, real = _pad(batch, size)
+        padded, real = pad_batch(batch, size)
         out = eval_fn(params, {k: padded[k] for k in pipeline.MODEL_KEYS})
         for k, v in out.items():
             sums.setdefault(k, []).append(np.asarray(v)[:, :real])  # [M, B]
