@@ -10,7 +10,9 @@
    code's whole-step rate beside it: measured in the same run by the anchor harness
    (../shared/anchors/str_torch_bench.py: the same sizes, float32, 2 threads, random inputs) when
    `--torch-python` names its interpreter, else the figures recorded on this machine class,
-   labelled so. One row per `--attention` implementation (model.attention_impl).
+   labelled so. One row per `--attention` implementation (model.attention_impl) and `--dtype`
+   (model.dtype, the compute dtype: bfloat16 computes in bf16 with f32 parameters and AdamW; the
+   anchor is float32 only, so a bf16 row's ratio is to the original's float32 step).
 2. The input pipeline (grain, synthetic cache, rasterizing on the fly) with 0 and 2 worker
    processes, in samples/s, so the slower of the two stages is visible.
 """
@@ -18,6 +20,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import subprocess
 import sys
@@ -46,6 +49,7 @@ peak = counting.peak_flops  # the chip's dense bf16 peak, or None
 train_step_setup = timing.train_step_setup  # (state, jitted train step, random batch)
 
 
+SHORT = {"float32": "f32", "bfloat16": "bf16"}
 ANCHOR = ROOT.parent / "shared" / "anchors" / "str_torch_bench.py"
 ANCHOR_SIZES = {  # the anchor's names for the torch-ref sizes
     "torch-ref-d64": "tiny",
@@ -67,8 +71,10 @@ def anchor_rate(python: str, name: str, batch: int, steps: int) -> float:
         return json.loads(out.read_text().splitlines()[-1])["samples_per_s"]
 
 
-def step_rate(name: str, steps: int, attention_impl: str | None = None) -> dict:
-    model = sizes.get(name, attention_impl=attention_impl)
+def step_rate(
+    name: str, steps: int, attention_impl: str | None = None, dtype: str = "float32"
+) -> dict:
+    model = sizes.get(name, attention_impl=attention_impl, dtype=dtype)
     B = BATCH.get(name, 8)
     state, step, batch = train_step_setup(model, B)
     holder = {"state": state}
@@ -108,6 +114,7 @@ def main() -> None:
         "--sizes", default="ladder-0,ladder-2,ladder-4,torch-ref-d64,torch-ref-d128,torch-ref-d256"
     )
     p.add_argument("--attention", default="xla", help="attention_impl per row: xla,cpu_fused")
+    p.add_argument("--dtype", default="float32", help="compute dtypes per row: float32,bfloat16")
     p.add_argument("--torch-python", help="the anchor's interpreter: measure PyTorch in this run")
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--pipeline-batches", type=int, default=20)
@@ -119,21 +126,22 @@ def main() -> None:
     pk = peak(dev)
 
     print(
-        "\n1. train step (fwd + bwd + clip + AdamW), float32, CKS, 1 device\n"
-        "   size              attention   batch  params   samples/s   tokens/s   model GFLOP/s"
+        "\n1. train step (fwd + bwd + clip + AdamW), CKS, 1 device, parameters and AdamW in float32\n"
+        "   size              attention  compute   batch  params   samples/s   tokens/s   model GFLOP/s"
         + ("   MFU" if pk else "")
         + "   PyTorch samples/s   ratio"
     )
     rates = {}
     for name in a.sizes.split(","):
         ref, label = TORCH_SAMPLES_PER_S.get(name), "recorded"
-        for impl in a.attention.split(","):
-            r = step_rate(name, a.steps, None if impl == "xla" else impl)
-            rates[name, impl] = r["rate"]
+        for impl, dtype in itertools.product(a.attention.split(","), a.dtype.split(",")):
+            r = step_rate(name, a.steps, None if impl == "xla" else impl, dtype)
+            rates[name, impl, dtype] = r["rate"]
             if ref and a.torch_python and label == "recorded":
                 ref, label = anchor_rate(a.torch_python, name, r["batch"], a.steps), "measured"
+            # the anchor runs float32 only (it has no autocast mode): a bf16 row's ratio is to it
             print(
-                f"   {name:<16}  {impl:<10} {r['batch']:>5} {r['params'] / 1e6:6.2f}M "
+                f"   {name:<16}  {impl:<10} {SHORT.get(dtype, dtype):<8} {r['batch']:>5} {r['params'] / 1e6:6.2f}M "
                 f"{r['rate']:11.2f} {r['tokens']:10.0f} {r['flops'] / 1e9:15.1f}"
                 + (f" {r['flops'] / pk:6.1%}" if pk else "")
                 + (f" {ref:10.2f} {label:<8} {r['rate'] / ref:6.2f}x" if ref else "")
