@@ -95,3 +95,11 @@ def test_a_failed_build_names_the_compiler_and_keeps_no_library(tmp_path, monkey
     with pytest.raises(cpu_attention.CpuAttentionError, match=r"building cpu_attention.cc failed"):
         cpu_attention.build()
     assert not list((tmp_path / "ffi").iterdir())
+
+
+def test_an_unwritable_cache_is_named(tmp_path, monkeypatch):
+    blocked = tmp_path / "file"
+    blocked.write_text("")  # a file where the cache folder would go
+    monkeypatch.setenv("STR2_JAX_CACHE", str(blocked))
+    with pytest.raises(cpu_attention.CpuAttentionError, match=r"STR2_JAX_CACHE to a writable"):
+        cpu_attention.build()

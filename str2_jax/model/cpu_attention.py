@@ -85,8 +85,14 @@ def build(verbose: bool = False) -> Path:
     out = library_path()
     if out.exists():
         return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    except OSError as e:
+        raise CpuAttentionError(
+            f"cannot write the kernel's build into {out.parent} ({e.strerror}); set "
+            "$STR2_JAX_CACHE to a writable folder"
+        ) from e
     os.close(fd)
     command = [_compiler(), *FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
     if verbose:
@@ -155,6 +161,11 @@ _attention.defvjp(_attention_fwd, _attention_bwd)
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, causal: bool) -> jax.Array:
     """softmax(q k^T / sqrt(D)) v, causal or not: [B, T, H, D] in q's dtype (computed in float32)."""
     _check(q, k, v, causal)
+    if jax.default_backend() != "cpu":
+        raise ValueError(
+            f'attention_impl="cpu_fused" runs on CPU only, not {jax.default_backend()}: use the '
+            'default (None) or "cudnn"'
+        )
     _register()
     f32 = [x.astype(jnp.float32) for x in (q, k, v)]
     return _attention(*f32, causal).astype(q.dtype)
