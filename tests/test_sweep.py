@@ -253,3 +253,31 @@ def test_a_pinned_timing_runs_on_the_slots_cores():
         str(ROOT / "configs" / "ladder.py"), "ladder-00", {"model__image": 32}, 2, [0]
     )
     assert r["cores"] == 1 and r["samples_per_s"] > 0 and r["compile_s"] > 0
+
+
+def test_the_bridge_runs_the_families_points_on_the_full_input():
+    """configs/sweeps/cpu_scaling.py:bridge trains its sizes exactly as L(N) does (budget, lr of
+    the rule, schedule, branches, evaluation) but for the patch: 16 px, the full input."""
+
+    def commands(arg: str) -> dict[str, str]:
+        done = subprocess.run(
+            [sys.executable, "-m", "str2_jax.scaling.sweep", "--backend", "print", "--config"]
+            + [f"configs/sweeps/cpu_scaling.py:{arg}"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert done.returncode == 0, done.stderr
+        lines = [x for x in done.stdout.splitlines() if "str2_jax.train" in x]
+        return {x.split("/runs/")[1].split()[0]: x.split("/runs/")[1] for x in lines}
+
+    family, bridge = commands("L_N"), commands("bridge")
+    assert set(bridge) == {
+        f"{s}_d0_s0{b}"
+        for s in ("ladder-00", "ladder-01", "ladder-0")
+        for b in ("", "_b750", "_b1500")
+    }
+    for run_id, line in bridge.items():
+        assert "--config.model.patch=16" in line
+        assert line.replace("patch=16", "patch=32") == family[run_id]

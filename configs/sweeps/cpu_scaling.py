@@ -11,6 +11,9 @@ at 3 budgets give the doubling test and IsoFLOP profiles.
 L(D): ladder-0 on the windows of 6 nested scenario subsets (30 .. 960 scenarios, 1.5 decades),
 BUDGET samples each (many epochs of the small subsets), 8 evaluations, Kaplan's early stopping.
 The smallest size has 3 seeds: the seed noise the fits' parametric bootstrap uses.
+bridge: the three smallest L(N) sizes again on the full input (16 px patches, 873 tokens), same
+budget, lr rule and branches: the issue's check that the 32 px family ranks the sizes as the full
+input does, with overlapping exponent intervals.
 """
 
 import importlib.util
@@ -33,6 +36,7 @@ RULE = Path("results/cpu_scaling/lr_rule.json")  # written by the calibration (r
 BUDGET = 24_000
 L_N_SIZES = ("ladder-00", "ladder-01", "ladder-0", "ladder-1", "ladder-2", "ladder-3")
 L_D_SIZE, L_D_SCENARIOS = "ladder-0", (30, 60, 120, 240, 480, 960)
+BRIDGE_SIZES = L_N_SIZES[:3]
 
 
 def lr_rule() -> tuple[float, float]:
@@ -46,7 +50,7 @@ def lr_rule() -> tuple[float, float]:
 
 
 def get_config(arg: str = "L_N"):
-    """arg: "L_N" or "L_D" (two sweeps in two folders: their points differ in D's unit)."""
+    """arg: "L_N", "L_D" or "bridge" (a folder each: their points differ in D's unit or input)."""
     c = family(base())
     c.lr_rule = lr_rule()
     c.budget_samples = BUDGET
@@ -63,6 +67,12 @@ def get_config(arg: str = "L_N"):
         c.d_unit = "scenarios"
         c.points = tuple((L_D_SIZE, d) for d in L_D_SCENARIOS)
         c.eval_points = 8
+    elif arg == "bridge":
+        c.directory = "sweeps/cpu_scaling_bridge"
+        c.overrides.model__patch = 16  # the full input: 4 x (196 + 1) + 5 + 80 = 873 tokens
+        c.points = tuple((size, 0) for size in reversed(BRIDGE_SIZES))
+        c.branches = (0.25, 0.5)
+        c.eval_points = 1
     else:
-        raise SystemExit(f"error: cpu_scaling: 'L_N' or 'L_D', not {arg!r}")
+        raise SystemExit(f"error: cpu_scaling: 'L_N', 'L_D' or 'bridge', not {arg!r}")
     return c

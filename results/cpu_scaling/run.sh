@@ -12,9 +12,10 @@ OUT=results/cpu_scaling
 $PY -m str2_jax.scaling.sweep --config configs/sweeps/cpu_scaling_lr.py
 cp sweeps/cpu_scaling_lr/results.jsonl $OUT/lr_calibration.jsonl
 $PY -m str2_jax.scaling.lr_rule --results $OUT/lr_calibration.jsonl --out $OUT/lr_rule.json
-# 2. L(N) on fresh data with cooldown branches, then L(D) on nested scenario subsets
-for law in L_N L_D; do
-  dir=sweeps/cpu_scaling_$( [ $law = L_N ] && echo n || echo d )
+# 2. L(N) on fresh data with cooldown branches, L(D) on nested scenario subsets, then the bridge
+# (the three smallest sizes on the full input)
+for law in L_N L_D bridge; do
+  case $law in L_N) dir=sweeps/cpu_scaling_n ;; L_D) dir=sweeps/cpu_scaling_d ;; *) dir=sweeps/cpu_scaling_bridge ;; esac
   $PY -m str2_jax.scaling.sweep --config configs/sweeps/cpu_scaling.py:$law || true
   [ -f $dir/results.jsonl ] && cp $dir/results.jsonl $OUT/results_$law.jsonl
 done
@@ -23,6 +24,10 @@ done
 if [ -f $OUT/results_L_N.jsonl ]; then
   $PY -m str2_jax.scaling.fit --results $OUT/results_L_N.jsonl --law L_N --out $OUT/fit_L_N.json \
     --plot $OUT/fit_L_N.png --quiet || true
+fi
+if [ -f $OUT/results_bridge.jsonl ]; then  # the full input's L(N) over the bridge sizes
+  $PY -m str2_jax.scaling.fit --results $OUT/results_bridge.jsonl --law L_N --out $OUT/fit_bridge.json \
+    --holdout-largest 0 --quiet || true
 fi
 if [ -f $OUT/results_L_D.jsonl ]; then
   $PY -m str2_jax.scaling.fit --results $OUT/results_L_D.jsonl --law L_D --out $OUT/fit_L_D.json \
