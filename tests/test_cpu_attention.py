@@ -2,6 +2,8 @@
 kernel alone, then of the whole model, training and KV-cached generation; its build errors."""
 
 import dataclasses
+import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +14,11 @@ from conftest import assert_trees_close
 from str2_jax.model import cpu_attention, str2
 
 TINY = str2.ModelConfig(image=32, proposals=16)
+COMPILER = next(
+    (c for c in (os.environ.get("CXX"), "g++", "c++", "clang++") if c and shutil.which(c)), None
+)
+# a machine without a C++ compiler cannot build the kernel: its error is tested at the end
+needs_compiler = pytest.mark.skipif(COMPILER is None, reason="no C++ compiler to build cpu_fused")
 
 
 def qkv(B, T, H, KH, D, seed=0):
@@ -21,6 +28,7 @@ def qkv(B, T, H, KH, D, seed=0):
     return q, k, v
 
 
+@needs_compiler
 @pytest.mark.parametrize(
     "B, T, H, KH, D, causal",
     [
@@ -44,6 +52,7 @@ def test_kernel_equals_dot_product_attention(B, T, H, KH, D, causal):
     assert_trees_close(grads(fused), grads(ref), rtol=1e-5)
 
 
+@needs_compiler
 def test_kernel_under_vmap_and_in_bfloat16():
     """vmap runs the call per element; bf16 inputs are computed in f32 and returned as bf16."""
     q, k, v = qkv(2, 24, 2, 2, 8, seed=3)
@@ -56,6 +65,7 @@ def test_kernel_under_vmap_and_in_bfloat16():
     np.testing.assert_allclose(low.astype(jnp.float32), ref[0], atol=0.05)
 
 
+@needs_compiler
 def test_model_trains_and_generates_as_with_xla_attention():
     """The whole model, backbone and ViT on the kernel: the loss, every gradient and the
     KV-cached generation (whose cached steps stay on XLA) agree with the default attention."""
