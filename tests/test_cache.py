@@ -186,11 +186,15 @@ def test_the_slurm_template_builds_the_same_cache(built, tmp_path):
 
 
 def test_a_worker_error_names_the_file(tmp_path):
+    """Which of the three bad files a worker reaches first depends on the two workers' timing:
+    whichever it is, the error names that file and its cause, and nothing is left half-built."""
     d = _bad_inputs(tmp_path)
     settings = cache.Settings("scenarionet", str(d), None, None, 4, 0.0, "raise")
-    with pytest.raises(ScenarioError, match=r"evil\.pkl.*refused to load class"):
+    causes = r"(evil\.pkl.*refused to load class|nan\.pkl.*tracks\[ego\]\.state\.x|short\.pkl.*shorter than)"
+    with pytest.raises(ScenarioError, match=causes):
         cache.build(settings, tmp_path / "out", progress=False, workers=2)
     assert not (tmp_path / "out").exists()
+    assert not (tmp_path / "pwned").exists()  # the hostile class never ran
 
 
 def test_a_truncated_shard_is_refused(built, tmp_path):
