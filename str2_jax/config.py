@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import fcntl
+import json
 import math
 import sys
 from pathlib import Path
@@ -368,9 +369,21 @@ def ensure_data(config: ml_collections.ConfigDict) -> str:
     directory.parent.mkdir(parents=True, exist_ok=True)
     with open(directory.parent / f".{directory.name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (directory / "manifest.json").exists():
+        manifest = directory / "manifest.json"
+        stale = False
+        if not manifest.exists():
             print(f"building the synthetic cache {directory} ...", file=sys.stderr)
-        cache.build(settings, directory, progress=False)
+        else:  # a synthetic cache this function built, by older code: rebuilt, as it is derived
+            built = json.loads(manifest.read_text()).get("settings", {})
+            stale = built.get("source") == "synthetic" and built != settings.identity()
+            if stale:
+                print(
+                    f"{directory}: built by another version of the synthetic world or cache "
+                    f"(world {built.get('synthetic_world', 1)}, package "
+                    f"{built.get('package_version')}); rebuilding it",
+                    file=sys.stderr,
+                )
+        cache.build(settings, directory, progress=False, overwrite=stale)
     return str(directory)
 
 

@@ -104,6 +104,34 @@ def test_other_settings_need_overwrite(built):
         cache.build(synthetic_settings(seed=4), out, progress=False)
 
 
+def test_a_cache_of_an_older_synthetic_world_is_refused_and_the_default_one_rebuilt(
+    tmp_path, capsys
+):
+    from str2_jax import config as cfg
+    from str2_jax.data.sources.synthetic.config import WORLD_VERSION
+
+    c = cfg.base()
+    c.data.cache_dir, c.data.synthetic_scenarios = str(tmp_path / "synthetic"), 6
+    out = Path(cfg.ensure_data(c))
+    fresh = files(out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["settings"]["synthetic_world"] == WORLD_VERSION
+    del manifest["settings"]["synthetic_world"]  # what a world version 1 build wrote
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    next(out.glob("scenarios-*.array_record")).write_bytes(b"version 1's scenarios")
+    settings = cache.Settings(**{
+        k: v for k, v in json.loads((out / "manifest.json").read_text())["settings"].items()
+        if k in cache.Settings.__dataclass_fields__
+    })  # fmt: skip
+    with pytest.raises(SystemExit, match="other settings; pass --overwrite"):
+        cache.build(settings, out, progress=False)
+    capsys.readouterr()
+    cfg.ensure_data(c)  # the train CLI's default cache: rebuilt, with a line saying why
+    err = capsys.readouterr().err
+    assert "built by another version of the synthetic world" in err and "world 1" in err, err
+    assert files(out) == fresh
+
+
 def files(directory: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(directory.iterdir())}
 

@@ -101,6 +101,18 @@ def test_micro_sweep_resumes(tmp_path):
     assert pending.returncode == 0, pending.stderr
     script = (tmp_path / "sw" / "sweep.sbatch").read_text()
     assert "#SBATCH --array=0-0" in script and "ladder-0_d32_s0" in script and "--only" in script
+    # a raised budget neither skips the finished points as done nor resumes their folders
+    raised = subprocess.run(
+        [*cmd, "--backend", "print", "--config.min_steps=5", "--config.max_steps=6"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert raised.returncode != 0 and not raised.stdout
+    assert "runs/ladder-0_d16_s0: steps was 2, the sweep now asks 5" in raised.stderr
+    assert "2 point(s) differ" in raised.stderr and "new `directory`" in raised.stderr
 
 
 def test_a_sweep_of_a_capacity_moe_is_refused():
@@ -255,14 +267,14 @@ def test_a_pinned_timing_runs_on_the_slots_cores():
     assert r["cores"] == 1 and r["samples_per_s"] > 0 and r["compile_s"] > 0
 
 
-def test_the_bridge_runs_the_families_points_on_the_full_input():
+def test_the_bridge_runs_the_families_points_on_the_full_input(tmp_path):
     """configs/sweeps/cpu_scaling.py:bridge trains its sizes exactly as L(N) does (budget, lr of
     the rule, schedule, branches, evaluation) but for the patch: 16 px, the full input."""
 
     def commands(arg: str) -> dict[str, str]:
         done = subprocess.run(
             [sys.executable, "-m", "str2_jax.scaling.sweep", "--backend", "print", "--config"]
-            + [f"configs/sweeps/cpu_scaling.py:{arg}"],
+            + [f"configs/sweeps/cpu_scaling.py:{arg}", f"--config.directory={tmp_path / arg}"],
             cwd=ROOT,
             capture_output=True,
             text=True,

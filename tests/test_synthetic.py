@@ -94,6 +94,21 @@ def test_vehicles_rarely_come_close(world):
     assert close / pairs < 5e-4
 
 
+def test_vehicles_move_as_cars_can(world):
+    """Headings continuous along the lanes, turns taken below a comfortable lateral acceleration,
+    no sideways motion. World version 1 broke all three (yaw rates to 17 rad/s at lane-change
+    starts and low-speed changes, 90 m/s^2 in turns, slip to 1.4 rad), which kept log replay off
+    the drivable area in closed loop."""
+    scenarios, _, _ = world
+    kin = [synthetic.kinematics(s) for s in scenarios]
+    stat = {k: np.concatenate([x[k] for x in kin]) for k in kin[0]}
+    assert len(stat["yaw_rate"]) > 1000
+    assert stat["yaw_rate"].max() < 1.2  # rad/s
+    assert stat["lateral_accel"].max() < 7.0  # m/s^2 (the bend speed keeps 3, the IDM lags it)
+    assert stat["slip"].max() < 0.15  # rad
+    assert np.quantile(stat["lateral_accel"], 0.99) < 4.5
+
+
 def test_the_world_asks_more_than_extrapolation():
     r = synthetic.behaviour_report(num=64, base_seed=5)
     assert r["windows"] > 500

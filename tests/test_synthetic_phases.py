@@ -15,6 +15,7 @@ def world(lane_len=(100.0,), kinds=None, light=None, T=5, **kw) -> sim.World:
     G = len(lane_len)
     tables = dict(
         lane_len=np.asarray(lane_len, float),
+        bend_speed=np.full(G, np.inf),
         lane_kind=np.asarray(kinds if kinds is not None else [OUTBOUND] * G),
         lane_arm=np.zeros(G, np.int64),
         conn_of=np.full((G, 2), -1, np.int64),
@@ -161,28 +162,33 @@ def test_stop_points_red_light_yellow_and_the_route_end():
     assert end[0] == pytest.approx(100.0 + 20.0 + 100.0 - 2.0)  # 2 m before the route's end
 
 
-def test_a_mandatory_lane_change_reroutes_and_blends_over_lane_change_s():
+def test_a_mandatory_lane_change_reroutes_and_blends_over_a_distance():
     cfg = SyntheticConfig()
     w = world(lane_len=(100.0, 100.0), kinds=[INBOUND, INBOUND], T=10)
     w.left_nb[1] = 0
     w.exit_dir[1, 0] = -1  # lane 1 does not allow exit arm 0: go left
-    tr = traffic(
-        w,
-        [30.0],
-        v=[8.0],
-        path=[[1, -1, -1]],
-        has_junction=np.ones(1, bool),
-        out_arm=np.zeros(1, np.int64),
-    )
+    change = dict(path=[[1, -1, -1]], has_junction=np.ones(1, bool), out_arm=np.zeros(1, np.int64))
+    tr = traffic(w, [30.0], v=[8.0], **change)
     _, cur, s_loc = positions(tr)
-    sim.lane_changes(w, tr, 0, cfg, np.array([np.inf]), np.zeros(1), cur, s_loc)
-    steps = cfg.lane_change_s / DT
-    assert tr.path[0, 0] == 0 and tr.lc_prev[0] == 1 and tr.lc_left[0] == steps
+    no_gap, none = np.array([np.inf]), np.zeros(1)
+    sim.lane_changes(w, tr, 0, cfg, no_gap, none, cur, s_loc, moved=np.zeros(1))
+    length = cfg.lane_change_s * 8.0  # 24 m: the time at the starting speed, over 20 m
+    assert tr.path[0, 0] == 0 and tr.lc_prev[0] == 1 and tr.lc_left[0] == tr.lc_len[0] == length
     # starts 3.5 m to the right of its new lane (lateral is to the lane's left), blends to 0
-    assert tr.lateral[0] == pytest.approx(-cfg.lane_width)
-    for t in range(1, int(steps) + 1):
-        sim.lane_changes(w, tr, t, cfg, np.array([np.inf]), np.zeros(1), cur, s_loc)
-    assert tr.lateral[0] == pytest.approx(0.0)
+    assert tr.lateral[0] == pytest.approx(-cfg.lane_width) and tr.lateral_slope[0] == 0.0
+    # halfway: the smoothstep's middle, lateral -1.75 m at the slope 1.5 * 3.5 / 24
+    sim.lane_changes(w, tr, 1, cfg, no_gap, none, cur, s_loc, moved=np.array([length / 2]))
+    assert tr.lateral[0] == pytest.approx(-cfg.lane_width / 2)
+    assert tr.lateral_slope[0] == pytest.approx(1.5 * cfg.lane_width / length)
+    # standing still, it does not slide sideways
+    sim.lane_changes(w, tr, 2, cfg, no_gap, none, cur, s_loc, moved=np.zeros(1))
+    assert tr.lateral[0] == pytest.approx(-cfg.lane_width / 2)
+    sim.lane_changes(w, tr, 3, cfg, no_gap, none, cur, s_loc, moved=np.array([length / 2]))
+    assert tr.lateral[0] == pytest.approx(0.0) and tr.lateral_slope[0] == pytest.approx(0.0)
+    # from a crawl, the change still takes lane_change_min_m of travel
+    slow = traffic(w, [30.0], v=[0.5], **change)
+    sim.lane_changes(w, slow, 0, cfg, no_gap, none, cur, s_loc, moved=np.zeros(1))
+    assert slow.lc_len[0] == cfg.lane_change_min_m
     # a car alongside in the target lane blocks the change
     tr = traffic(
         w,
@@ -193,8 +199,26 @@ def test_a_mandatory_lane_change_reroutes_and_blends_over_lane_change_s():
         out_arm=np.array([0, -1]),
     )
     _, cur, s_loc = positions(tr)
-    sim.lane_changes(w, tr, 0, cfg, np.full(2, np.inf), np.zeros(2), cur, s_loc)
-    assert tr.path[0, 0] == 1 and tr.lc_left[0] < 0
+    sim.lane_changes(w, tr, 0, cfg, np.full(2, np.inf), np.zeros(2), cur, s_loc, np.zeros(2))
+    assert tr.path[0, 0] == 1 and tr.lc_left[0] <= 0
+
+
+def test_bend_speeds_slow_drivers_before_and_in_a_bend():
+    cfg = SyntheticConfig()
+    # lane 0 inbound (100 m), lane 1 a connector whose bend allows 5 m/s, lane 2 outbound
+    w = world(lane_len=(100.0, 20.0, 100.0), bend_speed=np.array([np.inf, 5.0, np.inf]))
+    path = [[0, 1, 2]] * 4
+    # far before the bend, 10 m before it (front at 90 m), in it, and past it
+    tr = traffic(w, [10.0, 87.75, 110.0, 150.0], v=[10.0] * 4, path=path)
+    v_target = sim.bend_speeds(w, tr, sim.lane_position(tr), cfg)
+    assert v_target[0] == 10.0  # v0: sqrt(25 + 2 * 1.0 * 87.75) > 10
+    assert v_target[1] == pytest.approx(np.sqrt(25.0 + 2.0 * cfg.curve_decel * 10.0))
+    assert v_target[2] == 5.0 and v_target[3] == 10.0
+    # the IDM's free-road term brakes toward it (1.5 (1 - 2^4) = -22.5 m/s^2, clipped to -9)
+    sim.idm(tr, np.full(4, np.inf), np.zeros(4), np.full(4, np.inf), v_target)
+    assert tr.v[1] == pytest.approx(10.0 + 1.5 * (1.0 - (10.0 / v_target[1]) ** 4) * DT)
+    assert tr.v[2] == pytest.approx(10.0 - 9.0 * DT)
+    assert tr.v[3] == pytest.approx(10.0)
 
 
 def test_exits_remove_agents_past_their_path_but_hold_the_ego():

@@ -58,3 +58,11 @@ run synthetic cache/synthetic-n200-s0 val idm constant_velocity --no-baselines
 run synthetic cache/synthetic-n200-s0 val idm str2_raw --no-baselines "${MODEL[@]}"
 run synthetic cache/synthetic-n200-s0 val idm str2 "${MODEL[@]}"
 run synthetic cache/synthetic-n200-s0 val idm pdm_closed --no-baselines
+# World version 2 of the synthetic world (the kinematics fix; README "The synthetic world"): the
+# rows above are on a version 1 cache. NR on its validation split, and log replay on all 200
+W2=cache/synthetic-w2-n200-s0
+[ -f $W2/manifest.json ] || $PY -m str2_jax.data.cache --source synthetic \
+  --num-scenarios 200 --seed 0 --output $W2 --no-progress
+run synthw2all $W2 all log_replay log_replay --no-baselines
+run synthw2 $W2 val log_replay constant_velocity --no-baselines
+run synthw2 $W2 val log_replay pdm_closed

@@ -65,6 +65,7 @@ from str2_jax.data.scenario import (
     Scenario,
     ScenarioError,
 )
+from str2_jax.data.sources.synthetic.config import WORLD_VERSION
 
 CACHE_FORMAT = "str2_jax-scenario-cache"
 CACHE_VERSION = 1
@@ -113,6 +114,8 @@ class Settings:
             d["scenario_filter"] = self.scenario_filter.identity() if self.scenario_filter else None
         else:  # the fields of one source only; the identity of older caches is unchanged
             del d["maps"], d["scenario_filter"]
+        if self.source == "synthetic":  # absent: version 1, which predates the field
+            d["synthetic_world"] = WORLD_VERSION
         d.update(
             package_version=str2_jax.__version__,
             schema=SCHEMA_VERSION,

@@ -70,6 +70,30 @@ def heading_of(points: np.ndarray) -> float:
     return float(np.arctan2(d[1], d[0]))
 
 
+def vertex_headings(points: np.ndarray) -> np.ndarray:
+    """Headings [n] (rad, unwrapped) at the vertices of a polyline [n >= 2, 2]: the mean of the two
+    segments' at an interior vertex, the end segment's at an end. Interpolated along a segment,
+    they turn a polyline's heading continuous (a segment's own heading jumps at each vertex)."""
+    d = np.diff(points, axis=0)
+    seg = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    return np.concatenate([seg[:1], 0.5 * (seg[1:] + seg[:-1]), seg[-1:]])
+
+
+def max_curvature(points: np.ndarray, window: int = 2) -> float:
+    """The largest curvature (1/m) along a polyline [n, 2]: the turn of its segment headings over
+    `window` segments, divided by their length (0 for a straight line or fewer points)."""
+    d = np.diff(points, axis=0)
+    if len(d) <= window:
+        window = len(d) - 1
+    if window < 1:
+        return 0.0
+    seg = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    length = np.concatenate([[0.0], np.cumsum(np.hypot(d[:, 0], d[:, 1]))])
+    mid = 0.5 * (length[1:] + length[:-1])  # arc length at each segment's middle
+    turn = np.abs(seg[window:] - seg[:-window])
+    return float(np.max(turn / np.maximum(mid[window:] - mid[:-window], 1e-9)))
+
+
 def yaw_from_quaternion(qw, qx, qy, qz) -> np.ndarray:
     """Heading (rad) about +z of unit quaternions (arrays broadcast)."""
     return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))

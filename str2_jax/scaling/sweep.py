@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 import os
 import shlex
@@ -178,8 +179,12 @@ def warmup_steps(sweep: ml_collections.ConfigDict, steps: int) -> int:
     return min(int(sweep.warmup_cap), round(float(sweep.warmup_fraction) * steps))
 
 
-def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
-    workdir = Path(sweep.directory) / "runs" / p.run_id
+# overrides that do not change what a run computes (so a resumed run may differ in them)
+BOOKKEEPING_KEYS = ("eval.every", "checkpoint.every", "log.progress", "checkpoint.branch_steps")
+
+
+def run_overrides(sweep: ml_collections.ConfigDict, p: Point) -> dict[str, Any]:
+    """The train CLI's `--config.key=value` overrides of a point ("a__b" keys as "a.b")."""
     d_key = (
         "data.train_scenarios"
         if sweep.get("d_unit", "windows") == "scenarios"
@@ -199,6 +204,11 @@ def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
         **sweep.overrides.to_dict(),
         **lr_override(sweep, p),
     }
+    return {k.replace("__", "."): v for k, v in over.items()}
+
+
+def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
+    workdir = Path(sweep.directory) / "runs" / p.run_id
     return [
         sys.executable,
         "-m",
@@ -207,8 +217,34 @@ def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
         f"{sweep.train_config}:{p.size}",
         "--workdir",
         str(workdir),
-        *[f"--config.{k.replace('__', '.')}={_value(v)}" for k, v in over.items()],
+        *[f"--config.{k}={_value(v)}" for k, v in run_overrides(sweep, p).items()],
     ]
+
+
+def changed_setting(sweep: ml_collections.ConfigDict, p: Point) -> str | None:
+    """Why a point's run folder (finished or part-way) does not belong to the sweep as configured
+    now: the first override whose value differs from the run's saved config.json, e.g. a raised
+    budget (`steps`) or another lr rule. None when they agree, or the point has not started.
+    Resuming it, or skipping it as finished, would mix two schedules or report the old one."""
+    saved = Path(sweep.directory) / "runs" / p.run_id / "config.json"
+    if not saved.exists():
+        return None
+    before = json.loads(saved.read_text())
+    for key, want in run_overrides(sweep, p).items():
+        if key in BOOKKEEPING_KEYS:
+            continue
+        node: Any = before
+        for name in key.split("."):
+            node = node.get(name) if isinstance(node, dict) else None
+        want = list(want) if isinstance(want, tuple) else want
+        same = node == want or (
+            isinstance(node, int | float)
+            and isinstance(want, int | float)
+            and math.isclose(node, want, rel_tol=1e-9)
+        )
+        if not same:
+            return f"{key} was {node!r}, the sweep now asks {want!r}"
+    return None
 
 
 def lr_override(sweep: ml_collections.ConfigDict, p: Point) -> dict[str, float]:
@@ -486,6 +522,13 @@ def main(argv: list[str] | None = None) -> int:
             every = [p for p in every if p.run_id == F.only]
             if not every:
                 raise SystemExit(f"error: no point {F.only!r} in this sweep")
+        changed = [(p, why) for p in every if (why := changed_setting(sweep, p))]
+        if changed:
+            p, why = changed[0]
+            raise SystemExit(
+                f"error: {sweep.directory}/runs/{p.run_id}: {why} ({len(changed)} point(s) "
+                "differ); give the sweep a new `directory` (the old runs are kept as they are)"
+            )
         todo = []
         for p in every:
             r = results.get(p.run_id)

@@ -12,7 +12,8 @@ Road users:
   go in arrival order, wait while a conflicting vehicle is inside the junction, turn left only
   through gaps in oncoming traffic, yield to pedestrians on crosswalks, and change lanes: when
   their lane does not allow their turn (mandatory) or to pass a slow leader (discretionary), each
-  after a gap check, blended laterally over `lane_change_s`;
+  after a gap check, blended laterally over a distance (`lane_change_s` at the starting speed);
+  everyone slows for bends to a comfortable lateral acceleration;
 - more vehicles enter at the far ends of the inbound lanes during the scenario;
 - pedestrians cross at crosswalks (at signals, while the crossed arm has red) or walk along
   walkways; parked cars, cones, barriers and construction zones stand at the kerb.
@@ -44,7 +45,7 @@ from str2_jax.data.sources.synthetic.config import (
 )
 from str2_jax.data.sources.synthetic.export import to_scenario
 from str2_jax.data.sources.synthetic.layout import Layout, build_layout
-from str2_jax.data.sources.synthetic.report import behaviour_report, main
+from str2_jax.data.sources.synthetic.report import behaviour_report, kinematics, main
 from str2_jax.data.sources.synthetic.simulate import simulate as simulate_traffic
 
 __all__ = [
@@ -56,6 +57,7 @@ __all__ = [
     "generate",
     "generate_batch",
     "iterate",
+    "kinematics",
     "main",
     "scenario_seed",
     "simulate_batch",

@@ -11,6 +11,17 @@ INBOUND, CONNECTOR, OUTBOUND = 0, 1, 2  # lane kinds
 STRAIGHT, LEFT, RIGHT = 0, 1, 2  # connector turns
 NO_LIGHT = -1  # light state of an arm without a signal
 
+# The version of the world's behaviour, part of a synthetic cache's identity: a change that alters
+# the scenarios a seed gives bumps it.
+#   1: lane changes blended over `lane_change_s` of time; headings from each polyline segment, plus
+#      a lane change's lateral rate over the speed (so they jumped at vertices, at a change's start
+#      and in a change at low speed); turns taken at the free speed.
+#   2: lane changes blended over a distance (`lane_change_s` x the speed at the start, at least
+#      `lane_change_min_m`), heading = the lane's heading (continuous along the polyline) + the
+#      change's lateral slope; every driver slows for a bend to the speed that keeps
+#      `curve_lateral_accel` (braking toward it at `curve_decel`).
+WORLD_VERSION = 2
+
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticConfig:
@@ -41,7 +52,10 @@ class SyntheticConfig:
     green_s: tuple[float, float] = (8.0, 16.0)
     yellow_s: float = 3.0
     all_red_s: float = 1.0
-    lane_change_s: float = 3.0
+    lane_change_s: float = 3.0  # s at the speed the change starts with ...
+    lane_change_min_m: float = 20.0  # ... but at least this many m of travel
+    curve_lateral_accel: float = 3.0  # m/s^2 drivers keep in a bend
+    curve_decel: float = 1.0  # m/s^2 at which they slow toward a bend's speed
     discretionary_lane_change: float = 0.15  # chance per 0.5 s check when a pass is worthwhile
 
     @property

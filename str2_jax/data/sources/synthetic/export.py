@@ -13,6 +13,7 @@ from str2_jax.data.geometry import (
     resample_polyline,
     route_roadblocks,
     unique_consecutive,
+    vertex_headings,
 )
 from str2_jax.data.scenario import (
     DT,
@@ -41,30 +42,34 @@ def to_scenario(
 ) -> Scenario:
     T = cfg.num_steps
     sl, o = sim.agent_slice[b], sim.lane_offset[b]
-    lane_g, s_loc, lat, act_mask = sim.lane[sl], sim.s_local[sl], sim.lateral[sl], sim.active[sl]
+    lane_g, s_loc, act_mask = sim.lane[sl], sim.s_local[sl], sim.active[sl]
     keep = act_mask.any(axis=1)
     keep[0] = True
-    lane_g, s_loc, lat, act_mask = lane_g[keep], s_loc[keep], lat[keep], act_mask[keep]
+    lane_g, s_loc, act_mask = lane_g[keep], s_loc[keep], act_mask[keep]
+    lat, slope = sim.lateral[sl][keep], sim.lateral_slope[sl][keep]
     lane = np.where(lane_g >= 0, lane_g - o, 0)
 
-    # Lane polylines padded to one array for a single gather over [N, T].
+    # Lane polylines and their vertex headings padded to one array for a single gather over [N, T].
     n_pts = np.array([len(p) for p in lay.lanes])
     P = np.zeros((len(lay.lanes), n_pts.max(), 2))
+    H = np.zeros((len(lay.lanes), n_pts.max()))
     for k, p in enumerate(lay.lanes):
-        P[k, : len(p)] = p
+        P[k, : len(p)], H[k, : len(p)] = p, vertex_headings(p)
+    for c, lin in lay.conn_from.items():  # a connector ends on its lanes' headings (its tangents)
+        lout, n = lay.conn_to[c], n_pts[c]
+        H[c, 0] -= wrap_angle(H[c, 0] - H[lin, n_pts[lin] - 1])  # on H[c]'s branch of 2 pi
+        H[c, n - 1] -= wrap_angle(H[c, n - 1] - H[lout, 0])
     ds = lay.lane_len / (n_pts - 1)
     u = s_loc / ds[lane]
     i = np.clip(np.floor(u).astype(np.int64), 0, n_pts[lane] - 2)
-    frac = np.clip(u - i, 0.0, 1.0)[..., None]
+    frac = np.clip(u - i, 0.0, 1.0)
     p0, p1 = P[lane, i], P[lane, i + 1]
-    xy = p0 + frac * (p1 - p0)
-    tangent = p1 - p0
-    yaw = np.arctan2(tangent[..., 1], tangent[..., 0])
-    normal = np.stack([-np.sin(yaw), np.cos(yaw)], -1)
+    xy = p0 + frac[..., None] * (p1 - p0)
+    # the lane's heading, continuous along it; a lane change turns the car by its lateral slope
+    lane_yaw = H[lane, i] + frac * (H[lane, i + 1] - H[lane, i])
+    normal = np.stack([-np.sin(lane_yaw), np.cos(lane_yaw)], -1)
     xy = xy + lat[..., None] * normal
-    dlat = np.gradient(lat, DT, axis=1)
-    speed = np.gradient(s_loc, DT, axis=1)
-    yaw = yaw + np.arctan2(dlat, np.maximum(np.abs(speed), 1.0))
+    yaw = lane_yaw + np.arctan(slope)
 
     pw = act.pedestrians
     st = act.statics

@@ -49,8 +49,12 @@ class Layout:
 
 
 def hermite(p0, d0, p1, d1, num):
+    """`num` points of the cubic Hermite curve from p0 (unit direction d0) to p1 (d1). Its tangents'
+    length is the chord / cos^2(theta / 4), theta the turn between d0 and d1: that of a circular
+    arc, so a symmetric turn is close to one (the chord alone makes the bend's middle sharper)."""
     t = np.linspace(0.0, 1.0, num)[:, None]
-    scale = np.linalg.norm(p1 - p0)
+    theta = np.arccos(np.clip(np.dot(d0, d1), -1.0, 1.0))
+    scale = np.linalg.norm(p1 - p0) / np.cos(theta / 4) ** 2
     h00, h10 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t
     h01, h11 = -2 * t**3 + 3 * t**2, t**3 - t**2
     return h00 * p0 + h10 * scale * d0 + h01 * p1 + h11 * scale * d1
@@ -92,7 +96,7 @@ def build_layout(rng: np.random.Generator, cfg: SyntheticConfig) -> Layout:
     elif kind_id == 1:
         r_j = float(rng.uniform(20.0, 45.0))
     else:
-        r_j = float(max(n_in.max(), n_out.max()) * w + 6.0)
+        r_j = float(max(n_in.max(), n_out.max()) * w + 9.0)
 
     lanes, kind, arm, lane_of = [], [], [], {}
     for a in range(K):

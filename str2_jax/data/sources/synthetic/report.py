@@ -6,8 +6,30 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from str2_jax.data.scenario import DT, wrap_angle
+from str2_jax.data.scenario import DT, AgentType, Scenario, wrap_angle
 from str2_jax.data.sources.synthetic.config import CONNECTOR, SyntheticConfig, scenario_seed
+
+
+def kinematics(scenario: Scenario, min_speed: float = 1.0) -> dict[str, np.ndarray]:
+    """How each vehicle and cyclist of a scenario moves, as a car can: per track [V], over its
+    valid steps, the largest |yaw rate| (rad/s), lateral acceleration |yaw rate| x speed (m/s^2)
+    and slip, the angle between the heading and the direction of motion while faster than
+    `min_speed` m/s (rad; 0 for a car that rolls along its heading)."""
+    a = scenario.agents
+    tracks = np.flatnonzero(np.isin(a.types, [AgentType.VEHICLE, AgentType.BICYCLE]))
+    out = {"yaw_rate": [], "lateral_accel": [], "slip": []}
+    for n in tracks:
+        both = a.valid[n, 1:] & a.valid[n, :-1]
+        x, y, yaw = (np.asarray(f[n], np.float64) for f in (a.x, a.y, a.yaw))
+        dx, dy = np.diff(x), np.diff(y)
+        speed = np.hypot(dx, dy) / DT
+        yaw_rate = np.abs(wrap_angle(np.diff(yaw))) / DT
+        slip = np.abs(wrap_angle(np.arctan2(dy, dx) - yaw[:-1]))
+        moving = both & (speed > min_speed)
+        out["yaw_rate"].append(yaw_rate[both].max(initial=0.0))
+        out["lateral_accel"].append((yaw_rate * speed)[both].max(initial=0.0))
+        out["slip"].append(slip[moving].max(initial=0.0))
+    return {k: np.asarray(v) for k, v in out.items()}
 
 
 def behaviour_report(
@@ -16,16 +38,20 @@ def behaviour_report(
     """What the world asks of a planner, over the 10 s windows (1 s stride) of `num` scenarios.
 
     Returns the ego's 8 s ADE (m) of constant-velocity extrapolation and of the recorded future
-    (log replay, 0 by definition), and the share of windows whose 8 s future brakes (speed drops by
-    more than 2 m/s), turns (heading changes by more than 30 degrees) or changes lane.
+    (log replay, 0 by definition), the share of windows whose 8 s future brakes (speed drops by
+    more than 2 m/s), turns (heading changes by more than 30 degrees) or changes lane, and the
+    99th percentile and maximum over every vehicle and cyclist track of `kinematics`.
     """
     cv, brake, turn, change, still = [], [], [], [], []
+    kin = {"yaw_rate": [], "lateral_accel": [], "slip": []}
     for start in range(0, num, 32):
         seeds = [scenario_seed(base_seed, k) for k in range(start, min(num, start + 32))]
         from str2_jax.data.sources.synthetic import simulate_batch
 
         scenarios, ego_lanes, layouts = simulate_batch(seeds, config)
         for sc, lanes, lay in zip(scenarios, ego_lanes, layouts, strict=True):
+            for k, v in kinematics(sc).items():
+                kin[k].append(v)
             a, e = sc.agents, sc.agents.ego
             xy = np.stack([a.x[e], a.y[e]], -1).astype(np.float64)
             v = np.stack([a.vx[e], a.vy[e]], -1).astype(np.float64)
@@ -54,6 +80,11 @@ def behaviour_report(
         "share_brake": float(np.mean(brake)),
         "share_turn": float(np.mean(turn)),
         "share_lane_change": float(np.mean(change)),
+        **{
+            f"{k}_{stat}": float(f(np.concatenate(v)))
+            for k, v in kin.items()
+            for stat, f in (("p99", lambda x: np.quantile(x, 0.99)), ("max", np.max))
+        },
     }
 
 

@@ -8,9 +8,12 @@ Each step runs the phases in order, each a function over the static `World` and 
     leaders       the agent ahead on the same lane, else the first on the lanes after it
     stop_points   red / yellow lights, conflicts inside the junction, all-way stops in arrival
                   order, permissive lefts, crosswalks, the route's end, a wrong lane
-    idm           Intelligent Driver Model acceleration toward the leader and the stop point
+    bend_speeds   the desired speed, lowered ahead of and in a bend to the speed that keeps
+                  `curve_lateral_accel`
+    idm           Intelligent Driver Model acceleration toward that speed, the leader and the
+                  stop point
     lane_changes  mandatory (toward a lane allowing the exit) or discretionary (past a slow
-                  leader), checked every 0.5 s with a gap check, blended over `lane_change_s`
+                  leader), checked every 0.5 s with a gap check, blended over a distance
     exits         agents leave at the end of their path (the ego is held before it)
 
 Positions are along each agent's path of up to 3 lanes (inbound, connector, outbound); `starts`
@@ -23,6 +26,7 @@ import dataclasses
 
 import numpy as np
 
+from str2_jax.data.geometry import max_curvature
 from str2_jax.data.scenario import DT, AgentType, TrafficLight
 from str2_jax.data.sources.synthetic.actors import Actors
 from str2_jax.data.sources.synthetic.config import INBOUND, LEFT, NO_LIGHT, SyntheticConfig
@@ -34,6 +38,7 @@ class World:
     """The static tables of a batch, by global lane (G lanes) and global arm."""
 
     lane_len: np.ndarray  # [G] m
+    bend_speed: np.ndarray  # [G] m/s that keep `curve_lateral_accel` in the lane's sharpest bend
     lane_kind: np.ndarray  # [G] INBOUND / CONNECTOR / OUTBOUND
     lane_arm: np.ndarray  # [G] global arm
     conn_of: np.ndarray  # [G, K_max] connector from an inbound lane to an exit arm (-1: none)
@@ -91,7 +96,9 @@ class Traffic:
     done: np.ndarray
     stopped_at: np.ndarray  # when it stopped at an all-way stop (arrival order; inf: not yet)
     lateral: np.ndarray  # m, lane-change offset to the lane's left
-    lc_left: np.ndarray  # steps left in the current lane change
+    lateral_slope: np.ndarray  # d lateral / d s of the lane change (0: none)
+    lc_len: np.ndarray  # m of travel the current lane change takes
+    lc_left: np.ndarray  # m of it left (<= 0: none in progress)
     lc_cool: np.ndarray  # steps before the next lane change may start
     lc_from: np.ndarray  # lateral offset at the change's start, m
     lc_prev: np.ndarray  # lane left by the current lane change
@@ -109,6 +116,7 @@ class Sim:
     lane: np.ndarray  # [N, T] global lane (-1 inactive)
     s_local: np.ndarray  # [N, T] m along that lane
     lateral: np.ndarray  # [N, T] m, lane-change offset to the lane's left
+    lateral_slope: np.ndarray  # [N, T] d lateral / d s (the heading of a lane change, as a slope)
     active: np.ndarray  # [N, T]
     agent_slice: list  # per scenario: slice into N
     path: np.ndarray  # [N, 3] global lanes of each agent's final path (after lane changes)
@@ -159,8 +167,16 @@ def build_world(layouts: list[Layout], actors: list[Actors], cfg: SyntheticConfi
             g = a.ped_arm[p] + arm_offset[b]
             ped_in[:, g] |= a.ped_cross[p, :, 0]
             ped_out[:, g] |= a.ped_cross[p, :, 1]
+    bend_speed = np.array(
+        [
+            np.sqrt(cfg.curve_lateral_accel / max(max_curvature(points), 1e-9))
+            for l in layouts
+            for points in l.lanes
+        ]
+    )
     return World(
         lane_len=lane_len,
+        bend_speed=bend_speed,
         lane_kind=np.concatenate([l.kind for l in layouts]),
         lane_arm=np.concatenate([np.asarray(l.arm) + arm_offset[b] for b, l in enumerate(layouts)]),
         conn_of=conn_of,
@@ -244,6 +260,8 @@ def idle_state(N: int) -> dict[str, np.ndarray]:
         "done": np.zeros(N, bool),
         "stopped_at": np.full(N, np.inf),
         "lateral": np.zeros(N),
+        "lateral_slope": np.zeros(N),
+        "lc_len": np.zeros(N),
         "lc_left": np.zeros(N),
         "lc_cool": np.zeros(N),
         "lc_from": np.zeros(N),
@@ -416,11 +434,30 @@ def idm_interaction(v, headway, a_max, b_comf, gap, dv):
     return (s_star / np.maximum(gap, 0.1)) ** 2
 
 
-def idm(tr: Traffic, gap: np.ndarray, v_lead: np.ndarray, obstacle: np.ndarray) -> None:
-    """One IDM step of every active agent: free-road term toward v0, braking for the leader and
-    for the stop point (a standing obstacle), acceleration clipped to [-9, a_max] m/s^2."""
+def bend_speeds(world: World, tr: Traffic, k: np.ndarray, cfg: SyntheticConfig) -> np.ndarray:
+    """The desired speed [N] m/s: v0, or less in a bend and before one. On the connector it is the
+    connector's bend speed; on the inbound lane the speed from which `curve_decel` brakes to it by
+    the connector's start (the arms are straight)."""
+    path, starts = tr.path, tr.starts
+    conn = np.maximum(path[:, 1], 0)
+    v_conn = np.where(path[:, 1] >= 0, world.bend_speed[conn], np.inf)
+    to_go = np.maximum(starts[:, 1] - (tr.s + tr.half), 0.0)
+    ahead = np.sqrt(v_conn**2 + 2.0 * cfg.curve_decel * to_go)
+    return np.minimum(tr.v0, np.select([k == 0, k == 1], [ahead, v_conn], np.inf))
+
+
+def idm(
+    tr: Traffic,
+    gap: np.ndarray,
+    v_lead: np.ndarray,
+    obstacle: np.ndarray,
+    v_target: np.ndarray | None = None,
+) -> None:
+    """One IDM step of every active agent: free-road term toward v_target (default v0), braking
+    for the leader and for the stop point (a standing obstacle), acceleration clipped to
+    [-9, a_max] m/s^2."""
     v, front = tr.v, tr.s + tr.half
-    free = 1.0 - (v / tr.v0) ** 4
+    free = 1.0 - (v / (tr.v0 if v_target is None else v_target)) ** 4
     push = np.maximum(
         idm_interaction(v, tr.headway, tr.a_max, tr.b_comf, gap, v - v_lead),
         idm_interaction(v, tr.headway, tr.a_max, tr.b_comf, obstacle - front, v),
@@ -440,25 +477,34 @@ def lane_changes(
     v_lead: np.ndarray,
     cur: np.ndarray,
     s_loc: np.ndarray,
+    moved: np.ndarray,
 ) -> None:
     """Every 0.5 s: a mandatory change (one lane toward those allowing the route's exit) or a
     discretionary one (past a slow leader, to a neighbour keeping the exit), each when the target
-    lane has a gap; the path is rerouted and the change blended over `lane_change_s`. `cur` and
-    `s_loc` are this step's positions before the move (the gap check's view of the others)."""
+    lane has a gap; the path is rerouted and the change blended over a distance of travel,
+    `lane_change_s` x the speed (at least `lane_change_min_m`), so that a car in a queue does not
+    slide sideways. `cur` and `s_loc` are this step's positions before the move (the gap check's
+    view of the others), `moved` [N] the m each agent travelled in it."""
     idx = np.arange(tr.N)
     lc_steps = cfg.lane_change_s / DT
     path, starts, v = tr.path, tr.starts, tr.v
     tr.lc_cool -= 1
-    tr.lc_left -= 1
+    tr.lc_left -= moved
     k = lane_position(tr)
     if t % 5 == 0:
         on_arm = (k == 0) | (k == 2)
         lane_here = path[idx, np.minimum(k, 2)]
         s_here = tr.s - starts[idx, np.minimum(k, 2)]
-        room = world.lane_len[lane_here] - s_here > np.where(
-            k == 0, 20.0 + cfg.lane_change_s * v, 40.0
+        lc_len = np.maximum(cfg.lane_change_s * v, cfg.lane_change_min_m)
+        room = world.lane_len[lane_here] - s_here > np.where(k == 0, 20.0 + lc_len, 40.0)
+        can = (
+            tr.active
+            & ~tr.is_bike
+            & on_arm
+            & (tr.lc_cool <= 0)
+            & (tr.lc_left <= 0)
+            & (s_here > 10.0)
         )
-        can = tr.active & ~tr.is_bike & on_arm & (tr.lc_cool <= 0) & (s_here > 10.0)
         need = np.where(
             (k == 0) & tr.has_junction, world.exit_dir[lane_here, np.maximum(tr.out_arm, 0)], 0
         )
@@ -499,10 +545,13 @@ def lane_changes(
                 tr.stop_s[i] = starts[i, 1] - 7.0 if tr.junction_arm[i] else np.inf
                 tr.cw_in[i], tr.cw_out[i] = starts[i, 1] - 5.0, starts[i, 2] + 1.0
                 tr.lc_from[i] = -sign * cfg.lane_width
-                tr.lc_left[i], tr.lc_cool[i] = lc_steps, lc_steps + 30
+                tr.lc_len[i] = tr.lc_left[i] = lc_len[i]
+                tr.lc_cool[i] = lc_steps + 30
                 break
-    blend = np.clip(tr.lc_left / lc_steps, 0.0, 1.0)
-    tr.lateral = tr.lc_from * (blend * blend * (3 - 2 * blend))
+    # smoothstep in the fraction of the distance left: lateral = lc_from * b^2 (3 - 2 b)
+    b = np.clip(tr.lc_left / np.maximum(tr.lc_len, 1e-9), 0.0, 1.0)
+    tr.lateral = tr.lc_from * (b * b * (3 - 2 * b))
+    tr.lateral_slope = -tr.lc_from * 6.0 * b * (1.0 - b) / np.maximum(tr.lc_len, 1e-9)
 
 
 def exits(tr: Traffic) -> None:
@@ -518,11 +567,14 @@ def simulate(layouts: list[Layout], actors: list[Actors], cfg: SyntheticConfig) 
     T = cfg.num_steps
     world = build_world(layouts, actors, cfg)
     tr = build_traffic(world, layouts, actors)
+    # nobody starts faster than the bend ahead allows (a start inside a bend would brake at -9)
+    tr.v = np.minimum(tr.v, bend_speeds(world, tr, lane_position(tr), cfg))
     N = tr.N
     idx = np.arange(N)
     rec_lane = np.full((N, T), -1, np.int64)
     rec_s = np.zeros((N, T))
     rec_lat = np.zeros((N, T))
+    rec_slope = np.zeros((N, T))
     rec_active = np.zeros((N, T), bool)
     for t in range(T):
         k = lane_position(tr)
@@ -533,14 +585,16 @@ def simulate(layouts: list[Layout], actors: list[Actors], cfg: SyntheticConfig) 
             continue
         _, gap, v_lead = leaders(world, tr, k, cur, s_loc)
         obstacle = stop_points(world, tr, t, k)
-        idm(tr, gap, v_lead, obstacle)
-        lane_changes(world, tr, t, cfg, gap, v_lead, cur, s_loc)
+        s_before = tr.s.copy()
+        idm(tr, gap, v_lead, obstacle, bend_speeds(world, tr, k, cfg))
+        lane_changes(world, tr, t, cfg, gap, v_lead, cur, s_loc, tr.s - s_before)
         exits(tr)
         k = np.minimum(lane_position(tr), 2)
         rec_lane[:, t] = np.where(tr.active, tr.path[idx, k], -1)
         rec_s[:, t] = tr.s - tr.starts[idx, k]
         rec_lat[:, t] = tr.lateral
+        rec_slope[:, t] = tr.lateral_slope
         rec_active[:, t] = tr.active
     offsets = world.agent_offset
     slices = [slice(offsets[b], offsets[b + 1]) for b in range(len(actors))]
-    return Sim(rec_lane, rec_s, rec_lat, rec_active, slices, tr.path, world.lane_offset)
+    return Sim(rec_lane, rec_s, rec_lat, rec_slope, rec_active, slices, tr.path, world.lane_offset)
