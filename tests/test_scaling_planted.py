@@ -125,6 +125,38 @@ def test_flags_reject_a_spike_a_crossing_and_an_unconverged_budget():
     assert not flags["s3_d0_s0"]["doubling"] and flags["s2_d0_s0"]["doubling"]
 
 
+def shared_batches(runs, rng, sigma=0.75, stretch=(2400, 2800), factor=2.5):
+    """The measured noise model of results/cpu_scaling's curves: the sizes of a sweep train on the
+    same batches, so a batch's difficulty multiplies every size's loss at that step (there: log
+    std 0.8 per curve, 0.85 correlation between adjacent sizes), and a stretch of hard batches
+    lifts them all together. Applied to the full-budget runs' training curves, in place."""
+    steps = range(LOG_EVERY, STEPS + 1, LOG_EVERY)
+    difficulty = dict(zip(steps, np.exp(rng.normal(0, sigma, len(steps))), strict=True))
+    for s in steps:
+        if stretch[0] <= s < stretch[1]:
+            difficulty[s] *= factor
+    for r in runs:
+        if r["steps"] == STEPS:
+            r["train_curve"] = [[s, v * difficulty[s]] for s, v in r["train_curve"]]
+
+
+def test_the_paired_spike_test_ignores_shared_hard_batches_and_finds_a_runs_own_spike():
+    runs = planted_sweep(np.random.default_rng(5))
+    shared_batches(runs, np.random.default_rng(6))
+    full = [r for r in runs if r["steps"] == STEPS]
+    # the absolute test reads the shared stretch as a spike of (nearly) every size
+    assert sum(not convergence.point_flags(r)["no_spike"] for r in full) >= 5
+    flags = convergence.sweep_flags(runs)
+    assert all(f["no_spike"] and f["spike_test"] == "paired" for f in flags.values())
+    assert all(convergence.eligible(f, "L_N") for f in flags.values())
+    spiked = next(r for r in full if r["run_id"] == "s3_d0_s0")
+    for c in spiked["train_curve"][100:125]:  # steps 2020-2500: its own 3x, for 25 logs
+        c[1] *= 3.0
+    flags = convergence.sweep_flags(runs)
+    assert not flags["s3_d0_s0"]["no_spike"] and not flags["s3_d0_s0"]["sane"]
+    assert all(f["no_spike"] for k, f in flags.items() if k != "s3_d0_s0")
+
+
 def test_an_l_d_point_counts_only_when_early_stopped():
     rec = planted_sweep(np.random.default_rng(3))[0]
     rec["val_curve"] = [[1000, 2.0], [2000, 1.5], [3000, 1.7], [4000, 1.9]]  # overfits

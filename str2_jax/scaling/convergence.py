@@ -11,7 +11,10 @@ Per point (`point_flags`, stored in results.jsonl by the sweep):
    training loss's median over SPIKE_WINDOW logs never climbs above SPIKE_FACTOR x its running
    minimum after the drop; the 8 curves of results/cpu_scaling's lr calibration, batch 8, peak
    at 1.33x with it, and at up to 4.9x with the 5-log median, which batch noise alone drives);
-   the routed tokens' dropped fraction at most MAX_DROPPED.
+   the routed tokens' dropped fraction at most MAX_DROPPED. Where a run has an adjacent size
+   trained on the same batches (same seed, D and budget), `sweep_flags` replaces the spike test
+   with its paired form (`paired_spike`), as batch difficulty is shared: in results/cpu_scaling
+   every size's absolute median peaked at the same steps (2370-2570, 2-2.9x its minimum).
 6. `fresh` (L(N) points, trained at D = infinity): the budget is at most one epoch of the training
    windows (`epochs` <= 1), so no sample was seen twice.
 3. `early_stopped` (L(D) points): the validation curve's minimum lies before its last evaluation,
@@ -143,7 +146,40 @@ def sweep_flags(runs: list[dict[str, Any]], gamma: float | None = None) -> dict[
             if crossed(small, large, out[small["run_id"]], out[large["run_id"]]):
                 out[small["run_id"]]["no_crossing"] = False
                 out[large["run_id"]]["no_crossing"] = False
+    for cohort in cohorts.values():
+        # the spike test paired with the adjacent sizes, which trained on the same batches
+        ranked = [r for r in cohort if out[r["run_id"]]["drop_step"] is not None]
+        ranked.sort(key=lambda r: r["n_params_nonembed"])
+        for k, run in enumerate(ranked):
+            neighbours = ranked[max(k - 1, 0) : k] + ranked[k + 1 : k + 2]
+            if not neighbours:
+                continue
+            f = out[run["run_id"]]
+            f["spike_test"] = "paired"
+            f["no_spike"] = not all(
+                paired_spike(run, nb, f, out[nb["run_id"]]) for nb in neighbours
+            )
+            f["sane"] = bool(f["finite"] and f["beats_cv"] and f["no_spike"] and f["dropless"])
     return out
+
+
+def paired_spike(run: dict, other: dict, f_run: dict, f_other: dict) -> bool:
+    """Whether `run` spikes against `other`, a run of the same batches (rule 4's paired form):
+    the median over SPIKE_WINDOW logs of log(loss_run / loss_other) rises by more than
+    log SPIKE_FACTOR within SPIKE_WINDOW logs, from twice the later drop step on (right after the
+    drops the sizes still part at their own speeds: ladder-3 against ladder-2 moves 2.1x there in
+    results/cpu_scaling, at most 1.5x for any pair after). A batch's difficulty is common to both
+    (batch-8 losses of adjacent sizes correlate at 0.8-0.85 there) and cancels in the ratio, so a
+    hard stretch of batches, which the absolute test reads as a spike of every size, is not one;
+    a slow drift of the ratio (one size learning faster) is not either."""
+    a, b = dict(map(tuple, run["train_curve"])), dict(map(tuple, other["train_curve"]))
+    start = 2 * max(f_run["drop_step"], f_other["drop_step"])
+    steps = sorted(s for s in set(a) & set(b) if s >= start)
+    if len(steps) <= SPIKE_WINDOW:
+        return False
+    ratio = np.log([a[s] for s in steps]) - np.log([b[s] for s in steps])
+    r = smooth(ratio, SPIKE_WINDOW)
+    return bool(np.any(r[SPIKE_WINDOW:] - r[:-SPIKE_WINDOW] > math.log(SPIKE_FACTOR)))
 
 
 def crossed(small: dict, large: dict, f_small: dict, f_large: dict) -> bool:
