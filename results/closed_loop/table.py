@@ -11,7 +11,7 @@ from pathlib import Path
 HERE = Path(__file__).parent
 ROWS = [
     ("synthetic val (22)", "synthetic", "log_replay", "NR-CLS"),
-    ("synthetic val (24), world 2", "synthw2", "log_replay", "NR-CLS"),
+    ("synthetic val (22), world 2", "synthw2", "log_replay", "NR-CLS"),
     ("synthetic all (200), world 2", "synthw2all", "log_replay", "NR-CLS"),
     ("Argoverse 2 fixtures (2)", "av2", "log_replay", "NR-CLS"),
     ("nuScenes fixtures (2)", "nuscenes", "log_replay", "NR-CLS"),
