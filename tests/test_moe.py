@@ -74,6 +74,36 @@ def test_blocked_skips_foreign_experts_and_handles_empty_groups():
     np.testing.assert_array_equal(got[3], 0.0)  # both of token 3's experts live elsewhere
 
 
+def test_grouped_swiglu_equals_the_gathered_weights_form_with_its_gradients():
+    """The loop over blocks with its own backward (in-place accumulation of each block's weight
+    gradient into its expert) against autodiff of one batched matmul over gathered weights, with
+    experts used by several blocks, by one, and by none."""
+    nb, n, d, h, E = 5, 4, 6, 10, 4
+    keys = jax.random.split(jax.random.key(6), 5)
+    rows = jax.random.normal(keys[0], (nb, n, d))
+    w = [
+        jax.random.normal(k, s)
+        for k, s in zip(keys[1:], [(E, d, h), (E, d, h), (E, h, d)], strict=True)
+    ]
+    block_expert = jnp.array([0, 0, 2, 3, 3])  # expert 1 has no block
+
+    def gathered(rows, wg, wu, wd):
+        g, u = (jnp.einsum("bnd,bdh->bnh", rows, m[block_expert]) for m in (wg, wu))
+        return jnp.einsum("bnh,bhd->bnd", jax.nn.silu(g) * u, wd[block_expert])
+
+    def loss(f):
+        return lambda *a: jnp.sum(jnp.sin(f(*a)))
+
+    np.testing.assert_allclose(
+        moe.grouped_swiglu(rows, block_expert, *w), gathered(rows, *w), rtol=1e-5, atol=1e-6
+    )
+    got = jax.grad(loss(lambda r, *m: moe.grouped_swiglu(r, block_expert, *m)), (0, 1, 2, 3))
+    want = jax.grad(loss(gathered), (0, 1, 2, 3))
+    for a, b in zip(got(rows, *w), want(rows, *w), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(got(rows, *w)[1][1]).max()) == 0.0  # the unused expert
+
+
 def test_block_size_follows_the_call():
     assert moe.block_rows(16, 8, 128) == 8  # a decoding step of 8 tokens, top-2
     assert moe.block_rows(8 * 873 * 2, 8, 128) == 128

@@ -211,8 +211,8 @@ def blocked_experts(x, w, experts, weights, *, rows: int, block: int = 128) -> j
     `rows` bounds the assignments that can reach these experts (N k on one device; fewer under
     expert parallelism, where `experts` holds -1 / out-of-range ids for other devices' experts).
     Each expert's sorted group starts at a multiple of the block, so every block belongs to one
-    expert: nb = ceil(rows / block) + E blocks, one batched matmul [nb, block, d] x [nb, d, h] with
-    the weights gathered per block. Rows are moved by gathers (their gradients are scatter-adds)."""
+    expert: nb = ceil(rows / block) + E blocks, each through its expert's SwiGLU (`grouped_swiglu`).
+    Rows are moved by gathers (their gradients are scatter-adds)."""
     N, d = x.shape
     k = experts.shape[1]
     E = w["w_gate"].shape[0]
@@ -235,14 +235,79 @@ def blocked_experts(x, w, experts, weights, *, rows: int, block: int = 128) -> j
     block_expert = jnp.minimum(
         jnp.searchsorted(padded_end, jnp.arange(nb) * block, side="right"), E - 1
     )
-    wg, wu, wd = (w[n][block_expert] for n in ("w_gate", "w_up", "w_down"))
-    h = jax.nn.silu(jnp.einsum("bnd,bdh->bnh", rows_in, wg)) * jnp.einsum(
-        "bnd,bdh->bnh", rows_in, wu
-    )
-    out = jnp.einsum("bnh,bhd->bnd", h, wd).reshape(R, d)
+    out = grouped_swiglu(rows_in, block_expert, w["w_gate"], w["w_up"], w["w_down"]).reshape(R, d)
     out = jnp.concatenate([out, jnp.zeros((1, d), out.dtype)])  # row R: skipped assignments
     picked = out[dest].reshape(N, k, d)
     return jnp.einsum("nkd,nk->nd", picked, weights.astype(out.dtype))
+
+
+@jax.custom_vjp
+def grouped_swiglu(rows, block_expert, w_gate, w_up, w_down) -> jax.Array:
+    """Blocks of rows [nb, n, d], block b through expert block_expert[b]'s SwiGLU: [nb, n, d].
+
+    A loop over the blocks that slices each one's expert weights (`lax.map`), not one batched
+    matmul over weights gathered per block: on XLA:CPU the gather of nb copies of [d, h] costs
+    as much as the matmuls (bench/RESULTS.md). The backward is a loop too, accumulating each
+    block's weight gradients into its expert's slice of [E, ...] in place."""
+    return _grouped_swiglu_fwd(rows, block_expert, w_gate, w_up, w_down)[0]
+
+
+def _expert(w: jax.Array, e: jax.Array) -> jax.Array:
+    return jax.lax.dynamic_index_in_dim(w, e, 0, keepdims=False)
+
+
+def _grouped_swiglu_fwd(rows, block_expert, w_gate, w_up, w_down):
+    def one(args):
+        r, e = args
+        g, u = r @ _expert(w_gate, e), r @ _expert(w_up, e)
+        return (jax.nn.silu(g) * u) @ _expert(w_down, e), g, u
+
+    out, g, u = jax.lax.map(one, (rows, block_expert))
+    return out, (rows, block_expert, w_gate, w_up, w_down, g, u)
+
+
+def _grouped_swiglu_bwd(res, d_out):
+    rows, block_expert, w_gate, w_up, w_down, g, u = res
+
+    def add_at(acc, e, grad):
+        return jax.lax.dynamic_update_index_in_dim(acc, _expert(acc, e) + grad, e, 0)
+
+    def one(acc, args):
+        r, e, gb, ub, dy = args
+        wg, wu, wd = _expert(w_gate, e), _expert(w_up, e), _expert(w_down, e)
+        sig = jax.nn.sigmoid(gb)
+        act = gb * sig  # silu
+        dh = dy @ wd.T
+        dg = dh * ub * sig * (1.0 + gb * (1.0 - sig))
+        du = dh * act
+        dwg, dwu, dwd = acc
+        acc = (
+            add_at(dwg, e, r.T @ dg),
+            add_at(dwu, e, r.T @ du),
+            add_at(dwd, e, (act * ub).T @ dy),
+        )
+        return acc, dg @ wg.T + du @ wu.T
+
+    # Under shard_map the rows vary over more mesh axes (the data axes) than the weights do: the
+    # weights' gradient accumulates per device, then sums over those axes (the transpose of the
+    # weights' implicit broadcast to every data shard, as autodiff's own would be).
+    varying = _varying_axes(rows) | _varying_axes(d_out) | _varying_axes(g)
+    extra = tuple(sorted(varying - _varying_axes(w_gate)))
+    zeros = tuple(jnp.zeros_like(w) for w in (w_gate, w_up, w_down))
+    if extra:
+        zeros = tuple(jax.lax.pcast(z, extra, to="varying") for z in zeros)
+    grads, d_rows = jax.lax.scan(one, zeros, (rows, block_expert, g, u, d_out))
+    if extra:
+        grads = tuple(jax.lax.psum(x, extra) for x in grads)
+    return (d_rows, None, *grads)
+
+
+def _varying_axes(x: jax.Array) -> frozenset:
+    """The manual mesh axes x varies over inside shard_map (empty outside)."""
+    return frozenset(jax.typeof(x).manual_axis_type.varying)
+
+
+grouped_swiglu.defvjp(_grouped_swiglu_fwd, _grouped_swiglu_bwd)
 
 
 def ragged_experts(x, w, experts, weights) -> jax.Array:
