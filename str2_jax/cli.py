@@ -1,5 +1,6 @@
 """What the CLIs share: one `error:` line and exit code 2 for bad input (the traceback too with
-`--verbose`), and for the absl-flag CLIs (train, evaluate, sweep) the flag parsing."""
+`--verbose`), and for the absl-flag CLIs (train, evaluate, sweep) the flag parsing and XLA's
+persistent compilation cache (`machine.compilation_cache`)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import logging as logging_std
 import re
 import sys
 from collections.abc import Callable
+
+from str2_jax.machine import compilation_cache
 
 
 class _DropNotes(logging_std.Filter):
@@ -88,6 +91,7 @@ def run(body: Callable[[], int | None], argv: list[str] | None = None) -> int:
         from str2_jax.data.scenario import ScenarioError
 
         quiet_logs()
+        compilation_cache()
         try:
             result["code"] = body() or 0
         except (ConfigError, ScenarioError, CacheError) as e:  # bad input, found while running

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from str2_jax import cli
+from str2_jax.machine import compilation_cache
 
 AGENTS = ("log_replay", "idm")
 BASELINES = ("log_replay", "idm")
@@ -253,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
             f"--config and --checkpoint go with --planner {' or '.join(LEARNED)}, and only with them",
             a.verbose,
         )
+    compilation_cache()  # a rerun reads its programs back: "compile" is then that read
     try:
         ids, scenes, buckets, scenarios, plans = _scenes(a.cache, a.split, a.limit)
         config = cli.run_config(a.config, overrides) if learned else None

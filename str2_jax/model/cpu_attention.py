@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from str2_jax.machine import cpu_name
+from str2_jax.machine import cache_root, cpu_name
 
 SOURCE = Path(__file__).with_name("cpu_attention.cc")
 FLAGS = (
@@ -74,8 +74,7 @@ def library_path() -> Path:
         (SOURCE.read_text(), " ".join(FLAGS), jaxlib.__version__, platform.machine(), cpu_name())
     )
     digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    root = Path(os.environ.get("STR2_JAX_CACHE", Path.home() / ".cache" / "str2_jax"))
-    return root / "ffi" / f"cpu_attention-{digest}.so"
+    return cache_root() / "ffi" / f"cpu_attention-{digest}.so"
 
 
 def build(verbose: bool = False) -> Path:

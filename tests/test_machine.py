@@ -1,0 +1,57 @@
+"""The CLIs' persistent XLA compilation cache (`machine.compilation_cache`): where it goes, that a
+second run reads what the first compiled, and that it never stops a run."""
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+PROGRAM = """
+import jax, jax.numpy as jnp
+from str2_jax.machine import compilation_cache
+print(compilation_cache())
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # cache even this one
+print(float(jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((3, 3))).sum()))
+"""
+
+
+def run(env_extra: dict) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(env_extra)
+    return subprocess.run(
+        [sys.executable, "-c", PROGRAM], env=env, cwd=ROOT, capture_output=True, text=True,
+        timeout=120,
+    )  # fmt: skip
+
+
+def test_the_cache_goes_under_str2_jax_cache_and_a_second_run_reads_it(tmp_path):
+    first = run({"STR2_JAX_CACHE": str(tmp_path)})
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.splitlines()[0] == str(tmp_path / "xla")
+    assert abs(float(first.stdout.splitlines()[1]) - 27 * math.sin(1.0)) < 1e-4
+    entries = sorted(p.name for p in (tmp_path / "xla").iterdir())
+    assert entries  # the program was written
+    again = run({"STR2_JAX_CACHE": str(tmp_path)})
+    assert again.returncode == 0 and again.stdout == first.stdout
+    assert sorted(p.name for p in (tmp_path / "xla").iterdir()) == entries  # read, not rewritten
+
+
+def test_jax_s_own_variable_wins_and_the_cache_can_be_turned_off(tmp_path):
+    own = run({"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "own"), "STR2_JAX_CACHE": str(tmp_path)})
+    assert own.returncode == 0 and own.stdout.splitlines()[0] == str(tmp_path / "own")
+    off = run({"STR2_JAX_XLA_CACHE": "0", "STR2_JAX_CACHE": str(tmp_path / "off")})
+    assert off.returncode == 0 and off.stdout.splitlines()[0] == "None"
+    assert not (tmp_path / "off").exists()
+
+
+def test_an_unwritable_folder_is_one_warning_and_the_run_goes_on(tmp_path):
+    (tmp_path / "xla").write_text("a file where the folder should be")
+    done = run({"STR2_JAX_CACHE": str(tmp_path)})
+    assert done.returncode == 0, done.stderr
+    line, value = done.stdout.splitlines()
+    assert line == "None" and abs(float(value) - 27 * math.sin(1.0)) < 1e-4  # it still computed
+    warning = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warning) == 1 and "compiling without XLA's persistent cache" in warning[0]
