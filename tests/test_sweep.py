@@ -86,30 +86,19 @@ def test_micro_sweep_resumes(tmp_path):
     assert all(r["status"] == "ok" for r in rows)
     assert (tmp_path / "sw" / "runs" / "ladder-0_d16_s0" / "metrics.jsonl").stat().st_mtime == stamp
 
-    slurm = subprocess.run(
-        [*cmd, "--backend", "slurm"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120
-    )
+    def sweep_cli(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [*cmd, *args], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120
+        )
+
+    slurm = sweep_cli("--backend", "slurm")
     assert slurm.returncode == 0 and "nothing pending" in slurm.stdout, slurm.stderr
-    pending = subprocess.run(
-        [*cmd, "--backend", "slurm", "--retry_failed", "--config.data_sizes=(16, 24, 32)"],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=ROOT,
-        timeout=120,
-    )
+    pending = sweep_cli("--backend", "slurm", "--retry_failed", "--config.data_sizes=(16, 24, 32)")
     assert pending.returncode == 0, pending.stderr
     script = (tmp_path / "sw" / "sweep.sbatch").read_text()
     assert "#SBATCH --array=0-0" in script and "ladder-0_d32_s0" in script and "--only" in script
     # a raised budget neither skips the finished points as done nor resumes their folders
-    raised = subprocess.run(
-        [*cmd, "--backend", "print", "--config.min_steps=5", "--config.max_steps=6"],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=ROOT,
-        timeout=120,
-    )
+    raised = sweep_cli("--backend", "print", "--config.min_steps=5", "--config.max_steps=6")
     assert raised.returncode != 0 and not raised.stdout
     assert "runs/ladder-0_d16_s0: steps was 2, the sweep now asks 5" in raised.stderr
     assert "2 point(s) differ" in raised.stderr and "new `directory`" in raised.stderr

@@ -66,3 +66,4 @@ W2=cache/synthetic-w2-n200-s0
 run synthw2all $W2 all log_replay log_replay --no-baselines
 run synthw2 $W2 val log_replay constant_velocity --no-baselines
 run synthw2 $W2 val log_replay pdm_closed
+run synthw2 $W2 val log_replay str2 --no-baselines "${MODEL[@]}"
