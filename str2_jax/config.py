@@ -375,7 +375,13 @@ def ensure_data(config: ml_collections.ConfigDict) -> str:
             print(f"building the synthetic cache {directory} ...", file=sys.stderr)
         else:  # a synthetic cache this function built, by older code: rebuilt, as it is derived
             built = json.loads(manifest.read_text()).get("settings", {})
-            stale = built.get("source") == "synthetic" and built != settings.identity()
+            now = settings.identity()
+            asked = [k for k in dataclasses.asdict(settings) if k in now]  # the settings proper
+            stale = (
+                built.get("source") == "synthetic"
+                and built != now
+                and all(built.get(k) == now[k] for k in asked)  # only the code's versions differ
+            )
             if stale:
                 print(
                     f"{directory}: built by another version of the synthetic world or cache "

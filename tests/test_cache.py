@@ -130,6 +130,12 @@ def test_a_cache_of_an_older_synthetic_world_is_refused_and_the_default_one_rebu
     err = capsys.readouterr().err
     assert "built by another version of the synthetic world" in err and "world 1" in err, err
     assert files(out) == fresh
+    # other settings (not only other code) at that path are the user's: refused, not replaced
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["settings"]["val_fraction"] = 0.5
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(SystemExit, match="other settings; pass --overwrite"):
+        cfg.ensure_data(c)
 
 
 def files(directory: Path) -> dict[str, bytes]:
