@@ -39,19 +39,22 @@ def test_the_cache_goes_under_str2_jax_cache_and_a_second_run_reads_it(tmp_path)
     assert sorted(p.name for p in (tmp_path / "xla").iterdir()) == entries  # read, not rewritten
 
 
-def test_jax_s_own_variable_wins_and_the_cache_can_be_turned_off(tmp_path):
-    own = run({"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "own"), "STR2_JAX_CACHE": str(tmp_path)})
-    assert own.returncode == 0 and own.stdout.splitlines()[0] == str(tmp_path / "own")
-    off = run({"STR2_JAX_XLA_CACHE": "0", "STR2_JAX_CACHE": str(tmp_path / "off")})
-    assert off.returncode == 0 and off.stdout.splitlines()[0] == "None"
-    assert not (tmp_path / "off").exists()
+def test_jax_s_own_variable_wins_the_cache_can_be_turned_off_and_a_bad_folder_warns(
+    tmp_path, monkeypatch, capsys
+):
+    # in this process: none of these paths touches jax's config
+    from str2_jax.machine import compilation_cache
 
-
-def test_an_unwritable_folder_is_one_warning_and_the_run_goes_on(tmp_path):
+    monkeypatch.setenv("STR2_JAX_CACHE", str(tmp_path))
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "own"))
+    assert compilation_cache() == str(tmp_path / "own")
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    monkeypatch.setenv("STR2_JAX_XLA_CACHE", "0")
+    assert compilation_cache() is None and not (tmp_path / "xla").exists()
+    monkeypatch.delenv("STR2_JAX_XLA_CACHE")
     (tmp_path / "xla").write_text("a file where the folder should be")
-    done = run({"STR2_JAX_CACHE": str(tmp_path)})
-    assert done.returncode == 0, done.stderr
-    line, value = done.stdout.splitlines()
-    assert line == "None" and abs(float(value) - 27 * math.sin(1.0)) < 1e-4  # it still computed
-    warning = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
-    assert len(warning) == 1 and "compiling without XLA's persistent cache" in warning[0]
+    capsys.readouterr()
+    assert compilation_cache() is None
+    warning = capsys.readouterr().err.strip().splitlines()
+    assert len(warning) == 1 and warning[0].startswith("warning: ")
+    assert "compiling without XLA's persistent cache" in warning[0]

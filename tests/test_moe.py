@@ -79,11 +79,11 @@ def test_grouped_swiglu_equals_the_gathered_weights_form_with_its_gradients():
     gradient into its expert) against autodiff of one batched matmul over gathered weights, with
     experts used by several blocks, by one, and by none."""
     nb, n, d, h, E = 5, 4, 6, 10, 4
-    keys = jax.random.split(jax.random.key(6), 5)
+    keys = jax.random.split(jax.random.key(6), 4)
     rows = jax.random.normal(keys[0], (nb, n, d))
     w = [
         jax.random.normal(k, s)
-        for k, s in zip(keys[1:], [(E, d, h), (E, d, h), (E, h, d)], strict=True)
+        for k, s in zip(keys[1:4], [(E, d, h), (E, d, h), (E, h, d)], strict=True)
     ]
     block_expert = jnp.array([0, 0, 2, 3, 3])  # expert 1 has no block
 

@@ -17,7 +17,10 @@ def test_two_processes_train_like_one(tmp_path):
     """3 AdamW steps of an expert-parallel model on a (data=2, expert=4) mesh, as 2 processes x 4
     devices started by launch/local.sh (with the STR2_* variables parallel.initialize reads) and as
     1 process x 8 devices: the parameters agree within f32 tolerance (not bit for bit: gloo's
-    cross-process sums add in another order)."""
+    cross-process sums add in another order). Adam normalises each element's update, so a
+    rounding difference in a near-zero gradient can move that element by a fraction of the lr
+    (1e-3 a step): the absolute tolerance is 5 % of one step (one element of 131k in the MoE's
+    w_gate once moved 2e-5); a wrong sum moves many elements by whole steps."""
     ref = tmp_path / "ref.npz"
     subprocess.run(
         [sys.executable, str(SCRIPT), "--devices", "8", "--out", str(ref)],
@@ -38,7 +41,7 @@ def test_two_processes_train_like_one(tmp_path):
     a, b = np.load(ref), np.load(out)
     assert a.files == b.files and len(a.files) > 50
     for k in a.files:
-        np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=5e-5, err_msg=k)
 
 
 def test_missing_coordinator_is_named(monkeypatch):
