@@ -269,8 +269,10 @@ def _grouped_swiglu_fwd(rows, block_expert, w_gate, w_up, w_down):
 def _grouped_swiglu_bwd(res, d_out):
     rows, block_expert, w_gate, w_up, w_down, g, u = res
 
-    def add_at(acc, e, grad):
-        return jax.lax.dynamic_update_index_in_dim(acc, _expert(acc, e) + grad, e, 0)
+    def add_at(acc, e, grad):  # in f32 (bf16 weights too): a block's share, then the next's
+        return jax.lax.dynamic_update_index_in_dim(
+            acc, _expert(acc, e) + grad.astype(acc.dtype), e, 0
+        )
 
     def one(acc, args):
         r, e, gb, ub, dy = args
@@ -293,13 +295,18 @@ def _grouped_swiglu_bwd(res, d_out):
     # weights' implicit broadcast to every data shard, as autodiff's own would be).
     varying = _varying_axes(rows) | _varying_axes(d_out) | _varying_axes(g)
     extra = tuple(sorted(varying - _varying_axes(w_gate)))
-    zeros = tuple(jnp.zeros_like(w) for w in (w_gate, w_up, w_down))
+    weights = (w_gate, w_up, w_down)
+    zeros = tuple(jnp.zeros_like(w, jnp.promote_types(w.dtype, jnp.float32)) for w in weights)
     if extra:
         zeros = tuple(jax.lax.pcast(z, extra, to="varying") for z in zeros)
     grads, d_rows = jax.lax.scan(one, zeros, (rows, block_expert, g, u, d_out))
     if extra:
         grads = tuple(jax.lax.psum(x, extra) for x in grads)
-    return (d_rows, None, *grads)
+    return (
+        d_rows.astype(rows.dtype),
+        None,
+        *(x.astype(w.dtype) for x, w in zip(grads, weights, strict=True)),
+    )
 
 
 def _varying_axes(x: jax.Array) -> frozenset:
