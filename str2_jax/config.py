@@ -377,11 +377,8 @@ def ensure_data(config: ml_collections.ConfigDict) -> str:
             built = json.loads(manifest.read_text()).get("settings", {})
             now = settings.identity()
             asked = [k for k in dataclasses.asdict(settings) if k in now]  # the settings proper
-            stale = (
-                built.get("source") == "synthetic"
-                and built != now
-                and all(built.get(k) == now[k] for k in asked)  # only the code's versions differ
-            )
+            # the same settings (the source among them): only the code's versions differ
+            stale = built != now and all(built.get(k) == now[k] for k in asked)
             if stale:
                 print(
                     f"{directory}: built by another version of the synthetic world or cache "

@@ -92,12 +92,17 @@ def point_flags(rec: dict[str, Any]) -> dict[str, Any]:
     beats_cv = rec.get("val_ade") is not None and rec["val_ade"] < rec["val_cv_ade"]
     dropless = rec.get("dropped_fraction", 0.0) <= MAX_DROPPED
     out.update(finite=finite, beats_cv=bool(beats_cv), no_spike=not spike, dropless=dropless)
-    out["sane"] = bool(finite and beats_cv and not spike and dropless)
+    out["sane"] = sane(out)
     epochs = rec.get("epochs")
     out["fresh"] = bool(epochs is not None and epochs <= 1.0)
     val = rec.get("val_curve") or []
     out["early_stopped"] = bool(len(val) > 1 and int(np.argmin([v[1] for v in val])) < len(val) - 1)
     return out
+
+
+def sane(flags: dict[str, Any]) -> bool:
+    """Rule 4 from its parts."""
+    return bool(flags["finite"] and flags["beats_cv"] and flags["no_spike"] and flags["dropless"])
 
 
 def gamma_from_branches(runs: list[dict[str, Any]]) -> float | None:
@@ -159,7 +164,7 @@ def sweep_flags(runs: list[dict[str, Any]], gamma: float | None = None) -> dict[
             f["no_spike"] = not all(
                 paired_spike(run, nb, f, out[nb["run_id"]]) for nb in neighbours
             )
-            f["sane"] = bool(f["finite"] and f["beats_cv"] and f["no_spike"] and f["dropless"])
+            f["sane"] = sane(f)
     return out
 
 
@@ -172,14 +177,18 @@ def paired_spike(run: dict, other: dict, f_run: dict, f_other: dict) -> bool:
     (batch-8 losses of adjacent sizes correlate at 0.8-0.85 there) and cancels in the ratio, so a
     hard stretch of batches, which the absolute test reads as a spike of every size, is not one;
     a slow drift of the ratio (one size learning faster) is not either."""
-    a, b = dict(map(tuple, run["train_curve"])), dict(map(tuple, other["train_curve"]))
-    start = 2 * max(f_run["drop_step"], f_other["drop_step"])
-    steps = sorted(s for s in set(a) & set(b) if s >= start)
-    if len(steps) <= SPIKE_WINDOW:
+    ratio = log_ratio(run, other, 2 * max(f_run["drop_step"], f_other["drop_step"]))
+    if len(ratio) <= SPIKE_WINDOW:
         return False
-    ratio = np.log([a[s] for s in steps]) - np.log([b[s] for s in steps])
     r = smooth(ratio, SPIKE_WINDOW)
     return bool(np.any(r[SPIKE_WINDOW:] - r[:-SPIKE_WINDOW] > math.log(SPIKE_FACTOR)))
+
+
+def log_ratio(run: dict, other: dict, start: int) -> np.ndarray:
+    """log(loss_run / loss_other) of two training curves at their common logged steps >= start."""
+    a, b = dict(map(tuple, run["train_curve"])), dict(map(tuple, other["train_curve"]))
+    steps = sorted(s for s in set(a) & set(b) if s >= start)
+    return np.log([a[s] for s in steps]) - np.log([b[s] for s in steps])
 
 
 def crossed(small: dict, large: dict, f_small: dict, f_large: dict) -> bool:
@@ -189,12 +198,9 @@ def crossed(small: dict, large: dict, f_small: dict, f_large: dict) -> bool:
     curves that are merely close do not cross)."""
     if f_small["drop_step"] is None or f_large["drop_step"] is None:
         return False  # rule 1 already rejects them
-    a, b = dict(map(tuple, small["train_curve"])), dict(map(tuple, large["train_curve"]))
-    start = max(f_small["drop_step"], f_large["drop_step"])
-    steps = sorted(s for s in set(a) & set(b) if s >= start)
-    if len(steps) < 3 * SMOOTH:
+    diff = log_ratio(small, large, max(f_small["drop_step"], f_large["drop_step"]))
+    if len(diff) < 3 * SMOOTH:
         return False
-    diff = np.log([a[s] for s in steps]) - np.log([b[s] for s in steps])
     third = len(diff) // 3
 
     def t(part: np.ndarray) -> float:

@@ -179,6 +179,11 @@ def warmup_steps(sweep: ml_collections.ConfigDict, steps: int) -> int:
     return min(int(sweep.warmup_cap), round(float(sweep.warmup_fraction) * steps))
 
 
+def run_dir(sweep: ml_collections.ConfigDict, p: Point) -> Path:
+    """A point's run folder (its train CLI's --workdir)."""
+    return Path(sweep.directory) / "runs" / p.run_id
+
+
 # overrides that do not change what a run computes (so a resumed run may differ in them)
 BOOKKEEPING_KEYS = ("eval.every", "checkpoint.every", "log.progress", "checkpoint.branch_steps")
 
@@ -208,7 +213,7 @@ def run_overrides(sweep: ml_collections.ConfigDict, p: Point) -> dict[str, Any]:
 
 
 def train_command(sweep: ml_collections.ConfigDict, p: Point) -> list[str]:
-    workdir = Path(sweep.directory) / "runs" / p.run_id
+    workdir = run_dir(sweep, p)
     return [
         sys.executable,
         "-m",
@@ -226,7 +231,7 @@ def changed_setting(sweep: ml_collections.ConfigDict, p: Point) -> str | None:
     now: the first override whose value differs from the run's saved config.json, e.g. a raised
     budget (`steps`) or another lr rule. None when they agree, or the point has not started.
     Resuming it, or skipping it as finished, would mix two schedules or report the old one."""
-    saved = Path(sweep.directory) / "runs" / p.run_id / "config.json"
+    saved = run_dir(sweep, p) / "config.json"
     if not saved.exists():
         return None
     before = json.loads(saved.read_text())
@@ -438,7 +443,7 @@ def run_local(sweep, todo: list[Point], parallel: int) -> int:
         while ready and free:
             p, slot = ready.pop(0), free.pop(0)
             queue.remove(p)
-            workdir = Path(sweep.directory) / "runs" / p.run_id
+            workdir = run_dir(sweep, p)
             workdir.mkdir(parents=True, exist_ok=True)
             err = (workdir / "stderr.log").open("w")
             env = dict(os.environ, OMP_NUM_THREADS=str(len(share[slot])))
@@ -459,7 +464,7 @@ def run_local(sweep, todo: list[Point], parallel: int) -> int:
             running.remove(item)
             free.append(slot)
             err.close()
-            stderr = (Path(sweep.directory) / "runs" / p.run_id / "stderr.log").read_text()
+            stderr = (run_dir(sweep, p) / "stderr.log").read_text()
             rec = collect(sweep, p, proc.returncode, stderr)
             append_result(results, rec)
             failed += rec["status"] != "ok"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import defaultdict
 from collections.abc import Sequence
 
 import numpy as np
@@ -43,7 +44,7 @@ def behaviour_report(
     99th percentile and maximum over every vehicle and cyclist track of `kinematics`.
     """
     cv, brake, turn, change, still = [], [], [], [], []
-    kin = {"yaw_rate": [], "lateral_accel": [], "slip": []}
+    kin = defaultdict(list)  # kinematics' keys -> per-scenario arrays
     for start in range(0, num, 32):
         seeds = [scenario_seed(base_seed, k) for k in range(start, min(num, start + 32))]
         from str2_jax.data.sources.synthetic import simulate_batch
