@@ -360,8 +360,9 @@ DEVIATIONS = [
     "lane polygons from the Scenario's boundaries, or baselines buffered by 1.75 m",
     "progress along the Scenario's route centreline on route lanes (nuPlan: the expert's roadblocks)",
     "the centre's lane: nuPlan's candidate rule without its 5 m connector stickiness and clean-up",
-    "IDM leaders: box centres within half-widths of the lane path (nuPlan: polygons touching the corridor)",
-    "IDM agent paths fixed at the start through the straightest successors; a light not green stops them",
+    "IDM agents: a path's last baseline state kept (the devkit's create_path_from_se2 drops it)",
+    "IDM agents: buffered paths' joins as discs (shapely: outer fillets; they differ within W/2 of an end)",
+    "IDM agents: a connector's stop lines are the STOP_LINE polygons meeting it or a lane entering it",
     "PDM-Closed on the route centreline, with the IDM leader rule and the devkit's tracker fit",
     "initial ego: logged speed along the heading, central-difference acceleration, steering angle 0",
 ]

@@ -10,7 +10,7 @@ import pytest
 from scipy.signal import savgol_filter
 
 from str2_jax.data.scenario import AgentType, TrafficLight
-from str2_jax.sim import dynamics, metrics, planners, world
+from str2_jax.sim import dynamics, metrics, planners, reference, world
 from str2_jax.sim.scene import scene_arrays
 from tests.helpers.sim_world import history, road, synthetic_cache, to_device
 
@@ -262,12 +262,14 @@ def run(scenario, planner=planners.log_replay, reactive=True, sequential=True, s
 
 def test_an_idm_follower_settles_at_the_equilibrium_gap():
     v = 5.0
-    # the lane limit (the IDM target) far above v: the equilibrium gap is s0 + v T
+    # the lane limit (the IDM target) far above v: the equilibrium gap is s0 + v T, measured as nuPlan
+    # does from the follower's projected footprint, which reaches v T beyond its box: so the boxes
+    # settle s0 + 2 v T apart
     behind = dict(x=-12.0 + v * np.arange(201) * 0.1, vx=v, type=AgentType.VEHICLE)
     _scene, out = run(road(ego_speed=v, others=[behind], speed_limit=1000.0))
     ego_x = out.ego.centre()[:, 0]
     gap = ego_x - out.agents.xy[:, 0, 0] - dynamics.EGO_LENGTH / 2 - 4.5 / 2
-    assert gap[-1] == pytest.approx(1.0 + v * 1.5, abs=0.15)
+    assert gap[-1] == pytest.approx(1.0 + 2 * v * 1.5, abs=0.2)
 
 
 def test_a_braking_leader_causes_no_collision():
@@ -282,7 +284,9 @@ def test_a_braking_leader_causes_no_collision():
     _scene, out = run(scenario)
     ego_x = out.ego.centre()[:, 0]
     gap = ego_x - out.agents.xy[:, 0, 0] - dynamics.EGO_LENGTH / 2 - 4.5 / 2
-    assert gap.min() > 0.5 and out.agents.velocity[-1, 0, 0] == pytest.approx(0.0, abs=0.05)
+    # nuPlan measures the gap from the follower's footprint (v T ahead of its box), which shrinks
+    # as it slows: it creeps up on the stopped ego, still at 0.2 m/s 12 s after the ego stopped
+    assert gap.min() > 0.5 and out.agents.velocity[-1, 0, 0] == pytest.approx(0.0, abs=0.25)
 
 
 def test_idm_agents_stop_at_red_and_go_on_green():
@@ -296,6 +300,27 @@ def test_idm_agents_stop_at_red_and_go_on_green():
     assert out.agents.valid[red, 0].all()
     assert ax[red].max() < 100.0 - 4.5 / 2
     assert ax[~red & out.agents.valid[:, 0]].max() > 110.0  # then gone, 100 m from the ego
+
+
+@pytest.mark.parametrize("stop_line", [True, False])
+def test_a_light_turning_red_on_an_agents_route_stops_it_at_the_stop_line(stop_line):
+    # the agent 30 m before the connector: its route takes the connector at once (20 m + its
+    # target 10 m/s x 1.5 s ahead), on green; the light turns red 0.5 s later. nuPlan's agents then stop for the
+    # connector's stop line; a connector without one (AV2's maps have none) they drive through
+    t = np.arange(201) * 0.1
+    lights = np.where(t < 2.5, TrafficLight.GREEN, TrafficLight.RED)
+    agent = dict(x=58.0 + 6 * t, vx=6.0, type=AgentType.VEHICLE)  # 9 m to stop at b = 2 m/s^2
+    scenario = road(ego_speed=5.0, others=[agent], lights=lights, length=300.0, stop_line=stop_line)
+    with jax.enable_x64(True):
+        _scene, out = run(scenario)
+    ax, v = out.agents.xy[:, 0, 0], out.agents.velocity[:, 0]
+    if stop_line:  # it creeps up to it (the footprint's gap shrinks with the speed)
+        assert ax.max() + 4.5 / 2 < 99.0 and np.hypot(*v[-1]) < 0.5
+    else:
+        assert ax.max() > 110.0
+    history = reference.rollout(scenario, "log_replay", reactive=True)
+    n = min(len(ax), len(history["agent_xy"]))
+    np.testing.assert_allclose(ax[:n], history["agent_xy"][:n, 0, 0], atol=1e-9)
 
 
 def test_sequential_and_parallel_agents_agree_on_a_free_road_and_differ_in_a_queue():

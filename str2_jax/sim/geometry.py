@@ -6,6 +6,8 @@ Shapes are per scene unless batched by vmap. Polygons are flat edge lists (start
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -118,3 +120,163 @@ def interpolate_path(path: jax.Array, path_s: jax.Array, valid: jax.Array, s: ja
     p0, p1 = path[k, :2], path[jnp.minimum(k + 1, n - 1), :2]
     xy = p0 + w[..., None] * (p1 - p0)
     return jnp.concatenate([xy, path[k, 2:3]], axis=-1)
+
+
+# ---------------------------------------------------------------------- shapes: quads and capsules
+# nuPlan's IDM agents measure gaps between shapely polygons: boxes, stop-line polygons, and
+# paths buffered with flat caps and round joins. A buffered path is exactly the union of a
+# rectangle for its first and its last segment (the flat caps) and a capsule (a segment swept by
+# a disc) for each segment between them (the round joins); a shape here is such a union of
+# convex quads and capsules, and every distance is the minimum over its pairs of pieces.
+
+
+class Shape(NamedTuple):
+    """A union of convex quads and capsules (shapes batch over leading axes).
+
+    quads [..., NQ, 4, 2] m (corners in either winding), quad_valid [..., NQ] bool;
+    caps: segments cap_a, cap_b [..., NC, 2] m swept by discs of radius cap_r [..., NC] m,
+    cap_valid [..., NC] bool (a zero-length segment is a disc)."""
+
+    quads: jax.Array
+    quad_valid: jax.Array
+    cap_a: jax.Array
+    cap_b: jax.Array
+    cap_r: jax.Array
+    cap_valid: jax.Array
+
+
+def _cross(u: jax.Array, v: jax.Array) -> jax.Array:
+    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+
+def point_segment_distance(p: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """Distance [...] from points p to segments a -> b (all [..., 2], broadcast)."""
+    ab, ap = b - a, p - a
+    t = jnp.clip(jnp.sum(ap * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
+    return jnp.linalg.norm(ap - t[..., None] * ab, axis=-1)
+
+
+def segment_segment_distance(a, b, c, d) -> jax.Array:
+    """Distance [...] between segments a -> b and c -> d ([..., 2], broadcast): 0 where they cross
+    strictly, else the nearest endpoint-to-segment distance (0 where they touch or overlap)."""
+    ends = jnp.minimum(
+        jnp.minimum(point_segment_distance(a, c, d), point_segment_distance(b, c, d)),
+        jnp.minimum(point_segment_distance(c, a, b), point_segment_distance(d, a, b)),
+    )
+    o1, o2 = _cross(b - a, c - a), _cross(b - a, d - a)
+    o3, o4 = _cross(d - c, a - c), _cross(d - c, b - c)
+    crossing = (o1 * o2 < 0) & (o3 * o4 < 0)
+    return jnp.where(crossing, 0.0, ends)
+
+
+def _inside_quad(p: jax.Array, quad: jax.Array) -> jax.Array:
+    """Whether points p [..., 2] lie in convex quads [..., 4, 2] (either winding; edges count)."""
+    c = _cross(jnp.roll(quad, -1, axis=-2) - quad, p[..., None, :] - quad)  # [..., 4]
+    return jnp.all(c >= 0, -1) | jnp.all(c <= 0, -1)
+
+
+def segment_quad_distance(a: jax.Array, b: jax.Array, quad: jax.Array) -> jax.Array:
+    """Distance [...] between segments a -> b [..., 2] and convex quads [..., 4, 2]."""
+    nxt = jnp.roll(quad, -1, axis=-2)
+    edges = segment_segment_distance(a[..., None, :], b[..., None, :], quad, nxt).min(-1)
+    return jnp.where(_inside_quad(a, quad) | _inside_quad(b, quad), 0.0, edges)
+
+
+def quad_quad_distance(p: jax.Array, q: jax.Array) -> jax.Array:
+    """Distance [...] between convex quads p, q [..., 4, 2] (0 where they intersect)."""
+    p, q = jnp.broadcast_arrays(p, q)
+    touching = boxes_overlap(p, q)
+    pn, qn = jnp.roll(p, -1, axis=-2), jnp.roll(q, -1, axis=-2)
+    d = segment_segment_distance(
+        p[..., :, None, :], pn[..., :, None, :], q[..., None, :, :], qn[..., None, :, :]
+    )
+    return jnp.where(touching, 0.0, d.min((-1, -2)))
+
+
+def shape_distance(s: Shape, t: Shape) -> jax.Array:
+    """Distance [...] between two shapes (shapely's `distance` of their unions; inf if either is
+    empty), over the pairs of their pieces."""
+    inf = jnp.inf
+    qq = quad_quad_distance(s.quads[..., :, None, :, :], t.quads[..., None, :, :, :])
+    qq = jnp.where(s.quad_valid[..., :, None] & t.quad_valid[..., None, :], qq, inf)
+    qc = (
+        segment_quad_distance(
+            t.cap_a[..., None, :, :], t.cap_b[..., None, :, :], s.quads[..., :, None, :, :]
+        )
+        - t.cap_r[..., None, :]
+    )
+    qc = jnp.where(s.quad_valid[..., :, None] & t.cap_valid[..., None, :], qc, inf)
+    cq = (
+        segment_quad_distance(
+            s.cap_a[..., :, None, :], s.cap_b[..., :, None, :], t.quads[..., None, :, :, :]
+        )
+        - s.cap_r[..., :, None]
+    )
+    cq = jnp.where(s.cap_valid[..., :, None] & t.quad_valid[..., None, :], cq, inf)
+    cc = segment_segment_distance(
+        s.cap_a[..., :, None, :], s.cap_b[..., :, None, :], t.cap_a[..., None, :, :],
+        t.cap_b[..., None, :, :],
+    ) - s.cap_r[..., :, None] - t.cap_r[..., None, :]  # fmt: skip
+    cc = jnp.where(s.cap_valid[..., :, None] & t.cap_valid[..., None, :], cc, inf)
+    best = jnp.minimum(
+        jnp.minimum(qq.min((-1, -2), initial=inf), qc.min((-1, -2), initial=inf)),
+        jnp.minimum(cq.min((-1, -2), initial=inf), cc.min((-1, -2), initial=inf)),
+    )
+    return jnp.maximum(best, 0.0)
+
+
+def box_shape(corners: jax.Array, valid: jax.Array, caps: int = 0) -> Shape:
+    """Boxes [..., 4, 2] (valid [...]) as shapes of one quad and `caps` empty capsule slots."""
+    empty = empty_shape(corners.shape[:-2], 0, caps, corners.dtype)
+    return empty._replace(quads=corners[..., None, :, :], quad_valid=valid[..., None])
+
+
+def buffered_polyline(points: jax.Array, n: jax.Array, half_width: jax.Array) -> Shape:
+    """A polyline [N, 2] (its first n points) buffered by half_width with flat caps and round joins
+    (shapely's `buffer(w, cap_style=flat)`): a rectangle for the first and the last segment, a
+    capsule for each one between them, and a disc at the second point when there are exactly two
+    segments (their join). Empty for fewer than 2 points. Quads [2], caps [N - 1]."""
+    a, b = points[:-1], points[1:]
+    k = jnp.arange(a.shape[0])
+    segs = n - 1
+    u = b - a
+    length = jnp.linalg.norm(u, axis=-1)
+    nrm = jnp.stack([-u[:, 1], u[:, 0]], -1) / jnp.maximum(length, 1e-300)[:, None] * half_width
+    rect = jnp.stack([a + nrm, b + nrm, b - nrm, a - nrm], axis=-2)  # [N - 1, 4, 2]
+    last = jnp.maximum(segs - 1, 0)
+    quads = jnp.stack([rect[0], rect[last]])
+    quad_valid = jnp.stack([(segs >= 1) & (length[0] > 0), (segs >= 2) & (length[last] > 0)])
+    inner = (k >= 1) & (k < segs - 1)
+    join = (k == 0) & (segs == 2)  # the disc at point 1: a zero-length capsule there
+    cap_a = jnp.where(join[:, None], b, a)
+    return Shape(
+        quads,
+        quad_valid,
+        cap_a,
+        b,
+        jnp.broadcast_to(half_width, k.shape).astype(points.dtype),
+        inner | join,
+    )
+
+
+def union(*shapes: Shape) -> Shape:
+    """The union of shapes with the same leading axes (their pieces concatenated)."""
+    axes = Shape(quads=-3, quad_valid=-1, cap_a=-2, cap_b=-2, cap_r=-1, cap_valid=-1)
+    return Shape(
+        *(
+            jnp.concatenate([getattr(s, f) for s in shapes], axis=getattr(axes, f))
+            for f in Shape._fields
+        )
+    )
+
+
+def empty_shape(lead: tuple[int, ...], quads: int, caps: int, dtype) -> Shape:
+    """A shape [*lead] of `quads` and `caps` empty piece slots."""
+    return Shape(
+        jnp.zeros((*lead, quads, 4, 2), dtype),
+        jnp.zeros((*lead, quads), bool),
+        jnp.zeros((*lead, caps, 2), dtype),
+        jnp.zeros((*lead, caps, 2), dtype),
+        jnp.zeros((*lead, caps), dtype),
+        jnp.zeros((*lead, caps), bool),
+    )

@@ -1,16 +1,12 @@
 """IDM: the intelligent driver model of nuPlan's reactive agents and of the centreline planners.
 
 `idm_acceleration` is nuPlan's `IDMPolicy` (exponent 4; PDM's proposals use 10) and `idm_step` its
-forward-Euler solve over one tick. `agents_step` moves every IDM agent of a scene one tick along its
-precomputed lane path (`scene.path`), either one after another (`sequential=True`: nuPlan's order,
-each agent seeing the agents before it already moved) or all at once from the previous tick (the
-parallel option).
+forward-Euler solve over one tick; nuPlan's reactive agents built on them are `agents.py`.
 
-The leader of an agent is the nearest thing ahead on its path: another agent or the ego whose box
-centre lies within half their widths of the path, a controlled lane whose light is not green (a stop
-at its start), or the end of the path. This is the textbook IDM on lane paths; nuPlan's own search
-(the nearest polygon to the agent's forward-extended footprint among those touching its path
-corridor) differs in its geometry, and the README lists the difference.
+`leader_on_path` is the centreline planners' leader rule (nuPlan's IDMPlanner and PDM-Closed's
+proposals): the nearest thing ahead on a path, another road user whose box centre lies within half
+their widths of the path, a controlled lane whose light is not green (a stop at its start), or the
+end of the path.
 """
 
 from __future__ import annotations
@@ -20,9 +16,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from str2_jax.data.scenario import AgentType, TrafficLight
+from str2_jax.data.scenario import TrafficLight
 from str2_jax.sim import geometry
-from str2_jax.sim.scene import NO_LIGHT, START, Scene
+from str2_jax.sim.scene import NO_LIGHT
 
 
 class IDMParams(NamedTuple):
@@ -35,7 +31,6 @@ class IDMParams(NamedTuple):
 
 
 AGENT_IDM = IDMParams()  # idm_agents_observation.yaml
-AGENT_RADIUS = 100.0  # m: agents farther from the ego leave the simulation for good
 
 
 def idm_acceleration(v, v_target, gap, v_lead, p: IDMParams):
@@ -102,117 +97,3 @@ def leader_on_path(
     gap = jnp.minimum(jnp.minimum(gaps[k], stop_gap), end_gap)
     v = jnp.where(gaps[k] <= jnp.minimum(stop_gap, end_gap), v_lead, 0.0)
     return gap, v
-
-
-class AgentsState(NamedTuple):
-    """The IDM agents of one scene. [A] each."""
-
-    progress: jax.Array  # m along the agent's path
-    velocity: jax.Array  # m/s
-    active: jax.Array  # bool: an IDM agent still in the simulation
-
-
-def init_agents(scene: Scene, t: jax.Array) -> AgentsState:
-    """IDM agents at log step t (the first simulated step): the vehicles valid then with a lane path,
-    at the start of their path (their snapped position) with their logged speed."""
-    vel = scene.agent_vel[:, t]
-    active = (
-        scene.path_valid[:, 0] & scene.agent_valid[:, t] & (scene.agent_type == AgentType.VEHICLE)
-    )
-    return AgentsState(
-        progress=jnp.zeros(active.shape, vel.dtype),
-        velocity=jnp.where(active, jnp.linalg.norm(vel, axis=-1), 0.0),
-        active=active,
-    )
-
-
-def agent_poses(scene: Scene, state: AgentsState) -> jax.Array:
-    """Box poses [A, 3] of the IDM agents on their paths."""
-    return jax.vmap(geometry.interpolate_path)(
-        scene.path, scene.path_s, scene.path_valid, state.progress
-    )
-
-
-def agents_step(
-    scene: Scene,
-    state: AgentsState,
-    t: jax.Array,
-    ego_obstacle: Obstacles,
-    open_loop: Obstacles,
-    dt: float,
-    sequential: bool = True,
-    p: IDMParams = AGENT_IDM,
-) -> AgentsState:
-    """The IDM agents one tick on, from log step t to t + 1: each follows its leader among the other
-    agents, the ego (its state at t: agents react to the previous ego), the open-loop objects at
-    t + 1, red lights at t + 1 and its path's end. Agents farther than AGENT_RADIUS from the ego
-    leave for good (tested before they move, as nuPlan does)."""
-    size = scene.agent_size[:, START]  # an IDM agent keeps its size at the start
-    length, width = size[:, 0], size[:, 1]
-    lights = scene.lane_light[jnp.minimum(t + 1, scene.lane_light.shape[0] - 1)]
-    path_light = jnp.where(scene.path_lane >= 0, lights[jnp.maximum(scene.path_lane, 0)], NO_LIGHT)
-    seg_limit = jnp.where(
-        scene.path_lane >= 0, scene.lane_limit[jnp.maximum(scene.path_lane, 0)], jnp.nan
-    )
-    A = state.progress.shape[0]
-    near = jnp.linalg.norm(agent_poses(scene, state)[:, :2] - ego_obstacle.xy[0], axis=-1)
-    state = state._replace(active=state.active & (near <= AGENT_RADIUS))
-
-    def obstacles_of(st: AgentsState) -> Obstacles:
-        pose = agent_poses(scene, st)
-        agents = Obstacles(pose[:, :2], pose[:, 2], st.velocity, length, width, st.active)
-        return jax.tree.map(lambda *x: jnp.concatenate(x), agents, ego_obstacle, open_loop)
-
-    def move(st: AgentsState, i, obstacles: Obstacles):
-        skip = jnp.arange(obstacles.valid.shape[0]) == i
-        gap, v_lead = leader_on_path(
-            scene.path[i],
-            scene.path_s[i],
-            scene.path_valid[i],
-            path_light[i],
-            st.progress[i],
-            length[i],
-            width[i],
-            obstacles,
-            skip,
-        )
-        # the limit of the lane under the agent (nuPlan reads its route's last segment)
-        last = jnp.maximum(scene.path_valid[i].sum() - 1, 0)
-        k = jnp.clip(jnp.searchsorted(scene.path_s[i], st.progress[i], side="right") - 1, 0, last)
-        limit = seg_limit[i, k]
-        v_target = jnp.where(jnp.isfinite(limit) & (limit > 0), limit, p.target_velocity)
-        return idm_step(st.progress[i], st.velocity[i], v_target, gap, v_lead, p, dt)
-
-    if sequential:
-        # the active agents in slot order (nuPlan's): the loop runs over them alone, as the others'
-        # turns change nothing
-        order = jnp.argsort(~state.active, stable=True)
-
-        def body(j, carry):
-            st, obstacles = carry
-            i = order[j]
-            prog, vel = move(st, i, obstacles)
-            st = st._replace(
-                progress=st.progress.at[i].set(prog), velocity=st.velocity.at[i].set(vel)
-            )
-            # only agent i moved: its slot of the obstacles is all that changes
-            pose = geometry.interpolate_path(
-                scene.path[i], scene.path_s[i], scene.path_valid[i], prog
-            )
-            obstacles = obstacles._replace(
-                xy=obstacles.xy.at[i].set(pose[:2]),
-                yaw=obstacles.yaw.at[i].set(pose[2]),
-                speed=obstacles.speed.at[i].set(vel),
-            )
-            return st, obstacles
-
-        count = state.active.sum()
-        new, _ = jax.lax.fori_loop(0, count, body, (state, obstacles_of(state)))
-    else:
-        obstacles = obstacles_of(state)
-        prog, vel = jax.vmap(lambda i: move(state, i, obstacles))(jnp.arange(A))
-        new = state._replace(
-            progress=jnp.where(state.active, prog, state.progress),
-            velocity=jnp.where(state.active, vel, state.velocity),
-        )
-    return new

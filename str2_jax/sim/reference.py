@@ -6,8 +6,9 @@ modified by the documented deviations (`simulate.DEVIATIONS` and the sim modules
 plain Python loops over steps, agents and samples, and with its own geometry: shapely polygons,
 `contains`, `intersects`, `distance` and `line_locate_point` where the JAX code uses edge lists,
 crossing counts and separating axes. It imports no JAX and no JAX module of the simulator; the host
-preprocessing (`scene.scene_arrays`: the IDM agents' lane paths and nuPlan's filter of the vehicles
-whose snapped box overlaps another at START, the route centreline, the per-lane speed limits,
+preprocessing (`scene.scene_arrays`: nuPlan's filter of the vehicles
+whose snapped box overlaps another at START, their start lanes, the lanes' baseline states and
+curvature, the route centreline, the per-lane speed limits,
 successors and lights; `scene.lane_polygon`) is shared on purpose.
 
 Where the JAX code knowingly departs from the devkit, or departs from it without saying so, this
@@ -231,15 +232,24 @@ class World:
         self.centreline = Path(scene.centreline[:C, :2], scene.centreline_s[:C])
         self.centreline_lane = np.asarray(scene.centreline_lane[:C])
         self.centreline_speed = f(scene.centreline_speed[:C])
-        self.paths: list[Path | None] = []
-        for j in range(A):
-            n = int(scene.path_valid[j].sum())
-            if n == 0:
-                self.paths.append(None)
+        # the IDM agents' lanes: baseline states, curvature, stop-line polygons
+        self.lane_states = [
+            np.asarray(scene.lane_points[i, : int(scene.lane_npoints[i])], np.float64)
+            for i in range(L)
+        ]
+        self.lane_curvature = f(scene.lane_curvature[:L])
+        stops = [
+            shapely.Polygon(m.element(int(e)).astype(np.float64))
+            for e in m.of_type(MapType.STOP_LINE)
+        ]
+        self.stop_lines: list[list] = [[] for _ in range(L)]
+        for i in range(L):
+            if not self.is_connector[i]:
                 continue
-            self.paths.append(
-                Path(scene.path[j, :n, :2], scene.path_s[j, :n], scene.path_lane[j, :n])
-            )
+            near = [self.polygons[i], *(self.polygons[j] for j in self.predecessors[i])]
+            self.stop_lines[i] = [g for g in stops if any(g.intersects(p) for p in near)]
+        self.agent_lane = np.asarray(scene.agent_lane[:A])
+        self.agent_lane_s = f(scene.agent_lane_s[:A])
 
     # -- map queries
     def lanes_holding(self, points: np.ndarray) -> np.ndarray:
@@ -461,12 +471,12 @@ def stops_on(path: Path, lights: list[int]) -> np.ndarray:
 
 
 def leader(path: Path, stops, s: float, length: float, width: float, obstacles, projected=None):
-    """(gap, leader speed) of a follower at arc length s on a path: the nearest obstacle whose
-    centre lies within half their widths of the path ahead of the follower's centre (JAX's rule, a
-    listed deviation), a stop at the first path point ahead of the follower's front whose lane's light
-    is not green, or the path's end; whichever is nearest (an obstacle wins ties). A leading
-    obstacle's speed counts along the path's heading at the follower. `projected`: the obstacles'
-    (arc lengths, distances) on the path, if known."""
+    """(gap, leader speed) of a follower at arc length s on a path (the centreline planners'
+    rule): the nearest obstacle whose centre lies within half their widths of the path ahead of
+    the follower's centre, a stop at the first path point ahead of the follower's front whose
+    lane's light is not green, or the path's end; whichever is nearest (an obstacle wins ties). A
+    leading obstacle's speed counts along the path's heading at the follower. `projected`: the
+    obstacles' (arc lengths, distances) on the path, if known."""
     end = path.end
     best_gap, best = np.inf, None
     if obstacles:
@@ -487,30 +497,169 @@ def leader(path: Path, stops, s: float, length: float, width: float, obstacles, 
     return min(stop_gap, end_gap), 0.0
 
 
+# ---------------------------------------------------------------------- nuPlan's IDM agents
+MIN_PATH_LENGTH = 20.0  # idm_agents: minimum_path_length
+#: set to a list to record each IDM turn: (step, slot, leader key or "free", gap, route lanes)
+TRACE: list | None = None
+
+
+def _progress(states: np.ndarray) -> np.ndarray:
+    """`calculate_progress`: cumulative distances of states [n, 3]."""
+    return np.r_[0.0, np.cumsum(np.hypot(*np.diff(states[:, :2], axis=0).T))]
+
+
+def _state(states: np.ndarray, progress: np.ndarray, s: float) -> np.ndarray:
+    """`InterpolatedPath.get_state_at_progress`: x, y by interp1d, the heading by the
+    AngularInterpolator (unwrapped, linear, wrapped back)."""
+    x = np.interp(s, progress, states[:, 0])
+    y = np.interp(s, progress, states[:, 1])
+    h = np.interp(s, progress, np.unwrap(states[:, 2]))
+    return np.array([x, y, principal_value(h)])
+
+
+def _path_from(states: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """`create_path_from_se2`: a state followed by a repeated one dropped. JAX: the last state is
+    kept (the devkit's zip drops it; see the README)."""
+    st = np.asarray(states, np.float64)
+    step = np.diff(_progress(st))
+    keep = np.r_[~np.isclose(step, 0.0), True]
+    st = st[keep]
+    return st, _progress(st)
+
+
+class IDMAgent:
+    """`IDMAgent`: a path of states with progress, IDM state, policy target, a 5-lane route."""
+
+    def __init__(self, w: World, j: int):
+        self.w, self.j = w, j
+        lane = int(w.agent_lane[j])
+        self.states, self.s = _path_from(list(w.lane_states[lane]))
+        self.progress = float(w.agent_lane_s[j])
+        self.velocity = float(np.hypot(*w.vel[j, START]))
+        self.target = AGENT_IDM["target_velocity"]
+        self.route = [lane]  # a deque of at most 5
+        self.length, self.width = (float(v) for v in w.size[j, START])
+
+    def bounded(self) -> float:
+        return min(max(self.progress, self.s[0]), self.s[-1])
+
+    def pose(self) -> np.ndarray:
+        return _state(self.states, self.s, self.bounded())
+
+    def polygon(self):
+        x, y, h = self.pose()
+        return box(x, y, h, self.length, self.width)
+
+    def path_to_go(self) -> np.ndarray:
+        """`trim_path_up_to_progress` at the clamped progress."""
+        p = self.bounded()
+        beyond = np.flatnonzero(self.s > p)
+        if beyond.size == 0:
+            return self.states[-2:]
+        return np.r_[_state(self.states, self.s, p)[None], self.states[beyond[0] :]]
+
+    def trim(self, start: float, end: float) -> np.ndarray:
+        """`trim_path`."""
+        front, tail = np.flatnonzero(self.s > start), np.flatnonzero(self.s < end)
+        if front.size == 0:
+            return self.states[-2:]
+        if tail.size == 0:
+            return self.states[:2]
+        return np.r_[
+            _state(self.states, self.s, start)[None],
+            self.states[front[0] : tail[-1] + 1],
+            _state(self.states, self.s, end)[None],
+        ]
+
+    def plan_route(self, lights: np.ndarray) -> None:
+        """`plan_route`: grow while less than 20 m + target x 1.5 s is left."""
+        w = self.w
+        while self.s[-1] - self.progress < MIN_PATH_LENGTH + self.target * AGENT_IDM["headway"]:
+            allowed = [
+                e
+                for e in w.successors[self.route[-1]]
+                if lights[e] == NO_LIGHT or lights[e] == TrafficLight.GREEN
+            ]
+            if not allowed:
+                break
+            new = allowed[int(np.argmin([abs(w.lane_curvature[e]) for e in allowed]))]
+            self.route = (self.route + [new])[-5:]
+            self.states, self.s = _path_from([*self.path_to_go(), *w.lane_states[new]])
+            self.progress = 0.0
+
+    def footprint(self) -> Pieces:
+        """`projected_footprint`: the box and the path from L/2 behind to L/2 + v T ahead,
+        buffered by W/2 (`buffered`)."""
+        lo, hi = self.s[0], self.s[-1]
+        p = self.bounded()
+        start = min(max(p - self.length / 2, lo), hi)
+        end = min(max(p + self.length / 2 + self.velocity * AGENT_IDM["headway"], lo), hi)
+        polys, caps = buffered(self.trim(start, end)[:, :2], self.width / 2)
+        return Pieces([self.polygon(), *polys], caps)
+
+
+class Pieces(NamedTuple):
+    """A union of shapely polygons and capsules (segment, radius)."""
+
+    polygons: list
+    capsules: list  # (shapely.LineString, radius)
+
+
+def buffered(points: np.ndarray, r: float) -> tuple[list, list]:
+    """A polyline buffered by r with flat caps. JAX: as `geometry.buffered_polyline`, a rectangle
+    for the first and the last segment and a capsule (a disc's sweep) for each between, with a disc
+    at the join of exactly two segments: shapely's round joins are fillets on the outer side, so
+    the two differ within r of a path's end, where a join's disc can reach past the flat cap
+    (README); elsewhere they agree up to shapely's arc polygons."""
+    segs = [(points[k], points[k + 1]) for k in range(len(points) - 1)]
+
+    def rect(a, b):
+        u = b - a
+        length = math.hypot(*u)
+        if length == 0:
+            return None
+        nrm = np.array([-u[1], u[0]]) / length * r
+        return shapely.Polygon([a + nrm, b + nrm, b - nrm, a - nrm])
+
+    ends = [segs[0]] + ([segs[-1]] if len(segs) >= 2 else [])
+    polys = [g for g in (rect(a, b) for a, b in ends) if g is not None]
+    caps = [(shapely.LineString([a, b]), r) for a, b in segs[1:-1]]
+    if len(segs) == 2:
+        caps.append((shapely.Point(points[1]), r))
+    return polys, caps
+
+
+def pieces_distance(x: Pieces, y: Pieces) -> float:
+    """shapely's distance between two unions of pieces (0 where they meet)."""
+    best = math.inf
+    for g in x.polygons:
+        best = min([best, *(g.distance(h) for h in y.polygons)])
+        best = min([best, *(g.distance(c) - r for c, r in y.capsules)])
+    for c, r in x.capsules:
+        best = min([best, *(h.distance(c) - r for h in y.polygons)])
+        best = min([best, *(c.distance(d) - r - q for d, q in y.capsules)])
+    return max(best, 0.0)
+
+
 class Agents(NamedTuple):
-    progress: np.ndarray  # [A] m along each agent's path
-    velocity: np.ndarray  # [A] m/s
-    active: np.ndarray  # [A] bool
+    agents: dict[int, IDMAgent]  # the active IDM agents by slot, in slot order
+    occupancy: dict[int, Pieces]  # their entries in the occupancy map
 
 
 def init_agents(w: World) -> Agents:
-    """The vehicles valid at START on a lane (with a path), at its start, with their logged speed.
-    nuPlan's filter (a vehicle whose box snapped to its lane path intersects the ego, an open-loop
-    object or an earlier accepted vehicle at START is dropped) is the host preprocessing's: such a
-    vehicle has no path (`scene.path_valid` all False)."""
-    active = np.array(
-        [
-            w.paths[j] is not None and w.valid[j, START] and w.types[j] == AgentType.VEHICLE
-            for j in range(w.A)
-        ],
-        bool,
-    )
-    speed = np.where(active, np.hypot(w.vel[:, START, 0], w.vel[:, START, 1]), 0.0)
-    return Agents(np.zeros(w.A), speed, active)
+    """The snapped vehicles of the host preprocessing (nuPlan's builder: a vehicle whose snapped
+    box meets the ego, an open-loop object or an earlier vehicle is dropped there), each with its
+    snapped box as its entry."""
+    agents = {
+        j: IDMAgent(w, j)
+        for j in range(w.A)
+        if w.agent_lane[j] >= 0 and w.valid[j, START] and w.types[j] == AgentType.VEHICLE
+    }
+    return Agents(agents, {j: Pieces([a.polygon()], []) for j, a in agents.items()})
 
 
-def agent_pose(w: World, j: int, progress: float) -> tuple[float, float, float]:
-    return w.paths[j].pose(progress)
+def agent_pose(ag: Agents, j: int) -> tuple[float, float, float]:
+    return tuple(float(v) for v in ag.agents[j].pose())
 
 
 def _path_lights(w: World, lanes: np.ndarray, t: int) -> list[int]:
@@ -523,48 +672,57 @@ def _logged_valid(w: World, j: int, t: int) -> bool:
 
 
 def agents_step(w: World, ag: Agents, t: int, ego: Ego, sequential: bool) -> Agents:
-    """The IDM agents from log step t to t + 1, reacting to the ego at t, the open-loop objects and
-    the lights at t + 1; one after another in the log's order (sequential: each sees those before
-    it moved) or all from step t."""
-    progress, velocity, active = ag.progress.copy(), ag.velocity.copy(), ag.active.copy()
-    # an IDM agent keeps its size at START (in the leader search as in its observed box)
-    length, width = w.size[:, START, 0], w.size[:, START, 1]
+    """`IDMAgentManager.propagate_agents` at iteration t + 1: the ego's box at t, the open-loop
+    objects and the lights at t + 1; the agents one after another in slot order (sequential: each
+    sees those before it moved) or all from step t (the parallel option)."""
     cx, cy, ch = ego.centre()
-    ego_obstacle = Obstacle(cx, cy, ch, abs(ego.velocity), EGO_LENGTH, EGO_WIDTH)
     nxt = t + 1
-    open_loop = [
-        Obstacle(*w.xy[j, nxt], w.yaw[j, nxt], 0.0, w.size[j, nxt, 0], w.size[j, nxt, 1])
-        for j in range(w.A)
-        if w.open_loop[j] and _logged_valid(w, j, nxt)
-    ]
-    pose = {j: agent_pose(w, j, progress[j]) for j in range(w.A) if active[j]}
-    # agents farther than AGENT_RADIUS from the ego centre leave for good (before they move)
-    for j, (x, y, _) in pose.items():
-        if math.hypot(x - cx, y - cy) > AGENT_RADIUS:
-            active[j] = False
-    pose = {j: p for j, p in pose.items() if active[j]}
-    old_progress, old_velocity, old_pose = progress.copy(), velocity.copy(), dict(pose)
-    for i in range(w.A):
-        if not active[i]:
-            continue
-        src_prog, src_vel, src_pose = (
-            (progress, velocity, pose) if sequential else (old_progress, old_velocity, old_pose)
-        )
-        obstacles = [
-            Obstacle(*src_pose[j], src_vel[j], length[j], width[j]) for j in src_pose if j != i
+    lights = w.lane_light[min(nxt, w.lane_light.shape[0] - 1)]
+    ego_box = Pieces([box(cx, cy, ch, EGO_LENGTH, EGO_WIDTH)], [])
+    fixed = {"ego": (ego_box, abs(ego.velocity), ego.heading)}
+    for j in range(w.A):
+        if w.open_loop[j] and _logged_valid(w, j, nxt):
+            geom = box(*w.xy[j, nxt], w.yaw[j, nxt], *w.size[j, nxt])
+            fixed[f"open_loop_{j}"] = (Pieces([geom], []), 0.0, 0.0)
+    agents = {
+        j: a for j, a in ag.agents.items() if math.hypot(*(a.pose()[:2] - (cx, cy))) <= AGENT_RADIUS
+    }
+    occupancy = {j: g for j, g in ag.occupancy.items() if j in agents}
+    motion = lambda: {j: (o.velocity, o.pose()[2]) for j, o in agents.items()}  # noqa: E731
+    before = (dict(occupancy), motion())  # what the parallel option reads
+    for i, a in agents.items():
+        seen, moving = (occupancy, motion()) if sequential else before
+        a.plan_route(lights)
+        entries = dict(fixed)
+        for j, g in seen.items():
+            if j != i:
+                entries[j] = (g, *moving[j])
+        for lane in a.route:
+            if lights[lane] == TrafficLight.RED:
+                for k, g in enumerate(w.stop_lines[lane]):
+                    entries[f"stop_line_{lane}_{k}"] = (Pieces([g], []), 0.0, 0.0)
+        corridor = Pieces(*buffered(a.path_to_go()[:, :2], a.width / 2))
+        own = seen[i]
+        hits = [
+            (pieces_distance(own, g), v, h, key)
+            for key, (g, v, h) in entries.items()
+            if pieces_distance(g, corridor) <= 0.0
         ]
-        obstacles += [ego_obstacle, *open_loop]
-        path = w.paths[i]
-        s = src_prog[i]
-        stops = stops_on(path, _path_lights(w, path.lane, nxt))
-        gap, v_lead = leader(path, stops, s, length[i], width[i], obstacles)
-        # the own limit of the lane under the agent (that of the path point at or before it, the
-        # last one at or past the path's end). JAX: the devkit reads its route's last lane's
-        limit = w.lane_limit[path.lane[int(np.flatnonzero(path.s <= s)[-1])]]
-        v_target = limit if np.isfinite(limit) and limit > 0 else AGENT_IDM["target_velocity"]
-        progress[i], velocity[i] = idm_step(s, src_vel[i], v_target, gap, v_lead, AGENT_IDM, DT)
-        pose[i] = agent_pose(w, i, progress[i])
-    return Agents(progress, velocity, active)
+        if hits:
+            gap, speed, heading, key = min(hits, key=lambda e: e[0])
+            v_lead = speed * math.cos(principal_value(heading - a.pose()[2]))
+        else:
+            gap, v_lead, key = a.s[-1] - a.progress - a.length / 2, 0.0, "free"
+        if TRACE is not None:
+            TRACE.append((t, i, key, gap, len(a.route)))
+        limit = w.lane_limit[a.route[-1]]
+        if np.isfinite(limit) and limit > 0:
+            a.target = float(limit)
+        a.progress, a.velocity = idm_step(
+            a.progress, a.velocity, a.target, gap, v_lead, AGENT_IDM, DT
+        )
+        occupancy[i] = a.footprint()
+    return Agents(agents, occupancy)
 
 
 # ---------------------------------------------------------------------- observation and planners
@@ -599,14 +757,13 @@ def observe(w: World, t: int, ag: Agents, reactive: bool) -> Boxes:
     if not reactive:
         return b
     valid = b.valid & w.open_loop
-    for j in range(w.A):
-        if ag.active[j]:
-            x, y, h = agent_pose(w, j, ag.progress[j])
-            b.xy[j] = (x, y)
-            b.yaw[j] = h
-            b.velocity[j] = (ag.velocity[j] * math.cos(h), ag.velocity[j] * math.sin(h))
-            b.length[j], b.width[j] = w.size[j, START]
-            valid[j] = True
+    for j, agent in ag.agents.items():
+        x, y, h = agent_pose(ag, j)
+        b.xy[j] = (x, y)
+        b.yaw[j] = h
+        b.velocity[j] = (agent.velocity * math.cos(h), agent.velocity * math.sin(h))
+        b.length[j], b.width[j] = w.size[j, START]
+        valid[j] = True
     return b._replace(valid=valid)
 
 

@@ -11,7 +11,9 @@ program:
 - the drivable area as ring edges [D] (with the Scenario's fill rule);
 - per lane: speed limit (NaN = unknown), roadblock, successors, on-route, light state per step;
 - the route's centreline [C] (the path the centreline planners follow, `route.py`) and every
-  agent's lane path [A, P] (the path an IDM agent follows, `agents.py`).
+  lane's baseline as states [L, P] with its curvature at the start and the stop lines of a controlled
+  connector, and every vehicle's snapped start lane and arc length (what `agents.py` builds nuPlan's
+  IDM agents from).
 
 A scenario that does not fit the largest bucket is refused (`SceneError`) with the cap it exceeds.
 """
@@ -37,7 +39,7 @@ START = HISTORY_STEPS  # the first simulated step: 2 s of log history come befor
 LANE_HALF_WIDTH = (
     1.75  # m: a lane without boundaries gets a polygon of its baseline buffered by this
 )
-PATH_SPACING = 2.0  # m between the points of an IDM agent's lane path
+STOP_PIECES = 2  # convex quads of stop-line polygons kept per lane connector (more are refused)
 MAX_SUCCESSORS = 4  # successors kept per lane (more are refused)
 NO_LIGHT = -1  # lane_light of a lane that no traffic light controls
 #: road users nuPlan's reactive mode replays from the log (IDM drives the vehicles; bicycles leave)
@@ -66,7 +68,7 @@ class Bucket:
     lane_edges: int  # lane-polygon edges
     drivable_edges: int
     centreline_points: int
-    path_points: int  # per agent lane path
+    lane_points: int  # baseline states per lane
     intersection_edges: int
 
     def caps(self) -> dict[str, int]:
@@ -126,10 +128,14 @@ class Scene(NamedTuple):
     centreline_speed: np.ndarray  # [C] m/s, the speed limit along it (NaN unknown)
     centreline_lane: np.ndarray  # [C] int32, the lane under each point
     centreline_valid: np.ndarray  # [C] bool
-    path: np.ndarray  # [A, P, 3] each agent's lane path (x, y, heading), PATH_SPACING apart
-    path_s: np.ndarray  # [A, P] m
-    path_lane: np.ndarray  # [A, P] int32, the lane under each path point
-    path_valid: np.ndarray  # [A, P] bool
+    lane_points: np.ndarray  # [L, P, 3] baseline states (x, y, heading), padded with the last
+    lane_npoints: np.ndarray  # [L] int32 states (>= 2 for a valid lane)
+    lane_curvature: np.ndarray  # [L] 1/m, |curvature| at its start (IDM agents go straightest)
+    lane_stop: np.ndarray  # [L, STOP_PIECES, 4, 2] m, its stop lines as convex quads
+    lane_stop_valid: np.ndarray  # [L, STOP_PIECES] bool
+    # IDM agents
+    agent_lane: np.ndarray  # [A] int32, the lane a vehicle is snapped to at START, -1: no IDM agent
+    agent_lane_s: np.ndarray  # [A] m, its arc length along that lane's baseline
 
 
 def _pad(a: np.ndarray, n: int, fill) -> np.ndarray:
@@ -217,42 +223,44 @@ def _lane_curvature_at_start(points: np.ndarray) -> float:
     return abs(2.0 * cross / (a * b * c))
 
 
-def _chain_path(
-    scenario: Scenario, start_lane: int, start_s: float, length: float, spacing: float = 1.0
-) -> tuple[np.ndarray, np.ndarray]:
-    """An IDM agent's path from arc length `start_s` on lane element `start_lane`, extended through
-    the straightest successor (ties: the first) until `length` m: points [n, 2] `spacing` apart,
-    and the lane element under each point [n]."""
-    m = scenario.map
-    pieces, owners, total, lane, seen = [], [], 0.0, start_lane, set()
-    base = m.element(lane).astype(np.float64)
-    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(base, axis=0), axis=-1))]
-    keep = cum > start_s
-    start = np.array([np.interp(start_s, cum, base[:, 0]), np.interp(start_s, cum, base[:, 1])])
-    piece = np.r_[start[None], base[keep]]
-    while True:
-        pieces.append(piece)
-        owners.append(np.full(len(piece), lane))
-        total += geometry.polyline_length(piece)
-        seen.add(lane)
-        succ = [int(s) for s in m.successors_of(lane) if int(s) not in seen]
-        if total >= length or not succ:
-            break
-        lane = min(succ, key=lambda s: _lane_curvature_at_start(m.element(s).astype(np.float64)))
-        piece = m.element(lane).astype(np.float64)
-    pts, own = np.concatenate(pieces), np.concatenate(owners)
-    step = np.linalg.norm(np.diff(pts, axis=0), axis=-1)
-    pts, own = pts[np.r_[True, step > 1e-6]], own[np.r_[True, step > 1e-6]]
-    if len(pts) < 2:
-        return pts[:1].repeat(2, 0), own[:1].repeat(2)
-    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
-    s = np.arange(0.0, min(cum[-1], length) + 1e-9, spacing)
-    if s[-1] < min(cum[-1], length) - 1e-6:
-        s = np.r_[s, min(cum[-1], length)]
-    res = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1)
-    # a point belongs to the lane of the segment it lies on: the lane of that segment's end
-    idx = np.clip(np.searchsorted(cum, s, side="right"), 1, len(own) - 1)
-    return res, own[idx]
+def _lane_states(base: np.ndarray) -> np.ndarray:
+    """A baseline's states [n, 3] (x, y, heading): repeated points dropped, headings by
+    `_polyline_pose` (the devkit's discrete path)."""
+    base = np.asarray(base, np.float64)
+    keep = np.r_[True, np.linalg.norm(np.diff(base, axis=0), axis=-1) > 1e-8]
+    base = base[keep]
+    if len(base) < 2:
+        base = np.r_[base, base[-1:]]
+    return _polyline_pose(base)
+
+
+def state_on(states: np.ndarray, s: float) -> np.ndarray:
+    """The state (x, y, heading) at arc length s along states [n, 3] (clamped): x, y linearly, the
+    heading unwrapped and wrapped back (as `agents.state_at` and the devkit's InterpolatedPath)."""
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(states[:, :2], axis=0), axis=-1))]
+    s = min(max(s, 0.0), cum[-1])
+    k = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+    w = (s - cum[k]) / (cum[k + 1] - cum[k]) if cum[k + 1] > cum[k] else 0.0
+    xy = states[k, :2] + w * (states[k + 1, :2] - states[k, :2])
+    dh = (states[k + 1, 2] - states[k, 2] + np.pi) % (2 * np.pi) - np.pi
+    h = (states[k, 2] + w * dh + np.pi) % (2 * np.pi) - np.pi
+    return np.r_[xy, h]
+
+
+def _convex_quads(ring: np.ndarray) -> list[np.ndarray]:
+    """A polygon's convex hull as convex quads [4, 2] that cover it (a fan; a triangle repeats a
+    corner)."""
+    import shapely
+
+    hull = shapely.Polygon(ring).convex_hull
+    if hull.geom_type != "Polygon":
+        return []
+    pts = np.asarray(hull.exterior.coords, np.float64)[:-1]
+    quads = []
+    for i in range(1, len(pts) - 1, 2):
+        corner = [pts[0], pts[i], pts[i + 1], pts[min(i + 2, len(pts) - 1)]]
+        quads.append(np.array(corner))
+    return quads
 
 
 def _start_lane(scenario, polygons, lanes, xy, yaw) -> tuple[int, float] | None:
@@ -299,8 +307,10 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
     # lanes: baseline segments and polygon edges
     seg_a, seg_b, seg_lane, seg_s, lane_length = [], [], [], [], []
     rings, polygons = [], []
+    states = []
     for i, e in enumerate(lanes):
         base = m.element(int(e)).astype(np.float64)
+        states.append(_lane_states(base))
         step = np.linalg.norm(np.diff(base, axis=0), axis=-1)
         seg_a.append(base[:-1])
         seg_b.append(base[1:])
@@ -368,18 +378,49 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         "lane_edges": len(edge_a),
         "drivable_edges": len(drive_a),
         "centreline_points": len(centre),
-        "path_points": 0,
+        "lane_points": max(len(st) for st in states),
         "intersection_edges": len(inter_a),
     }
     bucket = bucket or choose_bucket(needs, where)
     for k, v in bucket.caps().items():
         if needs[k] > v:
             raise SceneError(f"{where}: {k} {needs[k]} > cap {v} of bucket {bucket.name!r}")
-    P = bucket.path_points
-    path = np.zeros((bucket.agents, P, 3))
-    path_s = np.zeros((bucket.agents, P))
-    path_lane = np.full((bucket.agents, P), -1, np.int32)
-    path_valid = np.zeros((bucket.agents, P), bool)
+    lane_points = np.zeros((bucket.lanes, bucket.lane_points, 3))
+    lane_npoints = np.zeros(bucket.lanes, np.int32)
+    lane_curvature = np.zeros(bucket.lanes)
+    for i, st in enumerate(states):
+        lane_points[i, : len(st)] = st
+        lane_points[i, len(st) :] = st[-1]
+        lane_npoints[i] = len(st)
+        lane_curvature[i] = _lane_curvature_at_start(st[:, :2])
+    lane_stop = np.zeros((bucket.lanes, STOP_PIECES, 4, 2))
+    lane_stop_valid = np.zeros((bucket.lanes, STOP_PIECES), bool)
+    # a lane connector's stop lines (nuPlan's `stop_lines`): the STOP_LINE polygons that meet its
+    # polygon or that of a lane entering it
+    stops = [shapely.Polygon(m.element(int(k))) for k in m.of_type(MapType.STOP_LINE)]
+    stops = [(g if g.is_valid else shapely.make_valid(g)) for g in stops]
+    entering: dict[int, list[int]] = {}
+    for i in range(L):
+        for j in successors[i]:
+            if j >= 0:
+                entering.setdefault(int(j), []).append(i)
+    for i, element in enumerate(lanes):
+        if m.types[element] != MapType.LANE_CONNECTOR or not stops:
+            continue
+        near = [polygons[i], *(polygons[j] for j in entering.get(i, []))]
+        quads = [
+            q
+            for k, g in enumerate(stops)
+            if any(p is not None and g.intersects(p) for p in near)
+            for q in _convex_quads(m.element(int(m.of_type(MapType.STOP_LINE)[k])))
+        ]
+        if len(quads) > STOP_PIECES:
+            raise SceneError(
+                f"{where}: lane connector {m.ids[element]!r} has stop lines of {len(quads)} convex "
+                f"pieces > cap {STOP_PIECES}"
+            )
+        for k, q in enumerate(quads):
+            lane_stop[i, k], lane_stop_valid[i, k] = q, True
 
     def box(x, y, yaw, length, width):
         c, s_ = np.cos(yaw), np.sin(yaw)
@@ -403,6 +444,8 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
                     a.width[k, START],
                 )
             )
+    agent_lane = np.full(bucket.agents, -1, np.int32)
+    agent_lane_s = np.zeros(bucket.agents)
     for j, k in enumerate(others):
         if a.types[k] != AgentType.VEHICLE or not a.valid[k, START]:
             continue
@@ -410,18 +453,13 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         start = _start_lane(scenario, polygons, lanes, xy, float(a.yaw[k, START]))
         if start is None:
             continue
-        pts, own = _chain_path(scenario, start[0], start[1], PATH_SPACING * (P - 1), PATH_SPACING)
-        n = len(pts)
-        pose = _polyline_pose(pts)[0]
+        lane = lane_of[start[0]]
+        pose = state_on(states[lane], start[1])
         snapped = box(pose[0], pose[1], pose[2], a.length[k, START], a.width[k, START])
         if any(snapped.intersects(o) for o in occupied):
             continue
         occupied.append(snapped)
-        path[j, :n] = _polyline_pose(pts)
-        path_s[j, :n] = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
-        path_lane[j, :n] = [lane_of[int(o)] for o in own]
-        path_s[j, n:] = path_s[j, n - 1]  # sorted, for searchsorted
-        path_valid[j, :n] = True
+        agent_lane[j], agent_lane_s[j] = lane, start[1]
 
     def log(x):
         return np.asarray(x, np.float64)
@@ -468,10 +506,13 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         centreline_speed=_pad(centre_speed, bucket.centreline_points, np.nan),
         centreline_lane=_pad(centre_owner.astype(np.int32), bucket.centreline_points, -1),
         centreline_valid=_pad(np.ones(len(centre), bool), bucket.centreline_points, False),
-        path=path,
-        path_s=path_s,
-        path_lane=path_lane,
-        path_valid=path_valid,
+        lane_points=lane_points,
+        lane_npoints=lane_npoints,
+        lane_curvature=lane_curvature,
+        lane_stop=lane_stop,
+        lane_stop_valid=lane_stop_valid,
+        agent_lane=agent_lane,
+        agent_lane_s=agent_lane_s,
     )
     return scene, bucket
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from str2_jax.data.scenario import DT, AgentType
-from str2_jax.sim import dynamics, idm
+from str2_jax.sim import agents, dynamics, geometry, idm
 from str2_jax.sim.scene import OPEN_LOOP, SIM_STEPS, START, Scene
 
 OPEN_LOOP_TYPES = OPEN_LOOP
@@ -63,7 +63,7 @@ Planner = Callable[[Scene, View], Trajectory]
 class SimState(NamedTuple):
     t: jax.Array  # [] int32, the log step of this sample
     ego: dynamics.EgoState
-    agents: idm.AgentsState  # reactive mode only (inactive in log replay)
+    agents: agents.AgentsState  # reactive mode only (inactive in log replay)
 
 
 class Sample(NamedTuple):
@@ -98,7 +98,7 @@ def observe(scene: Scene, state: SimState, reactive: bool) -> Boxes:
     logged = log_boxes(scene, state.t)
     if not reactive:
         return logged
-    pose = idm.agent_poses(scene, state.agents)
+    pose = agents.agent_poses(state.agents)
     heading = jnp.stack([jnp.cos(pose[:, 2]), jnp.sin(pose[:, 2])], -1)
     t0 = jnp.asarray(START)
     size = scene.agent_size[:, t0]
@@ -125,25 +125,12 @@ def initial_state(scene: Scene) -> SimState:
     speed = lambda k: scene.ego_vel[k] @ heading  # noqa: E731
     accel = (speed(t + 1) - speed(t - 1)) / (2 * DT)
     ego = dynamics.ego_from_centre(scene.ego_xy[t], yaw, speed(t), accel)
-    return SimState(t=t, ego=ego, agents=idm.init_agents(scene, t))
+    return SimState(t=t, ego=ego, agents=agents.init_agents(scene))
 
 
 def _obstacles(boxes: Boxes) -> idm.Obstacles:
     speed = jnp.linalg.norm(boxes.velocity, axis=-1)
     return idm.Obstacles(boxes.xy, boxes.yaw, speed, boxes.length, boxes.width, boxes.valid)
-
-
-def ego_obstacle(ego: dynamics.EgoState) -> idm.Obstacles:
-    c = ego.centre()
-    one = lambda x: jnp.reshape(x, (1,))  # noqa: E731
-    return idm.Obstacles(
-        c[None, :2],
-        one(c[2]),
-        one(jnp.abs(ego.velocity)),
-        one(jnp.asarray(dynamics.EGO_LENGTH, c.dtype)),
-        one(jnp.asarray(dynamics.EGO_WIDTH, c.dtype)),
-        one(jnp.asarray(True)),
-    )
 
 
 def step(
@@ -152,18 +139,27 @@ def step(
     """One tick: the ego tracks the plan (LQR + bicycle), the IDM agents react to the ego as it was,
     the step advances."""
     ego = dynamics.track_and_propagate(state.ego, plan.poses, plan.num_valid)
-    agents = state.agents
+    moved = state.agents
     if reactive:
         nxt = jnp.minimum(state.t + 1, scene.agent_xy.shape[1] - 1)
         logged = log_boxes(scene, nxt)
-        open_loop = _obstacles(logged)._replace(
-            valid=logged.valid & _is(scene.agent_type, OPEN_LOOP_TYPES),
-            speed=jnp.zeros_like(logged.yaw),  # nuPlan's leader speed of an open-loop object
+        c = state.ego.centre()
+        size = jnp.asarray([dynamics.EGO_LENGTH, dynamics.EGO_WIDTH], c.dtype)
+        ego_box = geometry.box_corners(c[:2], c[2], size[0], size[1])
+        open_loop = geometry.box_corners(logged.xy, logged.yaw, logged.length, logged.width)
+        moved = agents.agents_step(
+            scene,
+            moved,
+            state.t,
+            ego_box,
+            state.ego.velocity,
+            state.ego.heading,
+            open_loop,
+            logged.valid & _is(scene.agent_type, OPEN_LOOP_TYPES),
+            DT,
+            sequential,
         )
-        agents = idm.agents_step(
-            scene, agents, state.t, ego_obstacle(state.ego), open_loop, DT, sequential
-        )
-    return SimState(t=state.t + 1, ego=ego, agents=agents)
+    return SimState(t=state.t + 1, ego=ego, agents=moved)
 
 
 def rollout(

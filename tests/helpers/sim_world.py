@@ -30,11 +30,13 @@ def road(
     speed_limit: float = 10.0,
     lights: np.ndarray | None = None,
     length: float = 500.0,
+    stop_line: bool = False,
 ) -> Scenario:
     """One lane along +x from x = -100 (y in [-1.75, 1.75], limit `speed_limit`), then a lane
     connector (x length-100 .. length, light states `lights` [T] if given), the drivable area exactly
-    the lane's; the ego drives it at `ego_speed` from x = 0. `others`: dicts of x [T] or float,
-    y, yaw, vx, length, width, type, valid [T]."""
+    the lane's; the ego drives it at `ego_speed` from x = 0. `stop_line`: a stop line across the lane
+    0.5 .. 1 m before the connector. `others`: dicts of x [T] or float, y, yaw, vx, length, width,
+    type, valid [T]."""
     T = steps
     t = np.arange(T) * DT
     x0, x1 = -100.0, length - 200.0
@@ -51,6 +53,9 @@ def road(
         (MapType.DRIVABLE_AREA, "road",
          np.array([[x0, -HALF], [x1 + 100, -HALF], [x1 + 100, HALF], [x0, HALF]])),
     ]  # fmt: skip
+    if stop_line:
+        quad = np.array([[x1 - 1.0, -HALF], [x1 - 0.5, -HALF], [x1 - 0.5, HALF], [x1 - 1.0, HALF]])
+        elements.append((MapType.STOP_LINE, "stop", quad))
     m = build_map(
         elements,
         speed_limit={0: speed_limit, 4: speed_limit},
