@@ -12,7 +12,7 @@ from scipy.signal import savgol_filter
 from str2_jax.data.scenario import AgentType, TrafficLight
 from str2_jax.sim import dynamics, metrics, planners, reference, world
 from str2_jax.sim.scene import scene_arrays
-from tests.helpers.sim_world import history, road, synthetic_cache, to_device
+from tests.helpers.sim_world import fork, history, road, synthetic_cache, to_device
 
 score = jax.jit(metrics.score)
 
@@ -321,6 +321,30 @@ def test_a_light_turning_red_on_an_agents_route_stops_it_at_the_stop_line(stop_l
     history = reference.rollout(scenario, "log_replay", reactive=True)
     n = min(len(ax), len(history["agent_xy"]))
     np.testing.assert_allclose(ax[:n], history["agent_xy"][:n, 0, 0], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "straight, left, turns",
+    [
+        (TrafficLight.GREEN, TrafficLight.GREEN, False),  # the straightest lane
+        (TrafficLight.RED, TrafficLight.GREEN, True),  # the one that may be entered
+        (TrafficLight.YELLOW, TrafficLight.RED, None),  # none: the route ends, it stops there
+    ],
+)
+def test_an_idm_agents_route_grows_into_the_straightest_lane_it_may_enter(straight, left, turns):
+    scenario = fork(straight, left)
+    with jax.enable_x64(True):
+        _scene, out = run(scenario)
+    x, y = out.agents.xy[:, 0, 0], out.agents.xy[:, 0, 1]
+    if turns is None:
+        assert x.max() + 4.5 / 2 < 100.0 and np.abs(y).max() < 1e-9
+    elif turns:
+        assert y.max() > 15.0
+    else:
+        assert x.max() > 130.0 and np.abs(y).max() < 1e-9
+    history = reference.rollout(scenario, "log_replay", reactive=True)
+    n = min(len(x), len(history["agent_xy"]))
+    np.testing.assert_allclose(out.agents.xy[:n, 0], history["agent_xy"][:n, 0], atol=1e-9)
 
 
 def test_sequential_and_parallel_agents_agree_on_a_free_road_and_differ_in_a_queue():

@@ -31,8 +31,6 @@ run nuscenes cache/nuscenes-fixtures all log_replay constant_velocity --no-basel
 run av2 cache/av2-fixtures all log_replay constant_velocity --no-baselines
 run synthetic cache/synthetic-n200-s0 val log_replay pdm_closed
 run synthetic cache/synthetic-n200-s0 val log_replay constant_velocity --no-baselines
-run synthetic4 cache/synthetic-n200-s0 val idm pdm_closed --limit 4
-run synthetic4 cache/synthetic-n200-s0 val idm constant_velocity --limit 4 --no-baselines
 # STR2 in closed loop (issue 15): the retrained ladder-2 CKS model with its 21 candidates (str2) and
 # alone (str2_raw)
 MODEL=(--config configs/ladder.py:ladder-2 --checkpoint results/ladder2_cks)
@@ -41,23 +39,7 @@ run av2 cache/av2-fixtures all log_replay str2_raw --no-baselines "${MODEL[@]}"
 run nuscenes cache/nuscenes-fixtures all log_replay str2_raw --no-baselines "${MODEL[@]}"
 run av2 cache/av2-fixtures all log_replay str2 --no-baselines "${MODEL[@]}"
 run nuscenes cache/nuscenes-fixtures all log_replay str2 --no-baselines "${MODEL[@]}"
-run synthetic4 cache/synthetic-n200-s0 val idm str2_raw --limit 4 --no-baselines "${MODEL[@]}"
-run synthetic4 cache/synthetic-n200-s0 val idm str2 --limit 4 --no-baselines "${MODEL[@]}"
 run synthetic cache/synthetic-n200-s0 val log_replay str2 --no-baselines "${MODEL[@]}"
-# R-CLS on the real fixtures (the sequential IDM update loops over the active agents alone since issue 15)
-run av2 cache/av2-fixtures all idm pdm_closed
-run nuscenes cache/nuscenes-fixtures all idm pdm_closed
-run av2 cache/av2-fixtures all idm constant_velocity --no-baselines
-run nuscenes cache/nuscenes-fixtures all idm constant_velocity --no-baselines
-run av2 cache/av2-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
-run nuscenes cache/nuscenes-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
-run av2 cache/av2-fixtures all idm str2 --no-baselines "${MODEL[@]}"
-run nuscenes cache/nuscenes-fixtures all idm str2 --no-baselines "${MODEL[@]}"
-# R-CLS on the whole synthetic validation split
-run synthetic cache/synthetic-n200-s0 val idm constant_velocity --no-baselines
-run synthetic cache/synthetic-n200-s0 val idm str2_raw --no-baselines "${MODEL[@]}"
-run synthetic cache/synthetic-n200-s0 val idm str2 "${MODEL[@]}"
-run synthetic cache/synthetic-n200-s0 val idm pdm_closed --no-baselines
 # World version 2 of the synthetic world (the kinematics fix; README "The synthetic world"): the
 # rows above are on a version 1 cache. NR on its validation split, and log replay on all 200
 W2=cache/synthetic-w2-n200-s0
@@ -67,3 +49,17 @@ run synthw2all $W2 all log_replay log_replay --no-baselines
 run synthw2 $W2 val log_replay constant_velocity --no-baselines
 run synthw2 $W2 val log_replay pdm_closed
 run synthw2 $W2 val log_replay str2 --no-baselines "${MODEL[@]}"
+# R-CLS with nuPlan's IDM agents as ported in sim/agents.py (lazy route growth, footprint gaps, stop
+# lines): the world-2 validation split and the real fixtures; the baselines first, STR2 last
+run synthw2 $W2 val idm pdm_closed
+run av2 cache/av2-fixtures all idm pdm_closed
+run nuscenes cache/nuscenes-fixtures all idm pdm_closed
+run synthw2 $W2 val idm constant_velocity --no-baselines
+run av2 cache/av2-fixtures all idm constant_velocity --no-baselines
+run nuscenes cache/nuscenes-fixtures all idm constant_velocity --no-baselines
+run av2 cache/av2-fixtures all idm str2 --no-baselines "${MODEL[@]}"
+run nuscenes cache/nuscenes-fixtures all idm str2 --no-baselines "${MODEL[@]}"
+run synthw2 $W2 val idm str2 --no-baselines "${MODEL[@]}"
+run av2 cache/av2-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
+run nuscenes cache/nuscenes-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
+run synthw2 $W2 val idm str2_raw --no-baselines "${MODEL[@]}"

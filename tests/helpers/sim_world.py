@@ -173,3 +173,54 @@ def to_device(tree):
     import jax
 
     return jax.tree.map(jnp.asarray, tree)
+
+
+def fork(straight_light: int, left_light: int, steps: int = 201) -> Scenario:
+    """A lane along +x to x = 100 forking into a straight lane connector (to x = 150) and a left
+    turn of 20 m radius (to (120, 20)), their lights fixed; the ego at 2 m/s from x = 0 and one
+    vehicle at 6 m/s from x = 62 at START (its route grows into the fork within its first second)."""
+    T = steps
+    t = np.arange(T) * DT
+    theta = np.linspace(0.0, np.pi / 2, 32)
+    left = np.stack([100 + 20 * np.sin(theta), 20 - 20 * np.cos(theta)], -1)
+    elements = [
+        (MapType.LANE, "lane", np.array([[-100.0, 0.0], [100.0, 0.0]])),
+        (MapType.LANE_CONNECTOR, "straight", np.array([[100.0, 0.0], [150.0, 0.0]])),
+        (MapType.LANE_CONNECTOR, "left", left),
+        (MapType.ROADBLOCK, "block", np.array([[-100, -2], [100, -2], [100, 2], [-100, 2.0]])),
+        (MapType.ROADBLOCK_CONNECTOR, "cs", np.array([[100, -2], [150, -2], [150, 2], [100, 2.0]])),
+        (
+            MapType.ROADBLOCK_CONNECTOR,
+            "cl",
+            np.array([[100, -2], [125, -2], [125, 22], [100, 22.0]]),
+        ),
+        (MapType.DRIVABLE_AREA, "road", np.array([[-100, -2], [150, -2], [150, 25], [-100, 25.0]])),
+    ]
+    m = build_map(
+        elements,
+        speed_limit={0: 10.0, 1: 10.0, 2: 10.0},
+        parent={0: 3, 1: 4, 2: 5},
+        successors={0: [1, 2]},
+    )
+    rows = [
+        (2.0 * t, dynamics.EGO_LENGTH, dynamics.EGO_WIDTH, 2.0),
+        (50.0 + 6.0 * t, 4.5, 2.0, 6.0),
+    ]
+    A = len(rows)
+    f32 = lambda v: np.stack([np.broadcast_to(np.float32(x), (T,)) for x in v])  # noqa: E731
+    agents = Agents(
+        x=f32([r[0] for r in rows]), y=np.zeros((A, T), np.float32), yaw=np.zeros((A, T), np.float32),
+        vx=f32([r[3] for r in rows]), vy=np.zeros((A, T), np.float32),
+        length=f32([r[1] for r in rows]), width=f32([r[2] for r in rows]),
+        valid=np.ones((A, T), bool), types=np.array([AgentType.VEHICLE] * A, np.int8),
+        ids=np.array([f"a{i}" for i in range(A)]), ego=0,
+    )  # fmt: skip
+    states = np.tile(np.array([straight_light, left_light], np.int8), (T, 1))
+    return Scenario(
+        timestamps=t.astype(np.float32),
+        agents=agents,
+        map=m,
+        route=Route(lanes=np.array([0, 1], np.int32), roadblocks=np.array([3, 4], np.int32)),
+        traffic_lights=TrafficLights(lanes=np.array([1, 2], np.int32), states=states),
+        metadata=Metadata("test", "fork", "fork", "", "<test fork>", (0.0, 0.0)),
+    ).validate()
