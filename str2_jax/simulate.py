@@ -361,7 +361,7 @@ DEVIATIONS = [
     "progress along the Scenario's route centreline on route lanes (nuPlan: the expert's roadblocks)",
     "the centre's lane: nuPlan's candidate rule without its 5 m connector stickiness and clean-up",
     "IDM agents: a path's last baseline state kept (the devkit's create_path_from_se2 drops it)",
-    "IDM agents: buffered paths' joins as discs (shapely: outer fillets; they differ within W/2 of an end)",
+    "IDM agents: buffered paths as GEOS's pieces near their ends, capsules between (within 2 mm of shapely)",
     "IDM agents: a connector's stop lines are the STOP_LINE polygons meeting it or a lane entering it",
     "PDM-Closed on the route centreline, with the IDM leader rule and the devkit's tracker fit",
     "initial ego: logged speed along the heading, central-difference acceleration, steering angle 0",

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import shapely
 from scipy.signal import savgol_filter
 
 from str2_jax.data.scenario import AgentType, TrafficLight
@@ -248,6 +249,50 @@ def test_a_straight_reference_is_tracked_to_within_five_centimetres():
 
 
 # ---------------------------------------------------------------------- IDM agents
+def test_buffered_paths_and_their_distances_match_shapely():
+    # nuPlan's agents measure gaps to flat-capped, round-joined shapely buffers of their paths:
+    # geometry.Shape builds them from quads and capsules; over random bent paths and boxes its
+    # distances equal shapely's on the same pieces (the reference's) to 1e-9 and GEOS's own buffer
+    # to its arc polygons and input simplification (a few mm)
+    from str2_jax.sim import geometry
+
+    rng = np.random.default_rng(0)
+    r = 1.1
+    paths, boxes = [], []
+    for _ in range(40):
+        n = int(rng.integers(2, 12))
+        heading = np.cumsum(rng.normal(0, 0.15, n))
+        step = rng.uniform(0.3, 2.0, n)
+        d = np.stack([step * np.cos(heading), step * np.sin(heading)], -1)
+        paths.append(np.r_[[[0.0, 0.0]], np.cumsum(d, 0)])
+        c = paths[-1][rng.integers(len(paths[-1]))] + rng.normal(0, 2.5, 2)
+        boxes.append((c, rng.uniform(-3, 3)))
+    with jax.enable_x64(True):
+
+        def distance(pts, n, c, yaw):
+            shape, cut = geometry.buffered_polyline(pts, n, jnp.asarray(r))
+            corners = geometry.box_corners(c, yaw, jnp.asarray(4.5), jnp.asarray(2.0))
+            return geometry.shape_distance(
+                geometry.box_shape(corners, jnp.asarray(True)), shape
+            ), cut
+
+        padded = np.stack([np.r_[p, np.repeat(p[-1:], 12 - len(p), 0)] for p in paths])
+        got, cut = jax.jit(jax.vmap(distance))(
+            padded, np.array([len(p) for p in paths]), np.stack([c for c, _ in boxes]),
+            np.array([y for _, y in boxes]),
+        )  # fmt: skip
+    cut = np.asarray(cut)  # more segments within the end zone than the slots (0.3 m ones)
+    assert 0 < cut.sum() <= 4
+    for p, (c, yaw), g, short in zip(paths, boxes, np.asarray(got), cut, strict=True):
+        box = reference.box(c[0], c[1], yaw, 4.5, 2.0)
+        pieces = reference.Pieces(*reference.buffered(p, r))
+        assert g == pytest.approx(
+            reference.pieces_distance(pieces, reference.Pieces([box], [])), abs=1e-9
+        )
+        geos = shapely.LineString(p).buffer(r, cap_style="flat").distance(box)
+        assert short or g == pytest.approx(geos, abs=5e-3)
+
+
 #: rollouts run long at the suite's XLA setting (LLVM optimisation off, conftest): compiled with it on
 FAST = {"xla_backend_optimization_level": 1}
 

@@ -182,14 +182,15 @@ def footprint(path, path_s, n, progress, velocity, length, width, p: IDMParams) 
     end = jnp.clip(here + length / 2 + velocity * p.headway, lo, hi)
     pts, count, over = trimmed(path, path_s, n, start, end, FOOTPRINT_POINTS)
     box = _box(state_at(path, path_s, n, here), length, width)
-    buffered = geometry.buffered_polyline(pts[:, :2], count, width / 2)
-    return geometry.union(geometry.box_shape(box, jnp.asarray(True), 0), buffered), over
+    buffered, cut = geometry.buffered_polyline(pts[:, :2], count, width / 2)
+    return geometry.union(geometry.box_shape(box, jnp.asarray(True), 0), buffered), over | cut
 
 
 def box_entry(corners: jax.Array, valid: jax.Array) -> Shape:
     """Boxes [..., 4, 2] as occupancy entries with a footprint's piece slots."""
     box = geometry.box_shape(corners, valid, FOOTPRINT_POINTS - 1)
-    return geometry.union(box, geometry.empty_shape(corners.shape[:-2], 2, 0, corners.dtype))
+    quads = 4 * geometry.END_SEGMENTS
+    return geometry.union(box, geometry.empty_shape(corners.shape[:-2], quads, 0, corners.dtype))
 
 
 def _bounding_circle(s: Shape) -> tuple[jax.Array, jax.Array]:
@@ -392,7 +393,7 @@ def turn(
     lo, hi = a.path_s[0], a.path_s[a.path_n - 1]
     here = jnp.clip(a.progress, lo, hi)
     to_go, m, over = trimmed(a.path, a.path_s, a.path_n, here, None, a.path.shape[0])
-    corridor = geometry.buffered_polyline(to_go[:, :2], m, width / 2)
+    corridor, cut_corridor = geometry.buffered_polyline(to_go[:, :2], m, width / 2)
     gap, speed, heading, found, exact = leader(entries, a.shape, corridor, to_go, m, width / 2, me)
     own_heading = state_at(a.path, a.path_s, a.path_n, here)[2]
     v_lead = jnp.where(found, speed * jnp.cos(wrap(heading - own_heading)), 0.0)
@@ -403,7 +404,7 @@ def turn(
     progress, velocity = idm_step(a.progress, a.velocity, target, gap, v_lead, p, dt)
     # the devkit solves from progress 0 and adds: the same sum
     shape, cut_fp = footprint(a.path, a.path_s, a.path_n, progress, velocity, length, width, p)
-    flagged = cut | over | cut_fp | ~exact
+    flagged = cut | over | cut_corridor | cut_fp | ~exact
     return a._replace(
         progress=progress,
         velocity=velocity,

@@ -231,31 +231,81 @@ def box_shape(corners: jax.Array, valid: jax.Array, caps: int = 0) -> Shape:
     return empty._replace(quads=corners[..., None, :, :], quad_valid=valid[..., None])
 
 
-def buffered_polyline(points: jax.Array, n: jax.Array, half_width: jax.Array) -> Shape:
-    """A polyline [N, 2] (its first n points) buffered by half_width with flat caps and round joins
-    (shapely's `buffer(w, cap_style=flat)`): a rectangle for the first and the last segment, a
-    capsule for each one between them, and a disc at the second point when there are exactly two
-    segments (their join). Empty for fewer than 2 points. Quads [2], caps [N - 1]."""
+END_ZONE = 1.5  # half widths: how near a path's end its buffer is built piece for piece
+END_SEGMENTS = 3  # segment slots at each end built piece for piece
+FILLET_QUANTUM = jnp.pi / 32  # GEOS's round-join step (shapely's quad_segs = 16)
+
+
+def _outer_fillet(v: jax.Array, u1: jax.Array, u2: jax.Array, r: jax.Array):
+    """GEOS's round join at vertex v [2] between unit directions u1, u2 [2] on the outer side, as
+    a convex quad [4, 2] (v, the two offset ends, the arc's midpoint where GEOS places one, i.e. 2
+    arc segments; else the chord's end twice), and whether GEOS would place more (3+ segments)."""
+    cross = u1[0] * u2[1] - u1[1] * u2[0]
+    turn = jnp.arctan2(cross, u1 @ u2)  # rad, > 0 to the left
+    side = jnp.where(turn > 0, -1.0, 1.0)  # the outer side: right of a left turn
+
+    def normal(u):
+        return side * jnp.stack([-u[1], u[0]])
+
+    n1, n2 = normal(u1), normal(u2)
+    half = turn / 2
+    c, s = jnp.cos(half), jnp.sin(half)
+    mid = jnp.stack([c * n1[0] - s * n1[1], s * n1[0] + c * n1[1]])
+    segments = jnp.floor(jnp.abs(turn) / FILLET_QUANTUM + 0.5)
+    third = jnp.where(segments >= 2, v + r * mid, v + r * n2)
+    # GEOS joins offset ends nearer than 1e-3 half widths directly (no fillet)
+    some = jnp.linalg.norm(n1 - n2) >= 1e-3
+    return jnp.stack([v, v + r * n1, third, v + r * n2]), some, segments > 2
+
+
+def buffered_polyline(points: jax.Array, n: jax.Array, half_width: jax.Array):
+    """A polyline [N, 2] (its first n points, no two alike) buffered by half_width with flat caps
+    and round joins, as shapely's `buffer(w, cap_style="flat")`, and whether its slots cut it short.
+
+    Within END_ZONE half widths (arc length) of either end the buffer is built as GEOS does: a
+    rectangle per segment (END_SEGMENTS at each end) and GEOS's outer fillet per join between two
+    of them. Between, each segment is a capsule (its rectangle and a disc at each end): its discs
+    cover the joins' fillets and, that far from the ends, reach no farther than the neighbouring
+    rectangles, so the union is the same up to GEOS's arc polygons (within 1.2e-3 half widths).
+    Quads [4 END_SEGMENTS], caps [N - 1]. Empty for fewer than 2 points."""
+    N = points.shape[0]
+    r = jnp.asarray(half_width, points.dtype)
     a, b = points[:-1], points[1:]
-    k = jnp.arange(a.shape[0])
-    segs = n - 1
+    k = jnp.arange(N - 1)
     u = b - a
     length = jnp.linalg.norm(u, axis=-1)
-    nrm = jnp.stack([-u[:, 1], u[:, 0]], -1) / jnp.maximum(length, 1e-300)[:, None] * half_width
+    seg_valid = (k < n - 1) & (length > 0)
+    unit = u / jnp.maximum(length, 1e-300)[:, None]
+    cum = jnp.concatenate([jnp.zeros(1, points.dtype), jnp.cumsum(jnp.where(k < n - 1, length, 0))])
+    total = cum[jnp.maximum(n - 1, 0)]
+    near = (cum < END_ZONE * r) | (total - cum < END_ZONE * r)  # [N] per point
+    exact = seg_valid & (near[:-1] | near[1:])
+    E = min(END_SEGMENTS, N - 1)
+    slot = jnp.concatenate([jnp.arange(E), jnp.maximum(n - 1 - E, 0) + jnp.arange(E)])
+    slot = jnp.minimum(slot, N - 2)
+    in_slot = (k < E) | (k >= n - 1 - E)
+    nrm = jnp.stack([-unit[:, 1], unit[:, 0]], -1) * r
     rect = jnp.stack([a + nrm, b + nrm, b - nrm, a - nrm], axis=-2)  # [N - 1, 4, 2]
-    last = jnp.maximum(segs - 1, 0)
-    quads = jnp.stack([rect[0], rect[last]])
-    quad_valid = jnp.stack([(segs >= 1) & (length[0] > 0), (segs >= 2) & (length[last] > 0)])
-    inner = (k >= 1) & (k < segs - 1)
-    join = (k == 0) & (segs == 2)  # the disc at point 1: a zero-length capsule there
-    cap_a = jnp.where(join[:, None], b, a)
-    return Shape(
-        quads,
-        quad_valid,
-        cap_a,
-        b,
-        jnp.broadcast_to(half_width, k.shape).astype(points.dtype),
-        inner | join,
+    rect_valid = exact[slot] & (slot < n - 1)
+    # a fillet at each point between two rectangles in the slots
+    point = jnp.minimum(slot + 1, N - 1)
+    left, right = jnp.maximum(point - 1, 0), jnp.minimum(point, N - 2)
+    fillet, some, many = jax.vmap(lambda v, i, j: _outer_fillet(v, unit[i], unit[j], r))(
+        points[point], left, right
+    )
+    fillet_valid = (point <= n - 2) & exact[left] & exact[right] & in_slot[left] & in_slot[right]
+    fillet_valid = fillet_valid & some
+    cut = jnp.any(exact & ~in_slot) | jnp.any(fillet_valid & many)
+    return (
+        Shape(
+            jnp.concatenate([rect[slot], fillet]),
+            jnp.concatenate([rect_valid, fillet_valid]),
+            a,
+            b,
+            jnp.broadcast_to(r, k.shape),
+            seg_valid & ~(exact & in_slot),
+        ),
+        cut,
     )
 
 

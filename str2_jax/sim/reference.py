@@ -499,6 +499,7 @@ def leader(path: Path, stops, s: float, length: float, width: float, obstacles, 
 
 # ---------------------------------------------------------------------- nuPlan's IDM agents
 MIN_PATH_LENGTH = 20.0  # idm_agents: minimum_path_length
+END_ZONE, END_SEGMENTS = 1.5, 3  # JAX: `geometry.END_ZONE`, `geometry.END_SEGMENTS`
 #: set to a list to record each IDM turn: (step, slot, leader key or "free", gap, route lanes)
 TRACE: list | None = None
 
@@ -606,26 +607,46 @@ class Pieces(NamedTuple):
 
 
 def buffered(points: np.ndarray, r: float) -> tuple[list, list]:
-    """A polyline buffered by r with flat caps. JAX: as `geometry.buffered_polyline`, a rectangle
-    for the first and the last segment and a capsule (a disc's sweep) for each between, with a disc
-    at the join of exactly two segments: shapely's round joins are fillets on the outer side, so
-    the two differ within r of a path's end, where a join's disc can reach past the flat cap
-    (README); elsewhere they agree up to shapely's arc polygons."""
-    segs = [(points[k], points[k + 1]) for k in range(len(points) - 1)]
-
-    def rect(a, b):
-        u = b - a
-        length = math.hypot(*u)
-        if length == 0:
-            return None
-        nrm = np.array([-u[1], u[0]]) / length * r
-        return shapely.Polygon([a + nrm, b + nrm, b - nrm, a - nrm])
-
-    ends = [segs[0]] + ([segs[-1]] if len(segs) >= 2 else [])
-    polys = [g for g in (rect(a, b) for a, b in ends) if g is not None]
-    caps = [(shapely.LineString([a, b]), r) for a, b in segs[1:-1]]
-    if len(segs) == 2:
-        caps.append((shapely.Point(points[1]), r))
+    """A polyline buffered by r with flat caps, as GEOS builds it within END_ZONE half widths of
+    either end: a rectangle per segment and the outer round-join fillet between two of them (its
+    arc in GEOS's steps of pi / 32, as a polygon). JAX: between, a capsule per segment (exact discs
+    where GEOS polygonizes the fillet arcs: within 1.2e-3 half widths), and at most END_SEGMENTS
+    segments at each end piece for piece (`geometry.buffered_polyline`)."""
+    pts = np.asarray(points, np.float64)
+    segs = [(pts[k], pts[k + 1]) for k in range(len(pts) - 1)]
+    length = np.array([math.hypot(*(b - a)) for a, b in segs])
+    cum = np.r_[0.0, np.cumsum(length)]
+    near = (cum < END_ZONE * r) | (cum[-1] - cum < END_ZONE * r)
+    exact = [bool(length[k] > 0 and (near[k] or near[k + 1])) for k in range(len(segs))]
+    E = END_SEGMENTS
+    in_slot = [k < E or k >= len(segs) - E for k in range(len(segs))]
+    polys, caps = [], []
+    for k, (a, b) in enumerate(segs):
+        if length[k] == 0:
+            continue
+        if exact[k] and in_slot[k]:
+            u = (b - a) / length[k]
+            nrm = np.array([-u[1], u[0]]) * r
+            polys.append(shapely.Polygon([a + nrm, b + nrm, b - nrm, a - nrm]))
+        else:
+            caps.append((shapely.LineString([a, b]), r))
+    for v in range(1, len(pts) - 1):
+        if not (exact[v - 1] and exact[v] and in_slot[v - 1] and in_slot[v]):
+            continue
+        u1 = (segs[v - 1][1] - segs[v - 1][0]) / length[v - 1]
+        u2 = (segs[v][1] - segs[v][0]) / length[v]
+        turn = math.atan2(u1[0] * u2[1] - u1[1] * u2[0], u1 @ u2)
+        side = -1.0 if turn > 0 else 1.0
+        n1, n2 = side * np.array([-u1[1], u1[0]]), side * np.array([-u2[1], u2[0]])
+        if np.linalg.norm(n1 - n2) < 1e-3:
+            continue  # GEOS: offset ends this near are joined directly
+        steps = int(abs(turn) / (math.pi / 32) + 0.5)
+        start = math.atan2(n1[1], n1[0])
+        arc = [start + turn * i / steps for i in range(1, steps)] if steps >= 2 else []
+        ring = [pts[v], pts[v] + r * n1]
+        ring += [pts[v] + r * np.array([math.cos(t), math.sin(t)]) for t in arc]
+        ring += [pts[v] + r * n2]
+        polys.append(shapely.Polygon(ring))
     return polys, caps
 
 
