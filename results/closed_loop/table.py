@@ -15,8 +15,7 @@ ROWS = [
     ("synthetic all (200), world 2", "synthw2all", "log_replay", "NR-CLS"),
     ("Argoverse 2 fixtures (2)", "av2", "log_replay", "NR-CLS"),
     ("nuScenes fixtures (2)", "nuscenes", "log_replay", "NR-CLS"),
-    ("synthetic val (22), world 1", "synthetic", "idm", "R-CLS"),
-    ("synthetic val, first 4, world 1", "synthetic4", "idm", "R-CLS"),
+    ("synthetic val (22), world 2", "synthw2", "idm", "R-CLS"),
     ("Argoverse 2 fixtures (2)", "av2", "idm", "R-CLS"),
     ("nuScenes fixtures (2)", "nuscenes", "idm", "R-CLS"),
 ]

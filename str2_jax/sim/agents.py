@@ -54,6 +54,7 @@ AGENT_RADIUS = 100.0  # m: agents farther from the ego leave the simulation for 
 FOOTPRINT_POINTS = 48  # states of a footprint's path at most
 GROWTH_PER_STEP = 4  # lanes plan_route may append in one tick
 CANDIDATES = 8  # entries whose exact distance the leader search measures
+NEARBY = 64  # entries the leader search looks at closer (nearest the agent first)
 REPEATED = 1e-8  # m: np.isclose(progress step, 0): a repeated path state
 
 
@@ -213,6 +214,14 @@ class Occupancy(NamedTuple):
     speed: jax.Array  # m/s, the entry's speed along its heading (0: standing)
     heading: jax.Array  # rad
     valid: jax.Array  # bool
+    centre: jax.Array  # [K, 2] m, a circle holding the entry
+    radius: jax.Array  # [K] m
+
+
+def entries(shape: Shape, speed, heading, valid) -> Occupancy:
+    """Occupancy entries [K] of shapes, with their bounding circles."""
+    c, r = _bounding_circle(shape)
+    return Occupancy(shape, speed, heading, valid, c, r)
 
 
 def _concat(*parts: Occupancy) -> Occupancy:
@@ -222,28 +231,42 @@ def _concat(*parts: Occupancy) -> Occupancy:
 def leader(occupancy: Occupancy, own: Shape, corridor: Shape, line: jax.Array, m, half_width, me):
     """(gap m, speed, heading, found, exact) of the nearest valid entry (not slot `me`) that
     intersects the corridor (`line` [Q, 3], its first m states, buffered by half_width), measured
-    from the agent's own entry `own`: the speed and heading are the entry's."""
+    from the agent's own entry `own`: the speed and heading are the entry's.
+
+    Three narrowing stages, each certified (`exact`): the NEARBY entries nearest the corridor's
+    start among those whose bounding circles come within its length of it, those of them whose
+    circles meet its polyline's half-width band, and the CANDIDATES nearest to `own` among those,
+    whose exact distances are measured."""
     K = occupancy.valid.shape[0]
-    c, r = _bounding_circle(occupancy.shape)
-    own_c, own_r = _bounding_circle(own)
-    # an entry whose circle stays farther than the half width from the polyline cannot meet it
+    c, r = occupancy.centre, occupancy.radius
     seg = jnp.arange(line.shape[0] - 1) < m - 1
-    d = geometry.point_segment_distance(c[:, None], line[None, :-1, :2], line[None, 1:, :2])
-    near = jnp.min(jnp.where(seg, d, jnp.inf), axis=-1)
-    possible = occupancy.valid & (jnp.arange(K) != me) & (near - r - half_width <= 0)
-    bound = jnp.where(possible, jnp.linalg.norm(c - own_c, axis=-1) - r - own_r, jnp.inf)
-    M = min(CANDIDATES, K)
-    neg, pick = jax.lax.top_k(-bound, min(M + 1, K))
-    lower, cand = -neg, pick[:M]
+    step = jnp.linalg.norm(line[1:, :2] - line[:-1, :2], axis=-1)
+    reach = jnp.sum(jnp.where(seg, step, 0.0))
+    ahead = jnp.linalg.norm(c - line[0, :2], axis=-1) - r - half_width
+    maybe = occupancy.valid & (jnp.arange(K) != me) & (ahead <= reach)
+    T = min(NEARBY, K)
+    neg, nearby = jax.lax.top_k(-jnp.where(maybe, ahead, jnp.inf), T)
+    exact = (T == K) | (jnp.sum(maybe) <= T)
+    # an entry whose circle stays farther than the half width from the polyline cannot meet it
+    d = geometry.point_segment_distance(c[nearby, None], line[None, :-1, :2], line[None, 1:, :2])
+    band = jnp.min(jnp.where(seg, d, jnp.inf), axis=-1)
+    possible = jnp.isfinite(neg) & (band - r[nearby] - half_width <= 0)
+    own_c, own_r = _bounding_circle(own)
+    bound = jnp.where(
+        possible, jnp.linalg.norm(c[nearby] - own_c, axis=-1) - r[nearby] - own_r, jnp.inf
+    )
+    M = min(CANDIDATES, T)
+    neg, pick = jax.lax.top_k(-bound, min(M + 1, T))
+    lower, cand = -neg, nearby[pick[:M]]
     shapes = jax.tree.map(lambda x: x[cand], occupancy.shape)
     hits = jax.vmap(lambda s: geometry.shape_distance(s, corridor) <= 0.0)(shapes)
     dist = jax.vmap(lambda s: geometry.shape_distance(s, own))(shapes)
     dist = jnp.where(hits & jnp.isfinite(lower[:M]), dist, jnp.inf)
     k = jnp.argmin(dist)
     found = jnp.isfinite(dist[k])
-    next_bound = lower[M] if K > M else jnp.inf
+    next_bound = lower[M] if T > M else jnp.inf
     # exact unless an entry left out could be nearer (or could be the only one)
-    exact = ~jnp.isfinite(next_bound) | (found & (dist[k] <= next_bound))
+    exact = exact & (~jnp.isfinite(next_bound) | (found & (dist[k] <= next_bound)))
     o = cand[k]
     return dist[k], occupancy.speed[o], occupancy.heading[o], found, exact
 
@@ -373,7 +396,7 @@ def _stop_lines(scene: Scene, a: _Agent, lights: jax.Array) -> Occupancy:
     quads = scene.lane_stop[lanes].reshape(-1, 4, 2)  # [R * NS, 4, 2]
     valid = (red[:, None] & scene.lane_stop_valid[lanes]).reshape(-1)
     z = jnp.zeros(valid.shape, quads.dtype)
-    return Occupancy(box_entry(quads, valid), z, z, valid)
+    return entries(box_entry(quads, valid), z, z, valid)
 
 
 def turn(
@@ -389,12 +412,12 @@ def turn(
 ) -> _Agent:
     """One agent's turn of `propagate_agents`: route, stop lines, leader, IDM, new footprint."""
     a, cut = plan_route(scene, a, lights, p)
-    entries = _concat(occupancy, _stop_lines(scene, a, lights))
+    seen = _concat(occupancy, _stop_lines(scene, a, lights))
     lo, hi = a.path_s[0], a.path_s[a.path_n - 1]
     here = jnp.clip(a.progress, lo, hi)
     to_go, m, over = trimmed(a.path, a.path_s, a.path_n, here, None, a.path.shape[0])
     corridor, cut_corridor = geometry.buffered_polyline(to_go[:, :2], m, width / 2)
-    gap, speed, heading, found, exact = leader(entries, a.shape, corridor, to_go, m, width / 2, me)
+    gap, speed, heading, found, exact = leader(seen, a.shape, corridor, to_go, m, width / 2, me)
     own_heading = state_at(a.path, a.path_s, a.path_n, here)[2]
     v_lead = jnp.where(found, speed * jnp.cos(wrap(heading - own_heading)), 0.0)
     gap = jnp.where(found, gap, a.path_s[a.path_n - 1] - a.progress - length / 2)
@@ -440,18 +463,18 @@ def agents_step(
     A = state.active.shape[0]
     zero = jnp.zeros(A, ego_box.dtype)
     fixed = _concat(
-        Occupancy(
+        entries(
             box_entry(ego_box[None], jnp.ones(1, bool)),
             jnp.abs(ego_speed)[None],
             ego_heading[None],
             jnp.ones(1, bool),
         ),
-        Occupancy(box_entry(open_loop_boxes, open_loop_valid), zero, zero, open_loop_valid),
+        entries(box_entry(open_loop_boxes, open_loop_valid), zero, zero, open_loop_valid),
     )
 
     def occupancy_of(st: AgentsState) -> Occupancy:
         pose = agent_poses(st)
-        return _concat(Occupancy(st.shape, st.velocity, pose[:, 2], st.active), fixed)
+        return _concat(entries(st.shape, st.velocity, pose[:, 2], st.active), fixed)
 
     def move(st: AgentsState, i, occupancy: Occupancy) -> _Agent:
         return turn(scene, _get(st, i), i, occupancy, lights, length[i], width[i], dt, p)
@@ -465,10 +488,13 @@ def agents_step(
             a = move(st, i, occupancy)
             st = _set(st, i, a)
             pose = state_at(a.path, a.path_s, a.path_n, a.progress)
+            c, r = _bounding_circle(a.shape)
             occupancy = occupancy._replace(
                 shape=jax.tree.map(lambda x, y: x.at[i].set(y), occupancy.shape, a.shape),
                 speed=occupancy.speed.at[i].set(a.velocity),
                 heading=occupancy.heading.at[i].set(pose[2]),
+                centre=occupancy.centre.at[i].set(c),
+                radius=occupancy.radius.at[i].set(r),
             )
             return st, occupancy
 
