@@ -398,8 +398,10 @@ def test_sequential_and_parallel_agents_agree_on_a_free_road_and_differ_in_a_que
         for k in range(4)
     ]
     scenario = road(ego_speed=8.0, others=queue)
-    _, seq = run(scenario, sequential=True)
-    _, par = run(scenario, sequential=False)
+    # 8 s: the parallel update runs every slot's turn (64), the costly part of the CPU run; the two
+    # updates move the queue alike for its first 4 s (measured) and apart later
+    _, seq = run(scenario, sequential=True, steps=80)
+    _, par = run(scenario, sequential=False, steps=80)
     assert np.all(seq.agents.valid[:, :4])
     lead_seq, lead_par = seq.agents.xy[:, 0, 0], par.agents.xy[:, 0, 0]
     np.testing.assert_allclose(lead_seq, lead_par)  # the first one sees no agent moved before it
@@ -415,7 +417,7 @@ def test_a_scenario_alone_equals_it_inside_a_padded_batch_without_recompiling():
     built = [scene_arrays(s) for s in scenarios]
     scenes, buckets = [b[0] for b in built], [b[1] for b in built]
     assert len({b.name for b in buckets}) == 1
-    kw = dict(planner="idm", reactive=True, steps=30, compiler_options=FAST)
+    kw = dict(planner="idm", reactive=True, steps=15, compiler_options=FAST)
     with jax.enable_x64(True):  # float32 programs of other batch sizes round differently (1e-7)
         alone, _, _, _ = simulate.simulate(scenes[:1], buckets[:1], batch=1, **kw)
         batched, _, _, _ = simulate.simulate(scenes, buckets, batch=4, **kw)

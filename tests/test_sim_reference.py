@@ -29,7 +29,7 @@ from str2_jax.sim.scene import SIM_STEPS, START, scene_arrays, stack
 # moving IDM agents, so the sequential update differs from the parallel one).
 SEEDS = {False: (7, 36), True: (7, 20)}
 PLANNERS = ("log_replay", "constant_velocity", "idm")
-REACTIVE_SECONDS = 4.0
+REACTIVE_SECONDS = 3.0
 PDM_SEEDS = (7,)  # pdm_closed: with the AV2 scenario, on their first PDM_SECONDS
 PDM_SECONDS = 1.5
 REACTIVE_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}

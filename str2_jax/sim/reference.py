@@ -651,15 +651,16 @@ def buffered(points: np.ndarray, r: float) -> tuple[list, list]:
 
 
 def pieces_distance(x: Pieces, y: Pieces) -> float:
-    """shapely's distance between two unions of pieces (0 where they meet)."""
-    best = math.inf
-    for g in x.polygons:
-        best = min([best, *(g.distance(h) for h in y.polygons)])
-        best = min([best, *(g.distance(c) - r for c, r in y.capsules)])
-    for c, r in x.capsules:
-        best = min([best, *(h.distance(c) - r for h in y.polygons)])
-        best = min([best, *(c.distance(d) - r - q for d, q in y.capsules)])
-    return max(best, 0.0)
+    """shapely's distance between two unions of pieces (0 where they meet): over every pair, a
+    polygon's or a capsule's segment's distance less the capsules' radii."""
+    gx = np.array([*x.polygons, *(c for c, _ in x.capsules)], dtype=object)
+    gy = np.array([*y.polygons, *(c for c, _ in y.capsules)], dtype=object)
+    if not len(gx) or not len(gy):
+        return math.inf
+    rx = np.r_[np.zeros(len(x.polygons)), [r for _, r in x.capsules]]
+    ry = np.r_[np.zeros(len(y.polygons)), [r for _, r in y.capsules]]
+    d = shapely.distance(gx[:, None], gy[None, :]) - rx[:, None] - ry[None, :]
+    return max(float(d.min()), 0.0)
 
 
 class Agents(NamedTuple):
