@@ -41,7 +41,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from str2_jax.data.scenario import AgentType, TrafficLight
+from str2_jax.data.scenario import TrafficLight
 from str2_jax.sim import geometry
 from str2_jax.sim.dynamics import wrap
 from str2_jax.sim.geometry import Shape
@@ -106,7 +106,6 @@ def trimmed(path, path_s, n, start, end, cap: int):
     front = valid & (path_s > start)
     i0 = jnp.argmax(front)
     if end is None:
-        i1 = n - 1
         tail_any = jnp.asarray(True)
         inner = n - i0
         closing = 0
@@ -170,10 +169,6 @@ def path_with_lane(path, path_s, n, progress, lane_points, lane_n):
 
 
 # ---------------------------------------------------------------------- shapes
-def _box(pose: jax.Array, length, width) -> jax.Array:
-    return geometry.box_corners(pose[:2], pose[2], length, width)
-
-
 def footprint(path, path_s, n, progress, velocity, length, width, p: IDMParams) -> tuple:
     """`IDMAgent.projected_footprint`: its box at the clamped progress, and its path from L/2
     behind to L/2 + v T ahead (clamped) buffered by W/2, flat caps. (Shape, cut short)."""
@@ -182,7 +177,8 @@ def footprint(path, path_s, n, progress, velocity, length, width, p: IDMParams) 
     start = jnp.clip(here - length / 2, lo, hi)
     end = jnp.clip(here + length / 2 + velocity * p.headway, lo, hi)
     pts, count, over = trimmed(path, path_s, n, start, end, FOOTPRINT_POINTS)
-    box = _box(state_at(path, path_s, n, here), length, width)
+    pose = state_at(path, path_s, n, here)
+    box = geometry.box_corners(pose[:2], pose[2], length, width)
     buffered, cut = geometry.buffered_polyline(pts[:, :2], count, width / 2)
     return geometry.union(geometry.box_shape(box, jnp.asarray(True), 0), buffered), over | cut
 
@@ -509,8 +505,3 @@ def agents_step(
         _get(state, slice(None)),
     )
     return _set(state, slice(None), merged)
-
-
-def vehicles(scene: Scene) -> jax.Array:
-    """[A] bool: the slots IDM drives (vehicles snapped to a lane at the start)."""
-    return (scene.agent_lane >= 0) & (scene.agent_type == AgentType.VEHICLE)

@@ -123,10 +123,9 @@ class Path:
     centreline's points are 1 m apart along the lanes they were sampled from, their chords slightly
     less). Positions between points are linear in s; a pose's heading is its segment's."""
 
-    def __init__(self, xy: np.ndarray, s: np.ndarray, lane: np.ndarray | None = None):
+    def __init__(self, xy: np.ndarray, s: np.ndarray):
         self.xy = np.asarray(xy, np.float64)
         self.s = np.asarray(s, np.float64)
-        self.lane = lane  # the lane under each point (IDM agent paths)
         self.line = shapely.LineString(self.xy)
         d = np.diff(self.xy, axis=0)
         self.heading = np.arctan2(d[:, 1], d[:, 0])  # [n - 1]
