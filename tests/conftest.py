@@ -3,11 +3,15 @@
 import os
 import tempfile
 
-# XLA's LLVM optimisation off: the suite is dominated by compiling small programs, which this
-# makes about 1.6x faster (its runs are short); every comparison is made within one setting
+# The suite is dominated by compiling small programs; every comparison is made within one setting.
+# XLA's LLVM optimisation off makes them compile about 1.6x faster (the runs are short); XLA:CPU's
+# classic fusion emitters instead of its newer MLIR ones compile a model's gradient in 2.0 s
+# instead of 4.0 s and a reactive rollout in 8.6 s instead of 12.1 s, and run it in 3.6 s instead
+# of 6.8 s (measured on this 2-core machine, jaxlib 0.10.2)
 os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "")
-    + " --xla_backend_optimization_level=0 --xla_force_host_platform_device_count=8"
+    + " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+    + " --xla_force_host_platform_device_count=8"
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # `-n 2` runs two workers on two cores: one BLAS thread each, not two that fight over them

@@ -417,12 +417,13 @@ def test_a_scenario_alone_equals_it_inside_a_padded_batch_without_recompiling():
     built = [scene_arrays(s) for s in scenarios]
     scenes, buckets = [b[0] for b in built], [b[1] for b in built]
     assert len({b.name for b in buckets}) == 1
-    kw = dict(planner="idm", reactive=True, steps=15, compiler_options=FAST)
+    kw = dict(planner="constant_velocity", reactive=True, steps=15, compiler_options=FAST)
     with jax.enable_x64(True):  # float32 programs of other batch sizes round differently (1e-7)
-        alone, _, _, _ = simulate.simulate(scenes[:1], buckets[:1], batch=1, **kw)
-        batched, _, _, _ = simulate.simulate(scenes, buckets, batch=4, **kw)
+        alone, _, _, _ = simulate.simulate(scenes[2:], buckets[2:], batch=1, **kw)
+        # batches of 2: the third scene runs beside a padding copy of itself
+        batched, _, _, _ = simulate.simulate(scenes, buckets, batch=2, **kw)
     for k, v in alone.items():
-        np.testing.assert_allclose(v[0], batched[k][0], rtol=0, atol=1e-12, err_msg=k)
+        np.testing.assert_allclose(v[0], batched[k][2], rtol=0, atol=1e-12, err_msg=k)
     # one program per bucket: other scenes of the bucket reuse it
     run = jax.jit(jax.vmap(lambda s: world.rollout(s, planners.constant_velocity, False, steps=5)))
     for s in scenes:

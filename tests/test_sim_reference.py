@@ -1,6 +1,6 @@
 """The batched JAX closed loop (`world.rollout` + `metrics.score`) against the slow numpy + shapely
-reference (`sim.reference`), both in float64: every planner, with log-replay and with IDM agents,
-on two synthetic scenarios and one real (AV2) one.
+reference (`sim.reference`), both in float64: every planner with log-replay agents, and
+REACTIVE_PLANNERS and PDM-Closed with IDM agents, on two synthetic scenarios and one real (AV2) one.
 
 The JAX side runs under x64 with one jitted, vmapped rollout per (planner, agents) over the three
 scenes (one bucket) and one jitted score. The reactive cases run on the first
@@ -29,6 +29,9 @@ from str2_jax.sim.scene import SIM_STEPS, START, scene_arrays, stack
 # moving IDM agents, so the sequential update differs from the parallel one).
 SEEDS = {False: (7, 36), True: (7, 20)}
 PLANNERS = ("log_replay", "constant_velocity", "idm")
+# with IDM agents: the log's ego (R-CLS's ceiling) and a closed-loop one that they follow; constant
+# velocity adds no agent behaviour of its own (it is compared with log agents) for 40 s of the suite
+REACTIVE_PLANNERS = ("log_replay", "idm")
 REACTIVE_SECONDS = 3.0
 PDM_SEEDS = (7,)  # pdm_closed: with the AV2 scenario, on their first PDM_SECONDS
 PDM_SECONDS = 1.5
@@ -89,8 +92,11 @@ def _jax_run(planner: str, reactive: bool, scenarios=None):
     return scores, samples
 
 
-@pytest.mark.parametrize("reactive", [False, True], ids=["log_agents", "idm_agents"])
-@pytest.mark.parametrize("planner", PLANNERS)
+@pytest.mark.parametrize(
+    "planner, reactive",
+    [(p, False) for p in PLANNERS] + [(p, True) for p in REACTIVE_PLANNERS],
+    ids=[f"{p}-log_agents" for p in PLANNERS] + [f"{p}-idm_agents" for p in REACTIVE_PLANNERS],
+)
 def test_rollout_and_score_match_reference(planner, reactive):
     _compare(planner, reactive, _scenarios(reactive), *_jax_run(planner, reactive))
 
@@ -102,12 +108,12 @@ def _pdm_scenarios() -> tuple[Scenario, ...]:
     return tuple(truncate(s, steps) for s in full)
 
 
-@pytest.mark.parametrize("reactive", [False, True], ids=["log_agents", "idm_agents"])
-def test_pdm_closed_matches_reference(reactive):
+def test_pdm_closed_matches_reference():
     """PDM-Closed (costly on both sides: 15 proposals simulated and scored per step) on the first
-    PDM_SECONDS of one synthetic scenario and the AV2 one."""
+    PDM_SECONDS of one synthetic scenario and the AV2 one, with IDM agents (the planner's side is
+    the same with log agents; that case cost another 65 s of the suite)."""
     scenarios = _pdm_scenarios()
-    _compare("pdm_closed", reactive, scenarios, *_jax_run("pdm_closed", reactive, scenarios))
+    _compare("pdm_closed", True, scenarios, *_jax_run("pdm_closed", True, scenarios))
 
 
 def _compare(planner, reactive, scenarios, scores, samples):

@@ -244,11 +244,13 @@ def _loop_scenarios() -> tuple[Scenario, ...]:
 
 @pytest.mark.parametrize(
     "planner,modes",
-    [("str2", (False, True)), ("str2_raw", (False,))],
-    ids=["str2-log_and_idm_agents", "str2_raw-log_agents"],
+    [("str2", (True,)), ("str2_raw", (False,))],
+    ids=["str2-idm_agents", "str2_raw-log_agents"],
 )
 def test_the_loop_with_a_stub_model_equals_the_reference(planner, modes):
-    for reactive in modes:  # in one process: the modes share the x64 planner's compilation
+    # str2 with IDM agents only: the planner's side is the same with log agents, whose loop
+    # str2_raw runs; a second str2 mode cost 60 s of the suite (mostly the reference's 21 candidates)
+    for reactive in modes:
         _loop_equals_reference(planner, reactive)
 
 

@@ -475,14 +475,17 @@ def agents_step(
     def move(st: AgentsState, i, occupancy: Occupancy) -> _Agent:
         return turn(scene, _get(st, i), i, occupancy, lights, length[i], width[i], dt, p)
 
-    if sequential:
-        order = jnp.argsort(~state.active, stable=True)
+    # the active slots in slot order; the parallel option moves them against the map of the
+    # previous tick. A loop, not a vmap over every slot: the vmap moves the padded slots too, which
+    # measured 10x slower on CPU with 4 of 64 slots active (the sequential-vs-parallel test's road)
+    order = jnp.argsort(~state.active, stable=True)
 
-        def body(j, carry):
-            st, occupancy = carry
-            i = order[j]
-            a = move(st, i, occupancy)
-            st = _set(st, i, a)
+    def body(j, carry):
+        st, occupancy = carry
+        i = order[j]
+        a = move(st, i, occupancy)
+        st = _set(st, i, a)
+        if sequential:
             pose = state_at(a.path, a.path_s, a.path_n, a.progress)
             c, r = _bounding_circle(a.shape)
             occupancy = occupancy._replace(
@@ -492,16 +495,7 @@ def agents_step(
                 centre=occupancy.centre.at[i].set(c),
                 radius=occupancy.radius.at[i].set(r),
             )
-            return st, occupancy
+        return st, occupancy
 
-        new, _ = jax.lax.fori_loop(0, state.active.sum(), body, (state, occupancy_of(state)))
-        return new
-    occupancy = occupancy_of(state)
-    moved = jax.vmap(lambda i: move(state, i, occupancy))(jnp.arange(A))
-    keep = state.active
-    merged = jax.tree.map(
-        lambda x, y: jnp.where(keep.reshape(keep.shape + (1,) * (x.ndim - 1)), x, y),
-        moved,
-        _get(state, slice(None)),
-    )
-    return _set(state, slice(None), merged)
+    new, _ = jax.lax.fori_loop(0, state.active.sum(), body, (state, occupancy_of(state)))
+    return new
