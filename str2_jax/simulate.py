@@ -218,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--parallel-agents",
         action="store_true",
-        help="move each IDM agent against the previous tick's occupancy map (nuPlan moves them one after another, each seeing those moved before it)",
+        help="move each IDM agent against the previous tick's occupancy map (nuPlan moves them "
+        "one after another, each seeing those moved before it)",
     )
     p.add_argument(
         "--batch", type=int, default=64, help="scenarios run together (scores do not depend on it)"
