@@ -11,7 +11,7 @@ import shapely
 from scipy.signal import savgol_filter
 
 from str2_jax.data.scenario import AgentType, TrafficLight
-from str2_jax.sim import dynamics, metrics, planners, reference, world
+from str2_jax.sim import agents, dynamics, metrics, planners, reference, world
 from str2_jax.sim.scene import scene_arrays
 from tests.helpers.sim_world import fork, history, road, synthetic_cache, to_device
 
@@ -392,7 +392,7 @@ def test_an_idm_agents_route_grows_into_the_straightest_lane_it_may_enter(straig
     np.testing.assert_allclose(out.agents.xy[:n, 0], history["agent_xy"][:n, 0], atol=1e-9)
 
 
-def test_sequential_and_parallel_agents_agree_on_a_free_road_and_differ_in_a_queue():
+def test_sequential_and_parallel_agents_agree_on_a_free_road_and_differ_in_a_queue(monkeypatch):
     queue = [
         dict(x=-10.0 - 8.0 * k + 10 * np.arange(201) * 0.1, vx=10.0, type=AgentType.VEHICLE)
         for k in range(4)
@@ -406,6 +406,13 @@ def test_sequential_and_parallel_agents_agree_on_a_free_road_and_differ_in_a_que
     lead_seq, lead_par = seq.agents.xy[:, 0, 0], par.agents.xy[:, 0, 0]
     np.testing.assert_allclose(lead_seq, lead_par)  # the first one sees no agent moved before it
     assert np.abs(seq.agents.xy[:, 3, 0] - par.agents.xy[:, 3, 0]).max() > 1e-6
+    # the parallel update as one vmap over every slot (accelerators' default) equals the loop (CPU's)
+    monkeypatch.setattr(agents, "VECTORIZE_PARALLEL", True)
+    _, vmapped = run(scenario, sequential=False, steps=12)
+    np.testing.assert_array_equal(vmapped.agents.valid, par.agents.valid[:12])
+    for field in ("xy", "yaw", "velocity"):
+        got, want = getattr(vmapped.agents, field), getattr(par.agents, field)[:12]
+        np.testing.assert_allclose(got, want, atol=1e-5, err_msg=field)
 
 
 # ---------------------------------------------------------------------- batching

@@ -56,6 +56,11 @@ GROWTH_PER_STEP = 4  # lanes plan_route may append in one tick
 CANDIDATES = 8  # entries whose exact distance the leader search measures
 NEARBY = 64  # entries the leader search looks at closer (nearest the agent first)
 REPEATED = 1e-8  # m: np.isclose(progress step, 0): a repeated path state
+# The parallel update as one vmap over every agent slot (True), or as the sequential loop over the
+# agents present against the previous tick's map (False); None: the vmap on accelerators only.
+# The two are equal (tests/test_sim.py); on CPU the vmap moves the padded slots too, which ran 10x
+# slower with 4 of 64 slots active (the sequential-vs-parallel test's road, 80 ticks: 67 against 4 s)
+VECTORIZE_PARALLEL: bool | None = None
 
 
 class AgentsState(NamedTuple):
@@ -475,9 +480,19 @@ def agents_step(
     def move(st: AgentsState, i, occupancy: Occupancy) -> _Agent:
         return turn(scene, _get(st, i), i, occupancy, lights, length[i], width[i], dt, p)
 
-    # the active slots in slot order; the parallel option moves them against the map of the
-    # previous tick. A loop, not a vmap over every slot: the vmap moves the padded slots too, which
-    # measured 10x slower on CPU with 4 of 64 slots active (the sequential-vs-parallel test's road)
+    if not sequential and _vectorized():
+        occupancy = occupancy_of(state)
+        moved = jax.vmap(lambda i: move(state, i, occupancy))(jnp.arange(A))
+        keep = state.active
+        merged = jax.tree.map(
+            lambda x, y: jnp.where(keep.reshape(keep.shape + (1,) * (x.ndim - 1)), x, y),
+            moved,
+            _get(state, slice(None)),
+        )
+        return _set(state, slice(None), merged)
+
+    # the active slots in slot order, each against the map as the agents before it left it
+    # (sequential) or as the previous tick left it (parallel, on CPU: see VECTORIZE_PARALLEL)
     order = jnp.argsort(~state.active, stable=True)
 
     def body(j, carry):
@@ -499,3 +514,7 @@ def agents_step(
 
     new, _ = jax.lax.fori_loop(0, state.active.sum(), body, (state, occupancy_of(state)))
     return new
+
+
+def _vectorized() -> bool:
+    return jax.default_backend() != "cpu" if VECTORIZE_PARALLEL is None else VECTORIZE_PARALLEL
