@@ -26,6 +26,8 @@ import grain
 import jax
 import orbax.checkpoint as ocp
 
+from str2_jax.model import layers
+
 ITEMS = ("params", "opt_state", "train", "data", "meta")
 
 
@@ -199,6 +201,32 @@ def _abstract(tree):
     )
 
 
+def _stacked(tree) -> bool | None:
+    """Whether `tree`'s blocks are stacked over the layers (True: `scan_layers`), one entry per
+    block (False), or it holds no blocks (None)."""
+    for path, _ in jax.tree_util.tree_leaves_with_path(tree):
+        if any(getattr(k, "key", None) == "blocks" for k in path):
+            return layers.is_stacked(path)
+    return None
+
+
+def _as_stored(mngr: ocp.CheckpointManager, step: int, like: dict) -> tuple[dict, bool | None]:
+    """`like` (trees of arrays or ShapeDtypeStructs, by item name) in the block layout of the
+    checkpoint's parameters, and the layout to convert the restored trees back to (None: same)."""
+    stored = _stacked(mngr.item_metadata(step)["params"] or {})
+    wanted = _stacked(like["params"])
+    if stored is None or wanted is None or stored == wanted:
+        return like, None
+    return {k: layers.blocks_layout(_abstract(v), stored) for k, v in like.items()}, wanted
+
+
+def _relayout(restored, like, stacked: bool):
+    """Restored trees into the layout (and onto the shardings) of `like`."""
+    converted = layers.blocks_layout(restored, stacked)
+    shardings = jax.tree.map(lambda x: getattr(x, "sharding", None), like)
+    return jax.device_put(converted, shardings)
+
+
 def check_params(mngr: ocp.CheckpointManager, step: int, like_params) -> None:
     """Raises CheckpointMismatch naming the first parameter whose path or shape differs from
     `like_params` (arrays or ShapeDtypeStructs of the config's model)."""
@@ -232,9 +260,12 @@ def restore(
     mngr: ocp.CheckpointManager, step: int, like_state: dict[str, Any]
 ) -> tuple[dict[str, Any], dict, dict]:
     """(state, iterator state, meta) of checkpoint `step`, with the arrays laid out like
-    `like_state` (shapes, dtypes and shardings: the current mesh's)."""
+    `like_state` (shapes, dtypes and shardings: the current mesh's). A checkpoint of the other
+    block layout (`model.scan_layers` changed) restores converted into `like_state`'s."""
     try:
-        check_params(mngr, step, like_state["params"])
+        trees = {"params": like_state["params"], "opt_state": like_state["opt_state"]}
+        stored_like, convert_to = _as_stored(mngr, step, trees)
+        check_params(mngr, step, stored_like["params"])
         train_like = {"step": like_state["step"]}
         stored = mngr.item_metadata(step)["train"]
         if stored is not None and "rng" in stored:  # an older checkpoint's unused key
@@ -246,8 +277,8 @@ def restore(
         r = mngr.restore(
             step,
             args=ocp.args.Composite(
-                params=ocp.args.StandardRestore(_abstract(like_state["params"])),
-                opt_state=ocp.args.StandardRestore(_abstract(like_state["opt_state"])),
+                params=ocp.args.StandardRestore(_abstract(stored_like["params"])),
+                opt_state=ocp.args.StandardRestore(_abstract(stored_like["opt_state"])),
                 train=ocp.args.StandardRestore(_abstract(train_like)),
                 data=grain.checkpoint.CheckpointRestore(IteratorState()),
                 meta=ocp.args.JsonRestore(),
@@ -257,22 +288,23 @@ def restore(
         raise
     except Exception as e:  # tensorstore / json / grain errors of a damaged checkpoint
         raise _unreadable(mngr, step, e) from e
-    state = {
-        "params": r["params"],
-        "opt_state": r["opt_state"],
-        "step": r["train"]["step"],
-    }
+    restored = {"params": r["params"], "opt_state": r["opt_state"]}
+    if convert_to is not None:
+        restored = _relayout(restored, trees, convert_to)
+    state = {**restored, "step": r["train"]["step"]}
     return state, r["data"].state, r["meta"]
 
 
 def restore_params(mngr: ocp.CheckpointManager, step: int, like_params) -> tuple[Any, dict]:
-    """Only the parameters (and meta) of checkpoint `step`, laid out like `like_params`."""
+    """Only the parameters (and meta) of checkpoint `step`, laid out like `like_params` (in its
+    block layout too, as `restore`)."""
     try:
-        check_params(mngr, step, like_params)
+        stored_like, convert_to = _as_stored(mngr, step, {"params": like_params})
+        check_params(mngr, step, stored_like["params"])
         r = mngr.restore(
             step,
             args=ocp.args.Composite(
-                params=ocp.args.StandardRestore(_abstract(like_params)),
+                params=ocp.args.StandardRestore(_abstract(stored_like["params"])),
                 meta=ocp.args.JsonRestore(),
             ),
         )
@@ -280,4 +312,6 @@ def restore_params(mngr: ocp.CheckpointManager, step: int, like_params) -> tuple
         raise
     except Exception as e:
         raise _unreadable(mngr, step, e) from e
+    if convert_to is not None:
+        return _relayout(r["params"], like_params, convert_to), r["meta"]
     return r["params"], r["meta"]

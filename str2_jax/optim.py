@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
+from str2_jax.model import layers
+
 SCHEDULES = ("cosine_restarts", "wsd")
 COOLDOWN_SHAPES = ("linear", "1-sqrt")
 
@@ -66,6 +68,14 @@ def wsd(opt: ml_collections.ConfigDict, total_steps: int) -> optax.Schedule:
     return optax.join_schedules(parts, bounds)
 
 
+def matrices(params) -> dict:
+    """True for each parameter that is a matrix in its block (stacked blocks' [L, d] norm scales
+    are vectors): the leaves weight decay applies to."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, p: p.ndim - layers.is_stacked(path) >= 2, params
+    )
+
+
 def make(
     opt: ml_collections.ConfigDict, total_steps: int, lr: optax.Schedule | None = None
 ) -> optax.GradientTransformation:
@@ -82,7 +92,7 @@ def make(
             b2=opt.b2,
             eps=opt.eps,
             weight_decay=opt.weight_decay,
-            mask=lambda params: jax.tree.map(lambda p: p.ndim >= 2, params),
+            mask=matrices,
         )
     )
     return optax.chain(*parts)

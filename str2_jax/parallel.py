@@ -25,6 +25,7 @@ BATCH_AXES = ("data", "fsdp", "expert")  # expert parallelism shards tokens over
 
 #: logical axis -> mesh axes (tried in order; each mesh axis is used once per array)
 RULES: dict[str, tuple[str, ...]] = {
+    "layers": (),  # the stacked blocks' leading axis (scan_layers): each device holds every layer
     "expert": ("expert",),
     "embed": ("fsdp",),
     "mlp": ("tensor",),

@@ -349,22 +349,27 @@ def test_the_model_object_binds_the_pure_functions():
 
 
 def test_scanned_layers_equal_the_unrolled_loops():
-    """The same parameters through `lax.scan` over stacked blocks (backbone and ViT): the loss,
-    every gradient and the KV-cached generation of the unrolled form."""
+    """The same parameters, stored stacked, through `lax.scan` (backbone and ViT): the loss, every
+    gradient and the KV-cached generation of the unrolled form; `init` stacks the same values."""
     config = dataclasses.replace(TINY, layers=3, vit_depth=2)
     scanned = dataclasses.replace(config, scan_layers=True)
     params = str2.init(config, jax.random.key(5))
+    stacked = layers.blocks_layout(params, stacked=True)
+    assert stacked["backbone"]["blocks"]["moe"]["w_gate"].shape[0] == 3
+    assert stacked["vit"]["blocks"]["mlp_in"]["kernel"].shape[0] == 2
+    assert_trees_close(str2.init(scanned, jax.random.key(5)), stacked, rtol=0)
+    assert_trees_close(layers.blocks_layout(stacked, stacked=False), params, rtol=0)
     batch = make_batch(config, seed=3)
 
-    def value_and_grad(c):
-        return jax.jit(jax.value_and_grad(lambda p: str2.loss(c, p, batch)[0]))(params)
+    def value_and_grad(c, p):
+        return jax.jit(jax.value_and_grad(lambda p: str2.loss(c, p, batch)[0]))(p)
 
-    (l0, g0), (l1, g1) = value_and_grad(config), value_and_grad(scanned)
+    (l0, g0), (l1, g1) = value_and_grad(config, params), value_and_grad(scanned, stacked)
     np.testing.assert_allclose(l1, l0, rtol=1e-6)
-    assert_trees_close(g1, g0, rtol=1e-5)
+    assert_trees_close(layers.blocks_layout(g1, stacked=False), g0, rtol=1e-5)
     cache = transformer.init_cache(scanned, B, 8)
     assert cache[0].shape == (3, B, 8, config.kv_heads, config.head_dim)  # stacked [L, ...]
-    a, b = generate(config, params, batch), generate(scanned, params, batch)
+    a, b = generate(config, params, batch), generate(scanned, stacked, batch)
     np.testing.assert_allclose(b["trajectory"], a["trajectory"], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(b["key_points"], a["key_points"], rtol=1e-5, atol=1e-5)
 
@@ -383,9 +388,11 @@ def test_remat_recomputes_the_same_gradients(remat, scan):
         return jax.jit(jax.value_and_grad(f))(params)
 
     (l0, g0) = value_and_grad(config)
+    if scan:
+        params = layers.blocks_layout(params, stacked=True)
     (l1, g1) = value_and_grad(dataclasses.replace(config, scan_layers=scan, remat=remat))
     np.testing.assert_allclose(l1, l0, rtol=1e-6)
-    assert_trees_close(g1, g0, rtol=1e-5)
+    assert_trees_close(layers.blocks_layout(g1, stacked=False), g0, rtol=1e-5)
 
 
 def test_evaluation_shares_one_context_pass():

@@ -8,7 +8,7 @@ import pytest
 from conftest import assert_trees_close
 
 from str2_jax import parallel
-from str2_jax.model import str2
+from str2_jax.model import layers, str2
 
 TINY = str2.ModelConfig(image=32, capacity_factor=8.0, vit_width=32, vit_heads=4)
 
@@ -24,8 +24,8 @@ def test_impossible_meshes_are_named():
 
 def test_unknown_logical_axis_is_named():
     mesh = parallel.make_mesh()
-    with pytest.raises(KeyError, match="no sharding rule for logical axis 'layers'"):
-        parallel.spec_for(("layers", "embed"), (2, 8), mesh)
+    with pytest.raises(KeyError, match="no sharding rule for logical axis 'stages'"):
+        parallel.spec_for(("stages", "embed"), (2, 8), mesh)
 
 
 def test_expert_weights_are_sharded_over_the_expert_axis():
@@ -130,9 +130,11 @@ def test_expert_parallel_model_equals_one_device(mesh_shape, strategy, scan):
         return jax.value_and_grad(lambda p: str2.loss(c, p, b), has_aux=True)(p)
 
     (loss_ref, m_ref), grads_ref = jax.jit(grad_fn)(params, batch)
-    p_sh = parallel.param_shardings(str2.logical_axes(config), params, mesh)
-    b_sh = jax.tree.map(lambda _: parallel.batch_sharding(mesh), batch)
     on_mesh = dataclasses.replace(config, scan_layers=scan)
+    if scan:  # the same values, stored stacked over the layers
+        params = layers.blocks_layout(params, stacked=True)
+    p_sh = parallel.param_shardings(str2.logical_axes(on_mesh), params, mesh)
+    b_sh = jax.tree.map(lambda _: parallel.batch_sharding(mesh), batch)
     ep = jax.jit(functools.partial(grad_fn, c=on_mesh), in_shardings=(p_sh, b_sh))
     with jax.set_mesh(mesh):
         (loss, m), grads = ep(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
@@ -143,7 +145,7 @@ def test_expert_parallel_model_equals_one_device(mesh_shape, strategy, scan):
         assert float(m["dropped_fraction"]) > 0.01
     else:
         assert float(m["dropped_fraction"]) == 0.0
-    assert_trees_close(grads, grads_ref)
+    assert_trees_close(layers.blocks_layout(grads, stacked=False), grads_ref)
     with jax.set_mesh(mesh):
         lowered = ep.lower(jax.device_put(params, p_sh), jax.device_put(batch, b_sh))
     hlo = lowered.compile().as_text()

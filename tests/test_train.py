@@ -1,6 +1,7 @@
 """The train and evaluate CLIs: exact resume after SIGKILL, SIGTERM, the NaN guard, config errors,
 restoring onto another mesh, gradient accumulation, the schedule."""
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -511,6 +512,57 @@ def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(
         "to resume from it"
     )
     assert checkpoint.steps_on_disk(workdir / "checkpoints")[-1] == 6
+
+
+def test_a_checkpoint_restores_across_the_block_layouts(tmp_path):
+    """An unrolled run's checkpoint resumes a `scan_layers` run (blocks stacked over the layers),
+    parameters and optimizer moments converted onto the scanned state's shardings, and back; one
+    train step from either equals the same step of the other form (weight decay masks included)."""
+    from str2_jax.model import layers
+
+    model = dataclasses.replace(_tiny_model(), layers=2, vit_depth=2)
+    scanned = dataclasses.replace(model, scan_layers=True)
+    opt = cfg.base().optimizer
+    tx = optim.make(opt, 10)
+    mesh = parallel.make_mesh(parallel.MeshConfig(data=2, fsdp=4))
+    batch = str2.example_batch(model, 8, seed=1)
+    masks = optim.matrices(str2.init(model, jax.random.key(0)))
+    stacked_masks = optim.matrices(str2.init(scanned, jax.random.key(0)))
+    for part in ("backbone", "vit"):  # weight decay: [L, d] norm scales are not matrices
+        want_mask = jax.tree.leaves(masks[part]["blocks"][0])
+        assert jax.tree.leaves(stacked_masks[part]["blocks"]) == want_mask
+    steps = {
+        m: train.make_train_step(m, tx, optim.schedule(opt, 10), mesh) for m in (model, scanned)
+    }
+    state, _ = steps[model](train.init_state(model, tx, 0, mesh), batch, None)  # moments != 0
+    mngr = checkpoint.manager(tmp_path / "ck", async_save=False)
+    checkpoint.save(mngr, 1, state, {"pos": 1}, {"model": {}})
+    like = train.init_state(scanned, tx, 5, mesh)
+    got, _, _ = checkpoint.restore(mngr, 1, like)
+    w_up = got["params"]["backbone"]["blocks"]["moe"]["w_up"]  # [L, E, d, h]
+    assert w_up.shape[0] == 2 and w_up.sharding.spec[:3] == (None, None, "fsdp")
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(like), strict=True):
+        assert a.shape == b.shape and a.sharding == b.sharding
+    unrolled = {k: layers.blocks_layout(v, stacked=False) for k, v in got.items()}
+    for a, b in zip(jax.tree.leaves(unrolled), jax.tree.leaves(state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    params, _ = checkpoint.restore_params(mngr, 1, like["params"])
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(got["params"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    want, scalars = steps[model](state, batch, None)  # donates `state`
+    assert float(scalars["lr"]) > 0
+    stepped, _ = steps[scanned](got, batch, None)
+    stepped = {k: layers.blocks_layout(v, stacked=False) for k, v in stepped.items()}
+    for (path, a), b in zip(
+        jax.tree_util.tree_leaves_with_path(stepped), jax.tree.leaves(want), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7, err_msg=jax.tree_util.keystr(path))
+    checkpoint.save(mngr, 2, {**stepped, "step": want["step"]}, {"pos": 2}, {"model": {}})
+    back, _, _ = checkpoint.restore(mngr, 2, train.init_state(model, tx, 5, mesh))
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(stepped), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    mngr.close()
 
 
 def test_a_checkpoint_with_the_older_unused_rng_still_restores(tmp_path):

@@ -49,9 +49,10 @@ def counts(config: ModelConfig) -> dict[str, int]:
         layers.count(shapes["backbone"]) + layers.count(shapes.get("patch_proj", {})) + embeds
     )
     heads = sum(layers.count(shapes[k]) for k in _HEADS if k in shapes)
+    blocks = shapes["backbone"]["blocks"]  # a list, or one tree stacked over the layers
     experts = sum(
         layers.count({k: v for k, v in b["moe"].items() if k not in ("router", "router_bias")})
-        for b in shapes["backbone"]["blocks"]
+        for b in (blocks if isinstance(blocks, list) else [blocks])
     )
     inactive = experts - experts * config.top_k // config.experts
     out = {

@@ -9,6 +9,7 @@ Compute happens in the dtype of the input; normalisation statistics and softmax 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 
@@ -130,6 +131,79 @@ def remat(fn: Callable, policy: str, scanned: bool = False) -> Callable:
         raise ValueError(f"unknown remat policy {policy!r}: one of {', '.join(REMAT_POLICIES)}")
     # inside a scan, common-subexpression elimination cannot merge the recomputation away
     return jax.checkpoint(fn, policy=policies[policy], prevent_cse=not scanned)
+
+
+# ---------------------------------------------------------------------- block layouts
+def stack_boxed(blocks: list[dict]) -> dict:
+    """Per-block boxed trees -> one boxed tree, each parameter stacked on a leading "layers" axis:
+    the layout of `scan_layers` (one array per kind of parameter for the optimizer and XLA)."""
+    return jax.tree.map(
+        lambda *p: LogicallyPartitioned(
+            jnp.stack([q.value for q in p]), names=("layers", *p[0].names)
+        ),
+        *blocks,
+        is_leaf=lambda x: isinstance(x, meta.Partitioned),
+    )
+
+
+def blocks_layout(tree, stacked: bool):
+    """`tree` with every `blocks` entry in one layout: stacked over a leading axis (`stacked`, the
+    layout of `scan_layers`) or a list of per-block trees. `tree` is parameters or anything holding
+    parameter-shaped trees (the optimizer state), of arrays or of ShapeDtypeStructs (their
+    NamedShardings follow: the layers axis is never sharded). Converts a checkpoint between forms."""
+
+    def convert(node):
+        if not (isinstance(node, dict) and "blocks" in node):
+            return node
+        blocks = node["blocks"]
+        if stacked and isinstance(blocks, list):
+            blocks = jax.tree.map(lambda *x: _stack(x), *blocks)
+        elif not stacked and not isinstance(blocks, list):
+            n = jax.tree.leaves(blocks)[0].shape[0]
+            blocks = [jax.tree.map(lambda x, i=i: _take(x, i), blocks) for i in range(n)]
+        return {**node, "blocks": blocks}
+
+    return jax.tree.map(convert, tree, is_leaf=lambda x: isinstance(x, dict) and "blocks" in x)
+
+
+def check_stacked(blocks) -> None:
+    """Raises ValueError for blocks given as a list where `scan_layers` takes them stacked."""
+    if isinstance(blocks, list):
+        raise ValueError(
+            "scan_layers=True takes the blocks stacked over a leading axis, got a list of blocks: "
+            "convert them with layers.blocks_layout(params, stacked=True)"
+        )
+
+
+def is_stacked(path) -> bool:
+    """Whether the leaf at `path` (a key path) lies in stacked blocks, with a leading layers axis."""
+    return any(
+        getattr(k, "key", None) == "blocks" and isinstance(nxt, jax.tree_util.DictKey)
+        for k, nxt in itertools.pairwise(path)
+    )
+
+
+def _respec(sharding, spec: tuple):
+    if isinstance(sharding, jax.sharding.NamedSharding):
+        return jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec(*spec))
+    return sharding
+
+
+def _stack(xs: tuple):
+    x = xs[0]
+    if isinstance(x, jax.ShapeDtypeStruct):
+        spec = tuple(getattr(x.sharding, "spec", ()))
+        return jax.ShapeDtypeStruct(
+            (len(xs), *x.shape), x.dtype, sharding=_respec(x.sharding, (None, *spec))
+        )
+    return jnp.stack(xs)
+
+
+def _take(x, i: int):
+    if isinstance(x, jax.ShapeDtypeStruct):
+        spec = tuple(getattr(x.sharding, "spec", ()))
+        return jax.ShapeDtypeStruct(x.shape[1:], x.dtype, sharding=_respec(x.sharding, spec[1:]))
+    return x[i]
 
 
 def count(tree) -> int:

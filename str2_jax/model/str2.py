@@ -298,12 +298,18 @@ def update_router_bias(config: ModelConfig, params: dict, expert_load: jax.Array
     its load [L, E] in that step (no-op unless the config balances by bias)."""
     if config.balance_bias_rate <= 0:
         return params
-    blocks = [
-        {**blk, "moe": {**blk["moe"], "router_bias": moe.update_bias(
-            blk["moe"]["router_bias"], expert_load[i], config.balance_bias_rate
-        )}}
-        for i, blk in enumerate(params["backbone"]["blocks"])
-    ]  # fmt: skip
+    blocks = params["backbone"]["blocks"]
+    rate = config.balance_bias_rate
+    if isinstance(blocks, list):
+        blocks = [
+            {**b, "moe": {**b["moe"], "router_bias": moe.update_bias(
+                b["moe"]["router_bias"], expert_load[i], rate
+            )}}
+            for i, b in enumerate(blocks)
+        ]  # fmt: skip
+    else:  # stacked [L, E] (scan_layers)
+        bias = moe.update_bias(blocks["moe"]["router_bias"], expert_load, rate)
+        blocks = {**blocks, "moe": {**blocks["moe"], "router_bias": bias}}
     return {**params, "backbone": {**params["backbone"], "blocks": blocks}}
 
 

@@ -18,7 +18,8 @@ from str2_jax.parallel import BATCH_AXES
 
 
 def init(config: ModelConfig, rng: jax.Array) -> dict:
-    """Boxed parameters: `layers` blocks of (attn_norm, attn, ffn_norm, moe), then final_norm."""
+    """Boxed parameters: `layers` blocks of (attn_norm, attn, ffn_norm, moe), then final_norm.
+    With `scan_layers` the blocks are one tree stacked over a leading "layers" axis [L, ...]."""
     d = config.d_model
     blocks = []
     for k in jax.random.split(rng, config.layers):
@@ -31,7 +32,10 @@ def init(config: ModelConfig, rng: jax.Array) -> dict:
                 "moe": moe.init(config, km),
             }
         )
-    return {"blocks": blocks, "final_norm": layers.init_norm(d, "embed", bias=False)}
+    return {
+        "blocks": layers.stack_boxed(blocks) if config.scan_layers else blocks,
+        "final_norm": layers.init_norm(d, "embed", bias=False),
+    }
 
 
 def init_cache(config: ModelConfig, batch: int, length: int, dtype=jnp.float32):
@@ -56,9 +60,9 @@ def apply(
     updated cache). Under a mesh (`jax.set_mesh`) activations stay batch-sharded between blocks
     and, when its `expert` axis has more than one device, the experts run expert-parallel.
 
-    With `config.scan_layers` the blocks run as one `lax.scan` over their parameters stacked
-    here (the stored tree keeps one entry per block, so checkpoints and sharding rules are those
-    of the unrolled form): XLA compiles one block instead of `layers`. `config.remat` recomputes
+    With `config.scan_layers` the blocks run as one `lax.scan` over their parameters, stored
+    stacked [L, ...] (`init`): XLA compiles one block instead of `layers`, and the optimizer
+    updates one array per kind of parameter instead of L (`layers.blocks_layout` converts). `config.remat` recomputes
     each block's activations in the backward pass: "dots" keeps the matmul outputs, "full" none."""
     positions = jnp.arange(x.shape[1]) + index
     mesh = jax.sharding.get_abstract_mesh()
@@ -87,13 +91,13 @@ def apply(
 
     block = layers.remat(block, config.remat, scanned=config.scan_layers)
     if config.scan_layers:
-        stacked = jax.tree.map(lambda *p: jnp.stack(p), *params["blocks"])
+        layers.check_stacked(params["blocks"])
 
         def body(x, layer):
             x, c, s = block(x, *layer)
             return x, (c, s)
 
-        x, (new_cache, stats) = jax.lax.scan(body, x, (stacked, cache))
+        x, (new_cache, stats) = jax.lax.scan(body, x, (params["blocks"], cache))
     else:
         new_cache, per_layer = [], []
         for i, blk in enumerate(params["blocks"]):

@@ -15,7 +15,8 @@ from str2_jax.model.config import ModelConfig
 
 
 def init(config: ModelConfig, rng: jax.Array) -> dict:
-    """Boxed parameters: patch_embed [p p C, w], pos_embed [P, w], `vit_depth` blocks, norm."""
+    """Boxed parameters: patch_embed [p p C, w], pos_embed [P, w], `vit_depth` blocks (stacked
+    [depth, ...] with `scan_layers`), norm."""
     w, m = config.vit_width, config.vit_mlp_width
     keys = jax.random.split(rng, 2 + config.vit_depth)
     blocks = []
@@ -37,7 +38,7 @@ def init(config: ModelConfig, rng: jax.Array) -> dict:
         "pos_embed": layers.param(
             keys[1], (config.patches, w), layers.normal(0.02), ("vit_patches", "vit_embed")
         ),
-        "blocks": blocks,
+        "blocks": layers.stack_boxed(blocks) if config.scan_layers else blocks,
         "norm": layers.init_norm(w, "vit_embed", bias=True),
     }
 
@@ -111,8 +112,8 @@ def encode(params: dict, tokens: jax.Array, config: ModelConfig) -> jax.Array:
 
     block = layers.remat(block, config.remat, scanned=config.scan_layers)
     if config.scan_layers:
-        stacked = jax.tree.map(lambda *p: jnp.stack(p), *params["blocks"])
-        x, _ = jax.lax.scan(lambda x, b: (block(x, b), None), x, stacked)
+        layers.check_stacked(params["blocks"])
+        x, _ = jax.lax.scan(lambda x, b: (block(x, b), None), x, params["blocks"])
     else:
         for b in params["blocks"]:
             x = block(x, b)
