@@ -9,19 +9,27 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=.venv/bin/python
 OUT=results/closed_loop
-[ -f cache/synthetic-n200-s0/manifest.json ] || $PY -m str2_jax.data.cache --source synthetic \
-  --num-scenarios 200 --seed 0 --output cache/synthetic-n200-s0 --no-progress
-if [ ! -f cache/av2-fixtures/manifest.json ]; then
-  rm -rf /tmp/av2-fixtures && mkdir -p /tmp/av2-fixtures
-  cp -r tests/fixtures/real/argoverse2/forecasting/* tests/fixtures/real/argoverse2/sensor/* /tmp/av2-fixtures/
-  $PY -m str2_jax.data.cache --source av2 --input /tmp/av2-fixtures --output cache/av2-fixtures --no-progress
-fi
-[ -f cache/nuscenes-fixtures/manifest.json ] || $PY -m str2_jax.data.cache --source scenarionet \
-  --input tests/fixtures/real/nuscenes-mini-scenarionet --output cache/nuscenes-fixtures --no-progress
+W2=cache/synthetic-w2-n200-s0
+ensure_cache() {  # builds a cache the first time a report needs it
+  [ -f "$1/manifest.json" ] && return 0
+  case $1 in
+    cache/synthetic-n200-s0 | $W2)  # 200 scenarios, seed 0, in today's world version (2): the
+      # world-1 rows' cache cannot be rebuilt, their reports are kept
+      $PY -m str2_jax.data.cache --source synthetic --num-scenarios 200 --seed 0 --output "$1" --no-progress ;;
+    cache/av2-fixtures)
+      rm -rf /tmp/av2-fixtures && mkdir -p /tmp/av2-fixtures
+      cp -r tests/fixtures/real/argoverse2/forecasting/* tests/fixtures/real/argoverse2/sensor/* /tmp/av2-fixtures/
+      $PY -m str2_jax.data.cache --source av2 --input /tmp/av2-fixtures --output "$1" --no-progress ;;
+    cache/nuscenes-fixtures)
+      $PY -m str2_jax.data.cache --source scenarionet \
+        --input tests/fixtures/real/nuscenes-mini-scenarionet --output "$1" --no-progress ;;
+  esac
+}
 run() {  # name cache split agents planner [args]
   local name=$1 cache=$2 split=$3 agents=$4 planner=$5; shift 5
   local out=$OUT/$name-$agents-$planner.json
   [ -f "$out" ] && return 0
+  ensure_cache "$cache"
   $PY -m str2_jax.simulate --cache "$cache" --split "$split" --agents "$agents" --planner "$planner" \
     --batch 8 --out "$out" "$@" | tee "$OUT/$name-$agents-$planner.txt"
 }
@@ -42,13 +50,11 @@ run nuscenes cache/nuscenes-fixtures all log_replay str2 --no-baselines "${MODEL
 run synthetic cache/synthetic-n200-s0 val log_replay str2 --no-baselines "${MODEL[@]}"
 # World version 2 of the synthetic world (the kinematics fix; README "The synthetic world"): the
 # rows above are on a version 1 cache. NR on its validation split, and log replay on all 200
-W2=cache/synthetic-w2-n200-s0
-[ -f $W2/manifest.json ] || $PY -m str2_jax.data.cache --source synthetic \
-  --num-scenarios 200 --seed 0 --output $W2 --no-progress
 run synthw2all $W2 all log_replay log_replay --no-baselines
 run synthw2 $W2 val log_replay constant_velocity --no-baselines
 run synthw2 $W2 val log_replay pdm_closed
 run synthw2 $W2 val log_replay str2 --no-baselines "${MODEL[@]}"
+run synthw2 $W2 val log_replay str2_raw --no-baselines "${MODEL[@]}"
 # R-CLS with nuPlan's IDM agents as ported in sim/agents.py (lazy route growth, footprint gaps, stop
 # lines): the world-2 validation split and the real fixtures; the baselines first, STR2 last
 run synthw2 $W2 val idm pdm_closed
