@@ -53,7 +53,7 @@ class ModelConfig:
     proposal_mask_m: float = 30.0  # proposals farther than this (ADE, m) get no target mass
     head_mlp: int | None = None  # hidden width of the output heads; default 4 x d_model (n_inner)
     dtype: str = "float32"  # compute dtype; parameters stay f32
-    scan_layers: bool = False  # the backbone's and the ViT's blocks as one lax.scan each
+    scan_layers: bool = False  # the blocks as one lax.scan each, their parameters stacked [L, ...]
     remat: str = "none"  # recompute block activations in the backward pass: none | dots | full
     position_scale_m: float = 10.0  # metre quantities enter divided by this and leave multiplied
 
