@@ -222,9 +222,9 @@ def _as_stored(mngr: ocp.CheckpointManager, step: int, like: dict) -> tuple[dict
 
 def _relayout(restored, like, stacked: bool):
     """Restored trees into the layout (and onto the shardings) of `like`."""
-    converted = layers.blocks_layout(restored, stacked)
     shardings = jax.tree.map(lambda x: getattr(x, "sharding", None), like)
-    return jax.device_put(converted, shardings)
+    # one program for the whole tree, written straight into the target layout
+    return jax.jit(lambda t: layers.blocks_layout(t, stacked), out_shardings=shardings)(restored)
 
 
 def check_params(mngr: ocp.CheckpointManager, step: int, like_params) -> None:

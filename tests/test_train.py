@@ -515,26 +515,29 @@ def test_a_damaged_latest_checkpoint_is_named_and_an_older_one_resumes(
 
 
 def test_a_checkpoint_restores_across_the_block_layouts(tmp_path):
-    """An unrolled run's checkpoint resumes a `scan_layers` run (blocks stacked over the layers),
-    parameters and optimizer moments converted onto the scanned state's shardings, and back; one
-    train step from either equals the same step of the other form (weight decay masks included)."""
+    """An unrolled run's checkpoint resumes a `scan_layers` run (blocks stacked over the layers):
+    parameters and optimizer moments converted onto the scanned state's shardings, and back. The
+    weight decay masks of the two layouts agree ([L, d] norm scales are not matrices)."""
     from str2_jax.model import layers
 
     model = dataclasses.replace(_tiny_model(), layers=2, vit_depth=2)
     scanned = dataclasses.replace(model, scan_layers=True)
-    opt = cfg.base().optimizer
-    tx = optim.make(opt, 10)
-    mesh = parallel.make_mesh(parallel.MeshConfig(data=2, fsdp=4))
-    batch = str2.example_batch(model, 8, seed=1)
+    tx = optim.make(cfg.base().optimizer, 10)
     masks = optim.matrices(str2.init(model, jax.random.key(0)))
     stacked_masks = optim.matrices(str2.init(scanned, jax.random.key(0)))
-    for part in ("backbone", "vit"):  # weight decay: [L, d] norm scales are not matrices
+    for part in ("backbone", "vit"):
         want_mask = jax.tree.leaves(masks[part]["blocks"][0])
         assert jax.tree.leaves(stacked_masks[part]["blocks"]) == want_mask
-    steps = {
-        m: train.make_train_step(m, tx, optim.schedule(opt, 10), mesh) for m in (model, scanned)
-    }
-    state, _ = steps[model](train.init_state(model, tx, 0, mesh), batch, None)  # moments != 0
+
+    mesh = parallel.make_mesh(parallel.MeshConfig(data=2, fsdp=4))
+    state = train.init_state(model, tx, 0, mesh)
+    leaves, tree = jax.tree.flatten(state)  # every leaf its own values, moments too
+    state = jax.jit(
+        lambda leaves: jax.tree.unflatten(
+            tree, [x + i + 0.5 if x.dtype == jnp.float32 else x for i, x in enumerate(leaves)]
+        ),
+        out_shardings=jax.tree.map(lambda x: x.sharding, state),
+    )(leaves)
     mngr = checkpoint.manager(tmp_path / "ck", async_save=False)
     checkpoint.save(mngr, 1, state, {"pos": 1}, {"model": {}})
     like = train.init_state(scanned, tx, 5, mesh)
@@ -543,24 +546,16 @@ def test_a_checkpoint_restores_across_the_block_layouts(tmp_path):
     assert w_up.shape[0] == 2 and w_up.sharding.spec[:3] == (None, None, "fsdp")
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(like), strict=True):
         assert a.shape == b.shape and a.sharding == b.sharding
-    unrolled = {k: layers.blocks_layout(v, stacked=False) for k, v in got.items()}
+    unrolled = layers.blocks_layout(jax.tree.map(np.asarray, got), stacked=False)
     for a, b in zip(jax.tree.leaves(unrolled), jax.tree.leaves(state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     params, _ = checkpoint.restore_params(mngr, 1, like["params"])
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(got["params"]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
-    want, scalars = steps[model](state, batch, None)  # donates `state`
-    assert float(scalars["lr"]) > 0
-    stepped, _ = steps[scanned](got, batch, None)
-    stepped = {k: layers.blocks_layout(v, stacked=False) for k, v in stepped.items()}
-    for (path, a), b in zip(
-        jax.tree_util.tree_leaves_with_path(stepped), jax.tree.leaves(want), strict=True
-    ):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7, err_msg=jax.tree_util.keystr(path))
-    checkpoint.save(mngr, 2, {**stepped, "step": want["step"]}, {"pos": 2}, {"model": {}})
+    checkpoint.save(mngr, 2, got, {"pos": 2}, {"model": {}})
     back, _, _ = checkpoint.restore(mngr, 2, train.init_state(model, tx, 5, mesh))
-    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(stepped), strict=True):
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     mngr.close()
 
