@@ -119,7 +119,10 @@ def base(size: str = "ladder-0", **model_overrides) -> ml_collections.ConfigDict
 def paper(size: str, sequence: str) -> ml_collections.ConfigDict:
     """The paper-sized configs (configs/paper.py) with the original's recipe (its paper and public
     code): AdamW lr 5e-5, weight decay 0.01, 50 warm-up steps, cosine with hard restarts, global
-    batch 128, bf16 compute (parameters and optimizer state stay f32).
+    batch 128, bf16 compute (parameters and optimizer state stay f32). The blocks run as a
+    `lax.scan` over stacked parameters (`model.scan_layers`): the 100m step compiles 2.3x faster on
+    CPU for the same step time (bench/RESULTS.md); `--config.model.scan_layers=false` unrolls them, and
+    checkpoints of either layout restore into the other.
 
     Data: synthetic by default, so the config runs anywhere; for real logs build a cache and point
     the run at it:
@@ -129,6 +132,7 @@ def paper(size: str, sequence: str) -> ml_collections.ConfigDict:
             --config.data.source=cache --config.data.cache_dir=/data/cache/av2
     """
     c = base(size, sequence=sequence, dtype="bfloat16")
+    c.model.scan_layers = True
     c.steps = 100_000
     c.batch_size = 128
     c.optimizer.lr = 5e-5

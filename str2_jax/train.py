@@ -50,6 +50,9 @@ from str2_jax.proposals import load_proposals
 
 EXIT_NOT_FINITE = 3
 EXIT_SAVE_FAILED = 1  # the environment (a full disk, a lost mount), not the input
+# model fields a resumed run may change: how the same function is computed (tested equal), not
+# which function; a checkpoint of the other block layout is converted on restore
+EXECUTION_ONLY = ("scan_layers", "remat")
 
 
 # ---------------------------------------------------------------------- state and step
@@ -255,7 +258,7 @@ def setup(config: ml_collections.ConfigDict, workdir: str | Path) -> Run:
     if saved_config.exists():
         before = json.loads(saved_config.read_text())["model"]
         for k, v in config.model.to_dict().items():
-            if before.get(k) != v:
+            if before.get(k) != v and k not in EXECUTION_ONLY:
                 raise SystemExit(
                     f"error: {workdir} holds a run of another model (model.{k} was {before.get(k)!r}, now {v!r}); "
                     "use a new --workdir"

@@ -560,6 +560,27 @@ def test_a_checkpoint_restores_across_the_block_layouts(tmp_path):
     mngr.close()
 
 
+def test_a_resume_may_change_how_the_model_runs_not_which_model(cache, tmp_path):
+    """A workdir's run resumes under another `scan_layers` or `remat` (the same function, its
+    checkpoint converted on restore); any other model field is refused before anything is read."""
+    from ml_collections import config_flags
+
+    c = config_flags.config_flags._LoadConfigModule("tiny", TINY).get_config()
+    c.data.cache_dir, c.data.synthetic_scenarios, c.eval.every = cache, 24, -1
+    saved = tmp_path / "config.json"
+    for field, before, ok in (
+        ("scan_layers", True, True),
+        ("remat", "dots", True),
+        ("d_model", 48, False),
+    ):
+        saved.write_text(json.dumps({"model": {**c.model.to_dict(), field: before}}))
+        if ok:
+            train.setup(c, tmp_path).mngr.close()
+        else:
+            with pytest.raises(SystemExit, match=f"another model \\(model.{field} was {before}"):
+                train.setup(c, tmp_path)
+
+
 def test_a_checkpoint_with_the_older_unused_rng_still_restores(tmp_path):
     """Checkpoints written before the state dropped its never-used random key hold train =
     {"step", "rng"}: they restore, the key is dropped, everything else comes back as saved."""
