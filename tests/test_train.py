@@ -562,7 +562,7 @@ def test_a_checkpoint_restores_across_the_block_layouts(tmp_path):
 
 def test_a_resume_may_change_how_the_model_runs_not_which_model(cache, tmp_path):
     """A workdir's run resumes under another `scan_layers` or `remat` (the same function, its
-    checkpoint converted on restore); any other model field is refused before anything is read."""
+    checkpoint converted on restore); any other model field is refused before anything is trained."""
     from ml_collections import config_flags
 
     c = config_flags.config_flags._LoadConfigModule("tiny", TINY).get_config()

@@ -62,8 +62,9 @@ def apply(
 
     With `config.scan_layers` the blocks run as one `lax.scan` over their parameters, stored
     stacked [L, ...] (`init`): XLA compiles one block instead of `layers`, and the optimizer
-    updates one array per kind of parameter instead of L (`layers.blocks_layout` converts). `config.remat` recomputes
-    each block's activations in the backward pass: "dots" keeps the matmul outputs, "full" none."""
+    updates one array per kind of parameter instead of L (`layers.blocks_layout` converts).
+    `config.remat` recomputes each block's activations in the backward pass: "dots" keeps the
+    matmul outputs, "full" none."""
     positions = jnp.arange(x.shape[1]) + index
     mesh = jax.sharding.get_abstract_mesh()
     # keep activations batch-sharded between blocks (FSDP shards the weights, not them)
