@@ -288,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
         table, compile_s, run_s, kept = simulate(
             scenes, buckets, a.planner, reactive, a.batch, sequential, videos, a.steps
         )
+    from str2_jax.sim.metrics import VERSION as METRICS_VERSION
+
     steps = int(table["num_samples"].sum())
     report = {
         "planner": a.planner,
@@ -313,6 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         ],
         **extra,
         "deviations": DEVIATIONS,
+        "metrics_version": METRICS_VERSION,
     }
     lines = [f"{a.planner:>18s}  {mode} {report['cls']:.4f}"]
     if not a.no_baselines:
@@ -359,8 +362,7 @@ def main(argv: list[str] | None = None) -> int:
 DEVIATIONS = [
     "time step exactly 0.1 s (nuPlan: the log's microsecond timestamps)",
     "lane polygons from the Scenario's boundaries, or baselines buffered by 1.75 m",
-    "progress along the Scenario's route centreline on route lanes (nuPlan: the expert's roadblocks)",
-    "the centre's lane: nuPlan's candidate rule without its 5 m connector stickiness and clean-up",
+    "a lane whose roadblock has no polygon stands for its own roadblock (progress along the expert's)",
     "IDM agents: a path's last baseline state kept (the devkit's create_path_from_se2 drops it)",
     "IDM agents: buffered paths as GEOS's pieces near their ends, capsules between (within 2 mm of shapely)",
     "IDM agents: a connector's stop lines are the STOP_LINE polygons meeting it or a lane entering it",

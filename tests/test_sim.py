@@ -3,6 +3,9 @@ a float64 transcription of the devkit's, IDM behaviour, and batching that does n
 
 from __future__ import annotations
 
+import types
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,8 +15,15 @@ from scipy.signal import savgol_filter
 
 from str2_jax.data.scenario import AgentType, TrafficLight
 from str2_jax.sim import agents, dynamics, metrics, planners, reference, world
-from str2_jax.sim.scene import scene_arrays
-from tests.helpers.sim_world import fork, history, road, synthetic_cache, to_device
+from str2_jax.sim.scene import START, scene_arrays
+from tests.helpers.sim_world import (
+    fork,
+    history,
+    road,
+    straight_lanes,
+    synthetic_cache,
+    to_device,
+)
 
 score = jax.jit(metrics.score)
 
@@ -100,6 +110,120 @@ def test_progress_is_the_ratio_to_the_expert_and_making_progress_needs_a_fifth()
     assert half["making_progress"] == 1.0
     slow = scored(road(ego_speed=10.0), history(forward(149, 1.0)))
     assert slow["progress"] < 0.2 and slow["making_progress"] == 0.0
+
+
+def _expert_log(x0: float = 0.5):
+    """The ego's log: 1 m a step along y = 0 from x = x0 at START (the expert's 150 poses)."""
+    return x0 + (np.arange(START + 151) - START).astype(np.float64)
+
+
+def test_progress_runs_along_the_expert_roadblocks_and_a_skipped_one_counts_its_baseline():
+    """Roadblocks R0 (lane a, x 0..100), R1 (connector b, 100..110), R2 (x 110..300, whose lane
+    c starts at 112). The expert, 1 m a step from 0.5 to 149.5: 99 in R0, 1 + 9 in R1 (from the end
+    of a), 0.5 into R2 (the rest of b; c's baseline is first reached at 112) and 37.5 on c: 147.
+    The ego drives the same to 99.5, is at 110.5 on the next sample and stays: R1 skipped, so
+    0.5 (the rest of a) + 10 (b, from a's end to c's start) + 0 (on c); 109.5 in all."""
+    lanes = [
+        dict(name="a", x=(-100.0, 100.0), successors=["b"]),
+        dict(name="b", x=(100.0, 110.0), connector=True, successors=["c"]),
+        dict(name="c", x=(112.0, 300.0), block=(110.0, 300.0)),
+    ]
+    ego = np.r_[0.5 + np.arange(100.0), np.full(49, 110.5)]
+    s = scored(straight_lanes(lanes, _expert_log()), history(ego))
+    assert s["progress"] == pytest.approx(109.5 / 147.0, abs=1e-5)
+
+
+@pytest.mark.parametrize(("offset", "over"), [(3.5, 0.0), (7.5, 29 * 5.0)])
+def test_the_route_keeps_a_lane_connector_within_five_metres(offset, over):
+    """Connectors k1 (limit 20 from its lanes) and k2 beside it (limit 5, polygon from y = 1.75).
+    The ego, at 10 m/s, moves from k1 into k2 at x = 120 with its centre at y = `offset`: 1.75 m
+    from k1, the route keeps k1 (no overspeed); 5.75 m from it, it takes k2 (29 samples 5 m/s
+    over)."""
+    side = dict(y=5.5, y_range=(1.75, 9.25), limit=5.0, route=False)
+    lanes = [
+        dict(name="a", x=(-100.0, 100.0), successors=["k1"]),
+        dict(name="k1", x=(100.0, 150.0), connector=True, successors=["d"]),
+        dict(name="d", x=(150.0, 400.0)),
+        dict(name="a2", x=(-100.0, 100.0), successors=["k2"], **side),
+        dict(name="k2", x=(100.0, 150.0), connector=True, successors=["d2"], **side),
+        dict(name="d2", x=(150.0, 400.0), **side),
+    ]
+    x = 0.5 + np.arange(149.0)
+    s = scored(straight_lanes(lanes, _expert_log()), history(x, y=np.where(x > 120, offset, 0.0)))
+    assert s["speed_limit"] == pytest.approx(1.0 - over / (2.23 * 148), abs=1e-6)
+
+
+def test_connectors_the_ego_was_in_together_are_culled_to_the_one_it_ends_up_in():
+    """Lane a (limit 20) leads into overlapping connectors k1 (no limit: its next lane has none)
+    and k2 (20). The ego, at 20.5 m/s, runs 12 samples in a, 50 where both hold it and 87 in k2
+    alone. `remove_extra_lane_connectors` turns the 50 [k1, k2] entries into [k2], so every
+    sample is 0.5 m/s over (without it, k1 would be the first of them, and only 99 over)."""
+    lanes = [
+        dict(name="a", x=(-100.0, 100.0), successors=["k1", "k2"]),
+        dict(name="k1", x=(100.0, 200.0), connector=True, successors=["d"], route=False),
+        dict(name="d", x=(200.0, 400.0), limit=float("nan"), route=False),
+        dict(name="k2", x=(100.0, 200.0), y=1.5, y_range=(-0.25, 3.25), connector=True,
+             successors=["d2"]),
+        dict(name="d2", x=(200.0, 400.0), y=1.5, y_range=(-0.25, 3.25)),
+    ]  # fmt: skip
+    x = 95.5 + 0.4 * np.arange(149)
+    assert (x < 100).sum() == 12 and ((x > 100) & (x < 120)).sum() == 50
+    h = history(x, y=np.where(x < 120, 1.0, 2.5), speed=20.5)
+    s = scored(straight_lanes(lanes, _expert_log()), h)
+    assert s["speed_limit"] == pytest.approx(1.0 - 149 * 0.5 / (2.23 * 148), abs=1e-6)
+
+
+class _Lanes(NamedTuple):
+    lane_is_connector: jax.Array
+
+
+class _FakePolygon:
+    """A lane polygon whose distance to the point (i, 0) is table[i, lane]."""
+
+    def __init__(self, table, lane):
+        self.table, self.lane = table, lane
+
+    def distance(self, point):
+        return float(self.table[int(point.x), self.lane])
+
+
+def test_get_route_and_the_corners_route_equal_the_devkit_transcription_on_random_lane_graphs():
+    """`metrics.lane_route` (both passes) and `metrics.corner_route` against `sim.reference`'s
+    line-by-line transcriptions of nuPlan's `get_route` and `extract_corners_route`, over random
+    lane graphs, connector flags and sequences of the lanes holding each pose (and corner)."""
+    rng = np.random.default_rng(0)
+    cases, L, S = 200, 6, 30
+    conn = rng.random((cases, L)) < 0.5
+    adj = rng.random((cases, L, L)) < 0.3
+    holding = rng.random((cases, S, L)) < 0.25
+    holding |= np.roll(holding, 1, axis=1) & (rng.random((cases, S, L)) < 0.5)  # lanes persist
+    corners = rng.random((cases, S, 4, L)) < 0.3
+    dist = rng.random((cases, S, L)) * 10.0
+    junction = rng.random((cases, S)) < 0.3
+    n = rng.integers(S // 2, S + 1, cases)
+    with jax.enable_x64(False):
+        route = jax.jit(jax.vmap(
+            lambda c, h, near, j, k, a: metrics.lane_route(_Lanes(c), h, near, j, k, a)
+        ))(conn, holding, dist < metrics.CONNECTOR_STICKINESS, junction, n, adj)
+        corner = jax.jit(jax.vmap(lambda c, h, a: metrics.corner_route(_Lanes(c), h, a)))(
+            conn, corners, adj
+        )
+    for b in range(cases):
+        successors = [sorted(np.flatnonzero(adj[b, i]).tolist()) for i in range(L)]
+        w = types.SimpleNamespace(
+            is_connector=conn[b].tolist(),
+            successors=successors,
+            predecessors=[[i for i in range(L) if j in successors[i]] for j in range(L)],
+            polygons=[_FakePolygon(dist[b], k) for k in range(L)],
+            in_intersection=lambda p, b=b: bool(junction[b, int(p[0])]),
+        )
+        points = np.stack([np.arange(S), np.zeros(S)], -1)[: n[b]]
+        expected = reference.get_route(w, points, holding[b, : n[b]])
+        got = [np.flatnonzero(r).tolist() for r in np.asarray(route[b, : n[b]])]
+        assert got == expected, f"case {b}"
+        expected = reference.corners_route(w, corners[b])
+        got = [[set(np.flatnonzero(c).tolist()) for c in r] for r in np.asarray(corner[b])]
+        assert got == expected, f"case {b}"
 
 
 def test_ttc_fails_for_a_vehicle_0_5_s_ahead_at_closing_speed():

@@ -22,6 +22,10 @@ from str2_jax.sim import dynamics, geometry
 from str2_jax.sim.scene import START, Scene
 from str2_jax.sim.world import Sample
 
+#: what a report's scores mean: 1, progress along the route centreline on route lanes, the centre's
+#: lanes without get_route's 5 m connector stickiness and clean-up pass, the corners' lanes without
+#: their candidate history (to 2026-12-22); 2, nuPlan's route extractor for all three (2026-12-24)
+VERSION = 2
 STOPPED_SPEED = 0.05  # m/s: a stopped ego or track (collision typing)
 TTC_STOPPED_SPEED = 5e-3  # m/s
 TTC_BOUND = 0.95  # s
@@ -31,6 +35,7 @@ DIRECTION_COMPLIANT, DIRECTION_VIOLATION = 2.0, 6.0  # m backwards within the ho
 DIRECTION_HORIZON = 10  # steps (1 s at 10 Hz): the window holds this + 1 per-step progresses
 PROGRESS_FLOOR = 2.0  # m
 MIN_PROGRESS_RATIO = 0.2
+CONNECTOR_STICKINESS = 5.0  # m: get_route keeps the previous lane connectors this close to a pose
 OVERSPEED_THRESHOLD = 2.23  # m/s
 AHEAD, BEHIND = np.deg2rad(30.0), np.deg2rad(150.0)
 #: (lower, upper) strict bounds of ego_is_comfortable's six sub-metrics
@@ -121,28 +126,185 @@ def _adjacency(scene: Scene) -> jax.Array:
     return jnp.zeros((L, L), bool).at[rows, jnp.maximum(cols, 0)].max(cols >= 0)
 
 
-def centre_route(scene: Scene, holding: jax.Array, adj: jax.Array) -> jax.Array:
-    """[S, L] the lanes nuPlan's route extractor assigns the ego centre (`get_route`): the previous
-    step's lanes that still hold it (or, from one lane, its successors that do), else a lane holding
-    it (the lowest-numbered), else every lane connector holding it."""
+def _lane_distance(scene: Scene, p: jax.Array, holding: jax.Array) -> jax.Array:
+    """[..., L] distance (m) from points p [..., 2] to each lane polygon (0 for those holding them:
+    shapely's `polygon.distance`)."""
+    d = jnp.where(scene.edge_lane >= 0, geometry.segment_distance(p, scene.edge_a, scene.edge_b), jnp.inf)
+    per_lane = jax.ops.segment_min(
+        jnp.moveaxis(d, -1, 0), jnp.maximum(scene.edge_lane, 0), num_segments=scene.lane_valid.shape[0]
+    )
+    return jnp.where(holding, 0.0, jnp.moveaxis(per_lane, 0, -1))
+
+
+def lane_projection(scene: Scene, p: jax.Array) -> jax.Array:
+    """[..., L] arc length (m) along every lane's baseline of the point nearest to p [..., 2], on
+    the first of its nearest segments (shapely's `linestring.project`)."""
+    ab = scene.seg_b - scene.seg_a
+    ap = p[..., None, :] - scene.seg_a
+    len2 = jnp.sum(ab * ab, -1)
+    t = jnp.clip(jnp.sum(ap * ab, -1) / jnp.maximum(len2, 1e-12), 0.0, 1.0)
+    d = jnp.linalg.norm(ap - t[..., None] * ab, axis=-1)
+    owner = jnp.maximum(scene.seg_lane, 0)
+    d = jnp.where(scene.seg_lane >= 0, d, jnp.inf)
+    L = scene.lane_valid.shape[0]
+    to_lanes = lambda x, op: jnp.moveaxis(op(jnp.moveaxis(x, -1, 0), owner, num_segments=L), 0, -1)  # noqa: E731
+    best = to_lanes(d, jax.ops.segment_min)  # [..., L]
+    index = jnp.where(d <= best[..., owner], jnp.arange(d.shape[-1]), d.shape[-1])
+    k = jnp.minimum(to_lanes(index, jax.ops.segment_min), d.shape[-1] - 1)  # [..., L]
+    s = scene.seg_s + t * jnp.sqrt(len2)
+    return jnp.take_along_axis(s, k, -1)
+
+
+def _one_lane_or_connectors(scene: Scene, h: jax.Array) -> jax.Array:
+    """[L] `get_current_route_objects`: the lane holding a point (the lowest-numbered of several),
+    else every lane connector holding it."""
+    lanes = h & ~scene.lane_is_connector
+    one = jnp.zeros_like(h).at[jnp.argmax(lanes)].set(True) & lanes.any()
+    return jnp.where(lanes.any(), one, h & scene.lane_is_connector)
+
+
+def _with_candidates(cand: jax.Array, h: jax.Array, adj: jax.Array) -> jax.Array:
+    """[L] `get_route_obj_with_candidates`: the candidates that hold the point, or, from a single
+    candidate, its successors that do."""
+    keep = cand & h
+    succ = (cand.astype(jnp.int32) @ adj.astype(jnp.int32) > 0) & h
+    return jnp.where(keep.any() | (cand.sum() != 1), keep, succ)
+
+
+def lane_route(
+    scene: Scene, holding: jax.Array, near: jax.Array, junction: jax.Array, n: jax.Array,
+    adj: jax.Array,
+) -> jax.Array:  # fmt: skip
+    """[S, L] the lanes nuPlan's `get_route` assigns S poses (the first n of them real): per pose
+    the previous lanes that still hold it (or, from one lane, its successors that do); else a
+    fresh search, except that after lane connectors (from the third pose on) the previous
+    connectors within CONNECTOR_STICKINESS stay while the pose is in another connector or in no lane
+    inside an intersection (`near` [S, L], `junction` [S]); then `remove_extra_lane_connectors`,
+    a backward pass that culls an entry of several connectors to the next entry (if it is a subset
+    of it) or to those entering the next entry's lane. The first of an entry is its
+    lowest-numbered lane."""
     is_conn = scene.lane_is_connector
+    first_is_connector = lambda m: m.any() & is_conn[jnp.argmax(m)]  # noqa: E731
+    S = holding.shape[0]
 
-    def fresh(h):
-        lanes = h & ~is_conn
-        first = jnp.argmax(lanes)
-        one = jnp.zeros_like(h).at[first].set(True) & lanes.any()
-        return jnp.where(lanes.any(), one, h & is_conn)
-
-    def body(cur, h):
-        keep = cur & h
-        single = cur.sum() == 1
-        succ = (cur.astype(jnp.int32) @ adj.astype(jnp.int32) > 0) & h
-        keep = jnp.where(keep.any(), keep, jnp.where(single, succ, keep))
-        new = jnp.where(keep.any(), keep, fresh(h))
+    def forward(prev, x):
+        i, h, nr, junc = x
+        cur = _with_candidates(prev, h, adj)
+        fresh = _one_lane_or_connectors(scene, h)
+        sticky = (i > 1) & first_is_connector(prev)
+        sticky &= first_is_connector(fresh) | (~fresh.any() & junc)
+        kept = prev & nr
+        fresh = jnp.where(sticky & kept.any(), kept, fresh)
+        new = jnp.where(cur.any(), cur, fresh)
         return new, new
 
-    _, route = jax.lax.scan(body, jnp.zeros_like(holding[0]), holding)
+    xs = (jnp.arange(S), holding, near, junction)
+    _, route = jax.lax.scan(forward, jnp.zeros_like(holding[0]), xs)
+
+    def backward(after, x):
+        i, cur = x  # `after`: the entry after this one, as this pass left it
+        count = cur.sum()
+        active = (i + 1 < n) & (count > 1)
+        subset = ~(after & ~cur).any()
+        out = jnp.where(active & (count > after.sum()) & subset, after, cur)
+        entering = cur & adj[:, jnp.argmax(after)]
+        lane_after = after.any() & ~is_conn[jnp.argmax(after)]
+        out = jnp.where(active & lane_after & entering.any(), entering, out)
+        return out, out
+
+    _, route = jax.lax.scan(backward, jnp.zeros_like(holding[0]), (jnp.arange(S), route), reverse=True)
     return route
+
+
+def corner_route(scene: Scene, corner_holding: jax.Array, adj: jax.Array) -> jax.Array:
+    """[S, 4, L] the lanes `extract_corners_route` assigns the four corners of S boxes
+    (corner_holding [S, 4, L]): each corner takes the candidates (the lanes of every corner in the
+    sample before) that hold it, or from a single candidate its successors that do, else a fresh
+    search; on the second sample a fresh search's lanes join the candidates of the corners after it."""
+
+    def body(cand, x):
+        i, hs = x
+        after, corners = jnp.zeros_like(cand), []
+        for k in range(4):
+            r = _with_candidates(cand, hs[k], adj)
+            searched = ~r.any()
+            r = jnp.where(searched, _one_lane_or_connectors(scene, hs[k]), r)
+            cand = jnp.where((i == 1) & searched, cand | r, cand)
+            after |= r
+            corners.append(r)
+        return after, jnp.stack(corners)
+
+    S = corner_holding.shape[0]
+    _, out = jax.lax.scan(body, jnp.zeros_like(corner_holding[0, 0]), (jnp.arange(S), corner_holding))
+    return out
+
+
+def route_roadblocks(scene: Scene, route: jax.Array, live: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The expert route's roadblocks (`get_route_simplified`, then
+    `get_route_baseline_roadblock_linkedlist`): of the entries of `route` [S, L] (live [S]), those
+    that share no lane with the last one kept, and of those each whose first lane's roadblock
+    differs from the one before. Returns (lanes [S] int32: the first lane of each roadblock entry,
+    whose baseline stands for it, count []). A lane without a roadblock polygon is its own."""
+    first = jnp.argmax(route, -1)
+    block = scene.lane_block[first]
+    key = jnp.where(block >= 0, block, -1 - first)
+
+    def body(carry, x):
+        last, last_key, started = carry
+        entry, ok, k = x
+        kept = ok & ~(entry & last).any()
+        new = kept & (~started | (k != last_key))
+        carry = (jnp.where(kept, entry, last), jnp.where(new, k, last_key), started | new)
+        return carry, new
+
+    init = (jnp.zeros_like(route[0]), jnp.asarray(0, key.dtype), jnp.asarray(False))
+    _, new = jax.lax.scan(body, init, (route, route.any(-1) & live, key))
+    S = route.shape[0]
+    slot = jnp.where(new, jnp.cumsum(new) - 1, S)
+    lanes = jnp.zeros(S, jnp.int32).at[slot].set(first.astype(jnp.int32), mode="drop")
+    return lanes, new.sum()
+
+
+def progress_along_roadblocks(
+    scene: Scene, lanes: jax.Array, count: jax.Array, p: jax.Array, holding: jax.Array,
+    live: jax.Array,
+) -> jax.Array:  # fmt: skip
+    """[] total progress (m) of poses p [P, 2] (live [P], lanes holding them [P, L]) along a
+    roadblock route (lanes [K], count: `route_roadblocks`), as `PerFrameProgressAlongRouteComputer`:
+    inside the current roadblock, the change of the arc length on its baseline; on leaving it, the
+    first later roadblock that holds the pose is entered, with the rest of the old baseline, the
+    new baseline from the old one's end and each skipped baseline from the end of the one before
+    to the start of the one after; in none of them, nothing (and the current one stays)."""
+    K = lanes.shape[0]
+    block = scene.lane_block[lanes]  # [K]
+    in_blocks = geometry.inside_polygons(
+        p, scene.block_a, scene.block_b, scene.block_edge, scene.lane_valid.shape[0]
+    )  # [P, L]
+    holds = jnp.where(block >= 0, in_blocks[:, jnp.maximum(block, 0)], holding[:, lanes])
+    holds &= jnp.arange(K) < count  # [P, K]
+    d = lane_projection(scene, p)[:, lanes]  # [P, K]
+    pts = scene.lane_points[lanes, :, :2]
+    start, end = pts[:, 0], jnp.take_along_axis(pts, (scene.lane_npoints[lanes] - 1)[:, None, None], 1)[:, 0]
+    end_on = lane_projection(scene, end)[:, lanes]  # [K, K]: the end of baseline c on baseline j
+    start_on = lane_projection(scene, start)[:, lanes]  # [K, K]: the start of c on j
+    r = jnp.arange(1, K - 1)
+    skip = jnp.zeros(K).at[r].set(start_on[r + 1, r] - end_on[r - 1, r])  # a skipped baseline r
+    skip_before = jnp.concatenate([jnp.zeros(1), jnp.cumsum(skip)])  # [K + 1]: sum of skip[:k]
+    length = scene.lane_length[lanes]
+
+    def body(carry, x):
+        c, prev = carry
+        inside, dk, ok = x
+        later = inside & (jnp.arange(K) > c)
+        found, j = later.any(), jnp.argmax(later)
+        entering = (length[c] - prev) + (dk[j] - end_on[c, j]) + skip_before[j] - skip_before[c + 1]
+        step = jnp.where(inside[c], dk[c] - prev, jnp.where(found, entering, 0.0))
+        c_new = jnp.where(inside[c] | ~found, c, j)
+        prev_new = jnp.where(inside[c], dk[c], jnp.where(found, dk[j], prev))
+        return (jnp.where(ok, c_new, c), jnp.where(ok, prev_new, prev)), jnp.where(ok, step, 0.0)
+
+    _, steps = jax.lax.scan(body, (jnp.asarray(0), d[0, 0]), (holds[1:], d[1:], live[1:]))
+    return steps.sum()
 
 
 def common_or_connected(corner_lanes: jax.Array, adj: jax.Array) -> jax.Array:
@@ -158,6 +320,15 @@ def common_or_connected(corner_lanes: jax.Array, adj: jax.Array) -> jax.Array:
     rear = ((rl & rr_or_out) | (rr & rl_or_out)).any(-1)
     res = (((fl | inc(fl)) & rr_or_out) & ((fr | inc(fr)) & rl_or_out)).any(-1)
     return ~any_empty & (common | (rear & res))
+
+
+def _route_of(scene: Scene, p: jax.Array, holding: jax.Array, n: jax.Array, adj: jax.Array):
+    """[S, L] `get_route` of centres p [S, 2] (lanes holding them [S, L], the first n real)."""
+    near = _lane_distance(scene, p, holding) < CONNECTOR_STICKINESS
+    junction = geometry.inside_area(
+        p, scene.inter_a, scene.inter_b, scene.inter_ring, jnp.asarray(False)
+    )
+    return lane_route(scene, holding, near, junction, n, adj)
 
 
 # ---------------------------------------------------------------------- the metrics
@@ -206,9 +377,9 @@ def score(scene: Scene, samples: Sample) -> Scores:
     adj = _adjacency(scene)
     holding = _lanes_holding(scene, c[:, :2]) & scene.lane_valid  # [S, L]
     corner_lanes = _lanes_holding(scene, corners) & scene.lane_valid  # [S, 4, L]
-    route = centre_route(scene, holding, adj)
+    route = _route_of(scene, c[:, :2], holding, n, adj)
     route_first = jnp.where(route.any(-1), jnp.argmax(route, -1), -1)
-    in_lanes = common_or_connected(corner_lanes, adj)
+    in_lanes = common_or_connected(corner_route(scene, corner_lanes, adj), adj)
 
     # -- collisions (each track counted at its first contact)
     a_corners = geometry.box_corners(boxes.xy, boxes.yaw, boxes.length, boxes.width)  # [S, A, 4, 2]
@@ -250,18 +421,9 @@ def score(scene: Scene, samples: Sample) -> Scores:
     drivable_area = jnp.where((off.any(-1) & live).any(), 0.0, 1.0)
 
     # -- driving direction: progress along the centre's lane, summed over 1 s windows
-    seg_ok = scene.seg_lane[None] == route_first[:, None]  # [S, Sg]
-    d_seg = jax.vmap(
-        lambda p, ok: jnp.where(ok, geometry.segment_distance(p, scene.seg_a, scene.seg_b), jnp.inf)
-    )(c[:, :2], seg_ok)
-    k = jnp.argmin(d_seg, -1)
-    ab = scene.seg_b[k] - scene.seg_a[k]
-    t = jnp.clip(
-        jnp.sum((c[:, :2] - scene.seg_a[k]) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12),
-        0,
-        1,
-    )
-    s_lane = scene.seg_s[k] + t * jnp.linalg.norm(ab, axis=-1)
+    s_lane = jnp.take_along_axis(
+        lane_projection(scene, c[:, :2]), jnp.maximum(route_first, 0)[:, None], 1
+    )[:, 0]
 
     def direction(carry, x):
         prev_id, prev_d = carry  # prev_d NaN: none
@@ -282,25 +444,21 @@ def score(scene: Scene, samples: Sample) -> Scores:
         worst < DIRECTION_COMPLIANT, 1.0, jnp.where(worst < DIRECTION_VIOLATION, 0.5, 0.0)
     )
 
-    # -- progress along the expert route (the route centreline), counted on route lanes
-    path, path_s, pv = scene.centreline, scene.centreline_s, scene.centreline_valid
-    on_route = (holding & scene.lane_on_route).any(-1)
-    s_ego, _ = geometry.project_on_path(c[:, :2], path[:, :2], path_s, pv)
-    step_ok = live[1:] & on_route[1:] & on_route[:-1]
-    ego_progress = jnp.sum(jnp.where(step_ok, jnp.diff(s_ego), 0.0))
+    # -- progress along the roadblocks of the expert's route, for the ego and the expert
     T = scene.ego_xy.shape[0]
-    kx = START + jnp.arange(S + 1)
-    ex = scene.ego_xy[jnp.minimum(kx, T - 1)]
-    e_on = (_lanes_holding(scene, ex) & scene.lane_valid & scene.lane_on_route).any(-1)
-    s_exp, _ = geometry.project_on_path(ex, path[:, :2], path_s, pv)
+    ex = scene.ego_xy[jnp.minimum(START + jnp.arange(S + 1), T - 1)]
     e_live = jnp.arange(S + 1) < scene.horizon
-    e_ok = e_live[1:] & e_on[1:] & e_on[:-1]
-    expert_progress = jnp.sum(jnp.where(e_ok, jnp.diff(s_exp), 0.0))
+    e_holding = _lanes_holding(scene, ex) & scene.lane_valid
+    e_route = _route_of(scene, ex, e_holding, scene.horizon, adj)
+    blocks, num_blocks = route_roadblocks(scene, e_route, e_live)
+    ego_progress = progress_along_roadblocks(scene, blocks, num_blocks, c[:, :2], holding, live)
+    expert_progress = progress_along_roadblocks(scene, blocks, num_blocks, ex, e_holding, e_live)
     ratio = jnp.minimum(
         1.0,
         jnp.maximum(ego_progress, PROGRESS_FLOOR) / jnp.maximum(expert_progress, PROGRESS_FLOOR),
     )
     progress = jnp.where(ego_progress < -PROGRESS_FLOOR, 0.0, ratio)
+    progress = jnp.where(num_blocks > 0, progress, 1.0)  # an expert in no lane has no route: 1
     making_progress = jnp.where(progress >= MIN_PROGRESS_RATIO, 1.0, 0.0)
 
     # -- time to collision within bound

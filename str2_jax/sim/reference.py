@@ -200,6 +200,18 @@ class World:
             self.polygons.append(poly)
             self.rings.append(shapely.LinearRing(ring))
             self.baselines.append(shapely.LineString(m.element(int(e)).astype(np.float64)))
+        # each lane's roadblock: (an id, its polygon); one without a polygon: the lane's own
+        self.roadblock = []
+        for i, e in enumerate(self.lanes):
+            parent = int(m.parent[e])
+            ring = m.element(parent).astype(np.float64) if parent >= 0 else np.zeros((0, 2))
+            if len(ring) >= 2 and np.allclose(ring[0], ring[-1]):
+                ring = ring[:-1]
+            if len(ring) >= 3:
+                poly = shapely.Polygon(ring)
+                self.roadblock.append((parent, poly if poly.is_valid else shapely.make_valid(poly)))
+            else:
+                self.roadblock.append((-1 - i, self.polygons[i]))
         self.successors = [[int(j) for j in scene.lane_successors[i] if j >= 0] for i in range(L)]
         self.predecessors = [[i for i in range(L) if j in self.successors[i]] for j in range(L)]
         self.is_connector = [bool(c) for c in scene.lane_is_connector[:L]]
@@ -1355,30 +1367,129 @@ def rollout(
 
 
 # ---------------------------------------------------------------------- the score
-def centre_route(w: World, holding: np.ndarray) -> list[list[int]]:
-    """Per sample, the lanes assigned to the ego centre (`get_route`'s candidate rule: the previous
-    step's lanes that still hold it, or from a single lane its successors that do; else the lane
-    holding it, the lowest-numbered if several, else every connector holding it). JAX: without the
-    5 m connector stickiness and `remove_extra_lane_connectors` (a listed deviation)."""
-    route, cur = [], []
-    for h in holding:
-        inside = {int(k) for k in np.flatnonzero(h)}
+def _route_objects(w: World, h: np.ndarray) -> list[int]:
+    """`get_current_route_objects`: the lane holding a point (the lowest-numbered), else every lane
+    connector holding it."""
+    inside = [int(k) for k in np.flatnonzero(h)]
+    lanes = [k for k in inside if not w.is_connector[k]]
+    return lanes[:1] if lanes else [k for k in inside if w.is_connector[k]]
+
+
+def _with_candidates(w: World, h: np.ndarray, candidates: list[int]) -> list[int]:
+    """`get_route_obj_with_candidates`."""
+    out = [k for k in candidates if h[k]]
+    if not out and len(candidates) == 1:
+        out = [k for k in sorted(w.successors[candidates[0]]) if h[k]]
+    return out
+
+
+def get_route(w: World, points: np.ndarray, holding: np.ndarray) -> list[list[int]]:
+    """nuPlan's `get_route` over centres points [S, 2] (lanes holding them [S, L]), with
+    `remove_extra_lane_connectors`; lists sorted, so that the first is the lowest-numbered."""
+    route: list[list[int]] = []
+    cur: list[int] = []
+    for ind, (p, h) in enumerate(zip(points, holding, strict=True)):
         if cur:
-            cand = [k for k in cur if k in inside]
-            if not cand and len(cur) == 1:
-                cand = [k for k in w.successors[cur[0]] if k in inside]
-            cur = cand
+            cur = _with_candidates(w, h, cur)
         if not cur:
-            lanes = sorted(k for k in inside if not w.is_connector[k])
-            cur = lanes[:1] if lanes else sorted(k for k in inside if w.is_connector[k])
+            cur = _route_objects(w, h)
+            if (
+                ind > 1
+                and route[-1]
+                and w.is_connector[route[-1][0]]
+                and ((cur and w.is_connector[cur[0]]) or (not cur and w.in_intersection(p)))
+            ):
+                near = [k for k in route[-1] if w.polygons[k].distance(shapely.Point(p)) < 5.0]
+                if near:
+                    cur = near
         cur = sorted(cur)
         route.append(cur)
-    return route
+    # remove_extra_lane_connectors
+    backwards = route[::-1]
+    for ind, last in enumerate(list(backwards)):
+        if ind == 0 or len(last) <= 1:
+            continue
+        after = backwards[ind - 1]
+        if len(last) > len(after) and all(k in last for k in after):
+            backwards[ind] = after
+        if after and not w.is_connector[after[0]]:
+            keep = [k for k in last if k in w.predecessors[after[0]]]
+            if keep:
+                backwards[ind] = keep
+    return backwards[::-1]
+
+
+def corners_route(w: World, corner_holding: np.ndarray) -> list[list[set[int]]]:
+    """nuPlan's `extract_corners_route`: per sample, the lanes of FL, RL, RR, FR."""
+    out, cand = [], []
+    for ind, hs in enumerate(corner_holding):
+        corners, after = [], []
+        for h in hs:
+            r = _with_candidates(w, h, cand) if cand else []
+            if not r:
+                r = _route_objects(w, h)
+                if ind == 1:
+                    cand += [k for k in r if k not in cand]
+            after += [k for k in r if k not in after]
+            corners.append(set(r))
+        out.append(corners)
+        cand = after
+    return out
+
+
+def progress_along_roadblocks(w: World, blocks: list[int], points: np.ndarray) -> float:
+    """`PerFrameProgressAlongRouteComputer` over points [P, 2] along roadblock entries, each given
+    by the lane whose baseline stands for it (its roadblock from `w.roadblock`)."""
+    base = [w.baselines[k] for k in blocks]
+    poly = [w.roadblock[k][1] for k in blocks]
+    project = lambda i, p: float(base[i].project(shapely.Point(p)))  # noqa: E731
+    first = lambda i: np.asarray(base[i].coords[0])  # noqa: E731
+    last = lambda i: np.asarray(base[i].coords[-1])  # noqa: E731
+    cur, prev, total = 0, project(0, points[0]), 0.0
+    for p in points[1:]:
+        pt = shapely.Point(p)
+        if poly[cur].contains(pt):
+            d = project(cur, p)
+            total += d - prev
+            prev = d
+            continue
+        nxt, skipped, skipped_progress = cur + 1, None, 0.0
+        while nxt < len(blocks):
+            if poly[nxt].contains(pt):
+                back = base[cur].length - prev
+                end = last(cur)
+                cur = nxt
+                d = project(cur, p)
+                total += back + (d - project(cur, end)) + skipped_progress
+                prev = d
+                break
+            if nxt + 1 >= len(blocks):
+                break
+            before = last(skipped if skipped is not None else cur)
+            skipped = nxt
+            skipped_progress += project(skipped, first(nxt + 1)) - project(skipped, before)
+            nxt += 1
+    return total
+
+
+def expert_roadblocks(w: World, route: list[list[int]]) -> list[int]:
+    """`get_route_simplified` and `get_route_baseline_roadblock_linkedlist`: the first lane of
+    each new roadblock along the simplified route."""
+    simplified: list[list[int]] = []
+    for entry in route:
+        if entry and (not simplified or not set(entry) & set(simplified[-1])):
+            simplified.append(entry)
+    blocks, prev = [], None
+    for entry in simplified:
+        key = w.roadblock[entry[0]][0]
+        if key != prev:
+            prev = key
+            blocks.append(entry[0])
+    return blocks
 
 
 def common_or_connected(w: World, corners: list[set[int]]) -> bool:
-    """`extract_common_or_connecting_route_objs` on the lanes holding FL, RL, RR, FR (all of them:
-    JAX drops the corner-candidate history of `extract_corners_route`)."""
+    """`extract_common_or_connecting_route_objs` on the lanes of FL, RL, RR, FR (`corners_route`)."""
     fl, rl, rr, fr = corners
     if not (fl and rl and rr and fr):
         return False
@@ -1453,12 +1564,9 @@ def score(scenario: Scenario, history: dict) -> dict:
 
     holding = w.lanes_holding(centres[:, :2])  # [S, L]
     corner_holding = w.lanes_holding(corners.reshape(-1, 2)).reshape(S, 4, w.L)
-    route = centre_route(w, holding)
+    route = get_route(w, centres[:, :2], holding)
     route_first = [r[0] if r else -1 for r in route]
-    in_lanes = [
-        common_or_connected(w, [set(np.flatnonzero(corner_holding[i, k])) for k in range(4)])
-        for i in range(S)
-    ]
+    in_lanes = [common_or_connected(w, c) for c in corners_route(w, corner_holding)]
 
     def agent_box(i, j):
         return (axy[i, j, 0], axy[i, j, 1], ayaw[i, j], alen[i, j], awid[i, j])
@@ -1531,19 +1639,18 @@ def score(scenario: Scenario, history: dict) -> dict:
     worst = abs(min(windows))
     driving_direction = 1.0 if worst < 2.0 else (0.5 if worst < 6.0 else 0.0)
 
-    # -- progress along the route centreline, counted on route lanes
-    def along(points, hold):
-        s, _ = w.centreline.project(points)
-        on = [any(w.on_route[k] for k in np.flatnonzero(h)) for h in hold]
-        return sum(s[i + 1] - s[i] for i in range(len(s) - 1) if on[i] and on[i + 1])
-
-    ego_progress = along(centres[:, :2], holding)
+    # -- progress along the roadblocks of the expert's route
     expert = w.ego_xy[START : START + w.horizon]
-    expert_progress = along(expert, w.lanes_holding(expert))
-    if ego_progress < -2.0:
-        progress = 0.0
+    blocks = expert_roadblocks(w, get_route(w, expert, w.lanes_holding(expert)))
+    if not blocks:
+        progress = 1.0
     else:
-        progress = min(1.0, max(ego_progress, 2.0) / max(expert_progress, 2.0))
+        ego_progress = progress_along_roadblocks(w, blocks, centres[:, :2])
+        expert_progress = progress_along_roadblocks(w, blocks, expert)
+        if ego_progress < -2.0:
+            progress = 0.0
+        else:
+            progress = min(1.0, max(ego_progress, 2.0) / max(expert_progress, 2.0))
     making_progress = 1.0 if progress >= 0.2 else 0.0
 
     # -- time to collision: at-fault contact, or a projected contact within 0.1 .. 0.9 s

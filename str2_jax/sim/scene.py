@@ -10,6 +10,8 @@ program:
   at each segment's start, and lane polygons as edges [E] owned by a lane;
 - the drivable area as ring edges [D] (with the Scenario's fill rule);
 - per lane: speed limit (NaN = unknown), roadblock, successors, on-route, light state per step;
+- the roadblocks of the lanes as polygon edges [K] owned by a roadblock (what nuPlan's progress along
+  the expert route tests containment in);
 - the route's centreline [C] (the path the centreline planners follow, `route.py`) and every
   lane's baseline as states [L, P] with its curvature at the start and the stop lines of a controlled
   connector, and every vehicle's snapped start lane and arc length (what `agents.py` builds nuPlan's
@@ -70,15 +72,16 @@ class Bucket:
     centreline_points: int
     lane_points: int  # baseline states per lane
     intersection_edges: int
+    roadblock_edges: int
 
     def caps(self) -> dict[str, int]:
         return {k: v for k, v in dataclasses.asdict(self).items() if k != "name"}
 
 
 BUCKETS = (
-    Bucket("small", 64, 208, 128, 1024, 2048, 2048, 512, 128, 512),
-    Bucket("medium", 256, 208, 512, 4096, 8192, 8192, 1024, 256, 2048),
-    Bucket("large", 1024, 208, 2048, 16384, 32768, 32768, 2048, 512, 8192),
+    Bucket("small", 64, 208, 128, 1024, 2048, 2048, 512, 128, 512, 2048),
+    Bucket("medium", 256, 208, 512, 4096, 8192, 8192, 1024, 256, 2048, 8192),
+    Bucket("large", 1024, 208, 2048, 16384, 32768, 32768, 2048, 512, 8192, 32768),
 )
 
 
@@ -105,7 +108,7 @@ class Scene(NamedTuple):
     lane_length: np.ndarray  # [L] m
     lane_speed: np.ndarray  # [L] m/s, the limit speed compliance holds it to; NaN unknown / padding
     lane_limit: np.ndarray  # [L] m/s, its own limit (IDM agents' target); NaN unknown / padding
-    lane_roadblock: np.ndarray  # [L] int32, the lane's roadblock (map element), -1 if none
+    lane_block: np.ndarray  # [L] int32, its roadblock (an owner in block_edge), -1: none
     lane_successors: np.ndarray  # [L, MAX_SUCCESSORS] int32 lane indices, -1 for none
     lane_on_route: np.ndarray  # [L] bool, the lane's roadblock is on the route
     lane_is_connector: np.ndarray  # [L] bool
@@ -122,6 +125,9 @@ class Scene(NamedTuple):
     inter_a: np.ndarray  # [I, 2] m, intersection polygon edges
     inter_b: np.ndarray  # [I, 2] m
     inter_ring: np.ndarray  # [I] int32, the polygon of each edge, -1 for padding
+    block_a: np.ndarray  # [K, 2] m, roadblock polygon edges
+    block_b: np.ndarray  # [K, 2] m
+    block_edge: np.ndarray  # [K] int32, the roadblock polygon of each edge (< L), -1 for padding
     # paths
     centreline: np.ndarray  # [C, 3] m, m, rad: the route centreline (x, y, heading), 1 m apart
     centreline_s: np.ndarray  # [C] m, arc length
@@ -331,6 +337,15 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
     inter_a, inter_b, inter_ring = _polygon_edges(
         [m.element(int(e)) for e in m.of_type(MapType.INTERSECTION)]
     )
+    # the lanes' roadblocks, numbered in order of first use; a lane whose roadblock has no polygon
+    # (fewer than 3 points) gets -1, and the metrics take its own polygon in the roadblock's place
+    block_of: dict[int, int] = {}
+    lane_block = np.full(len(lanes), -1, np.int32)
+    for i, e in enumerate(lanes):
+        parent = int(m.parent[e])
+        if parent >= 0 and len(_ring_edges([m.element(parent)])[0]):
+            lane_block[i] = block_of.setdefault(parent, len(block_of))
+    block_a, block_b, block_edge = _polygon_edges([m.element(b) for b in block_of])
 
     # lane attributes
     L = len(lanes)
@@ -380,6 +395,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         "centreline_points": len(centre),
         "lane_points": max(len(st) for st in states),
         "intersection_edges": len(inter_a),
+        "roadblock_edges": len(block_a),
     }
     bucket = bucket or choose_bucket(needs, where)
     for k, v in bucket.caps().items():
@@ -485,7 +501,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         lane_length=_pad(np.asarray(lane_length, np.float64), bucket.lanes, 0.0),
         lane_speed=_pad(_metric_speed_limits(scenario, lanes, lane_of), bucket.lanes, np.nan),
         lane_limit=_pad(m.speed_limit[lanes].astype(np.float64), bucket.lanes, np.nan),
-        lane_roadblock=_pad(m.parent[lanes].astype(np.int32), bucket.lanes, -1),
+        lane_block=_pad(lane_block, bucket.lanes, -1),
         lane_successors=_pad(successors, bucket.lanes, -1),
         lane_on_route=_pad(on_route, bucket.lanes, False),
         lane_is_connector=_pad(m.types[lanes] == MapType.LANE_CONNECTOR, bucket.lanes, False),
@@ -501,6 +517,9 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         inter_a=_pad(inter_a, bucket.intersection_edges, 0.0),
         inter_b=_pad(inter_b, bucket.intersection_edges, 0.0),
         inter_ring=_pad(inter_ring, bucket.intersection_edges, -1),
+        block_a=_pad(block_a, bucket.roadblock_edges, 0.0),
+        block_b=_pad(block_b, bucket.roadblock_edges, 0.0),
+        block_edge=_pad(block_edge, bucket.roadblock_edges, -1),
         centreline=_pad(_polyline_pose(centre), bucket.centreline_points, 0.0),
         centreline_s=_pad(s, bucket.centreline_points, s[-1]),
         centreline_speed=_pad(centre_speed, bucket.centreline_points, np.nan),

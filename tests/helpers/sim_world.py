@@ -224,3 +224,59 @@ def fork(straight_light: int, left_light: int, steps: int = 201) -> Scenario:
         traffic_lights=TrafficLights(lanes=np.array([1, 2], np.int32), states=states),
         metadata=Metadata("test", "fork", "fork", "", "<test fork>", (0.0, 0.0)),
     ).validate()
+
+
+def straight_lanes(lanes: list[dict], ego_x, ego_y=0.0, steps: int | None = None) -> Scenario:
+    """Straight lanes along +x, each a dict: name; x (x0, x1) of its baseline at y (default 0);
+    y_range (lo, hi) of its polygon (default y -+ HALF); connector (default False); limit (m/s,
+    default 20, NaN unknown); successors (names); block (x0, x1) of its own roadblock's rectangle
+    over y_range (default x); route (default True: on the route, in the order given). The drivable
+    area covers every polygon; the ego's log is ego_x [T] (and ego_y) at 10 m/s along +x."""
+    T = len(ego_x) if steps is None else steps
+    t = np.arange(T) * DT
+    elements, limits, left, right, parent, succ = [], {}, {}, {}, {}, {}
+    index = {spec["name"]: 3 * k for k, spec in enumerate(lanes)}  # lane, left, right
+    blocks = []
+    for spec in lanes:
+        (x0, x1), y = spec["x"], spec.get("y", 0.0)
+        lo, hi = spec.get("y_range", (y - HALF, y + HALF))
+        connector = spec.get("connector", False)
+        i = len(elements)
+        kind = MapType.LANE_CONNECTOR if connector else MapType.LANE
+        elements += [
+            (kind, spec["name"], np.array([[x0, y], [x1, y]])),
+            (MapType.BOUNDARIES, spec["name"] + "-left", np.array([[x0, hi], [x1, hi]])),
+            (MapType.BOUNDARIES, spec["name"] + "-right", np.array([[x0, lo], [x1, lo]])),
+        ]
+        limits[i], left[i], right[i] = spec.get("limit", 20.0), i + 1, i + 2
+        succ[i] = [index[s] for s in spec.get("successors", [])]
+        bx0, bx1 = spec.get("block", (x0, x1))
+        ring = np.array([[bx0, lo], [bx1, lo], [bx1, hi], [bx0, hi]])
+        blocks.append((MapType.ROADBLOCK_CONNECTOR if connector else MapType.ROADBLOCK, ring))
+    for k, (kind, ring) in enumerate(blocks):
+        parent[3 * k] = len(elements)
+        elements.append((kind, f"block-{k}", ring))
+    xs = [x for spec in lanes for x in (*spec["x"], *spec.get("block", spec["x"]))]
+    ys = [v for spec in lanes for v in spec.get("y_range", (spec.get("y", 0) - HALF, spec.get("y", 0) + HALF))]
+    area = np.array([[min(xs), min(ys)], [max(xs), min(ys)], [max(xs), max(ys)], [min(xs), max(ys)]])
+    elements.append((MapType.DRIVABLE_AREA, "road", area))
+    m = build_map(elements, speed_limit=limits, left_boundary=left, right_boundary=right,
+                  parent=parent, successors=succ)  # fmt: skip
+    f32 = lambda v: np.broadcast_to(np.asarray(v, np.float32), (1, T)).copy()  # noqa: E731
+    agents = Agents(
+        x=f32(ego_x), y=f32(ego_y), yaw=f32(0.0), vx=f32(10.0), vy=f32(0.0),
+        length=f32(dynamics.EGO_LENGTH), width=f32(dynamics.EGO_WIDTH), valid=np.ones((1, T), bool),
+        types=np.array([AgentType.VEHICLE], np.int8), ids=np.array(["ego"]), ego=0,
+    )  # fmt: skip
+    on_route = [index[spec["name"]] for spec in lanes if spec.get("route", True)]
+    return Scenario(
+        timestamps=t.astype(np.float32),
+        agents=agents,
+        map=m,
+        route=Route(
+            lanes=np.array(on_route, np.int32),
+            roadblocks=np.array([parent[e] for e in on_route], np.int32),
+        ),
+        traffic_lights=TrafficLights(lanes=np.zeros(0, np.int32), states=np.zeros((T, 0), np.int8)),
+        metadata=Metadata("test", "lanes", "lanes", "", "<test lanes>", (0.0, 0.0)),
+    ).validate()
