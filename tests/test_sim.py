@@ -14,8 +14,9 @@ import shapely
 from scipy.signal import savgol_filter
 
 from str2_jax.data.scenario import AgentType, TrafficLight
-from str2_jax.sim import agents, dynamics, metrics, planners, reference, world
+from str2_jax.sim import agents, dynamics, metrics, pdm, planners, reference, world
 from str2_jax.sim.scene import START, scene_arrays
+from str2_jax.sim.world import PLAN_STEPS
 from tests.helpers.sim_world import (
     fork,
     history,
@@ -202,9 +203,9 @@ def test_get_route_and_the_corners_route_equal_the_devkit_transcription_on_rando
     junction = rng.random((cases, S)) < 0.3
     n = rng.integers(S // 2, S + 1, cases)
     with jax.enable_x64(False):
-        route = jax.jit(jax.vmap(
-            lambda c, h, near, j, k, a: metrics.lane_route(_Lanes(c), h, near, j, k, a)
-        ))(conn, holding, dist < metrics.CONNECTOR_STICKINESS, junction, n, adj)
+        route = jax.jit(
+            jax.vmap(lambda c, h, near, j, k, a: metrics.lane_route(_Lanes(c), h, near, j, k, a))
+        )(conn, holding, dist < metrics.CONNECTOR_STICKINESS, junction, n, adj)
         corner = jax.jit(jax.vmap(lambda c, h, a: metrics.corner_route(_Lanes(c), h, a)))(
             conn, corners, adj
         )
@@ -224,6 +225,34 @@ def test_get_route_and_the_corners_route_equal_the_devkit_transcription_on_rando
         expected = reference.corners_route(w, corners[b])
         got = [[set(np.flatnonzero(c).tolist()) for c in r] for r in np.asarray(corner[b])]
         assert got == expected, f"case {b}"
+
+
+@pytest.mark.parametrize(("junction", "ttc"), [(False, 1.0), (True, 0.0)])
+def test_pdm_ttc_counts_a_road_user_beside_the_ego_only_with_the_rear_axle_in_an_intersection(
+    junction, ttc
+):
+    """The garage's `_calculate_ttc`: a still 1 m box at (2, 1.2), 31 degrees off the heading of a
+    rear axle at the origin (neither ahead nor behind), meets the ego's box. In its lane it is
+    ignored; with the rear axle inside an intersection polygon it fails TTC."""
+    ring = [[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]]
+    scenario = straight_lanes(
+        [dict(name="a", x=(-100.0, 100.0))], _expert_log(), intersections=[ring] if junction else []
+    )
+    scene = to_device(scene_arrays(scenario)[0])
+    N = pdm.PROPOSAL_STEPS + 1
+    z = jnp.zeros((1, N))
+    states = dynamics.EgoState(
+        x=z, y=z, heading=z, velocity=z + 10.0, acceleration=z, steering_angle=z,
+        steering_rate=z, yaw_rate=z, yaw_acceleration=z,
+    )  # fmt: skip
+    one = lambda v: jnp.asarray([v])  # noqa: E731
+    fc = pdm.Forecast(
+        xy=jnp.tile(jnp.asarray([[[2.0, 1.2]]]), (PLAN_STEPS + 1, 1, 1)), yaw=one(0.0),
+        speed=one(0.0), length=one(1.0), width=one(1.0), valid=one(True), static=one(False),
+    )  # fmt: skip
+    centreline = (scene.centreline, scene.centreline_s, scene.centreline_valid)
+    scores = jax.jit(pdm.score_proposals)(scene, states, fc, centreline)
+    assert float(scores.ttc[0]) == ttc
 
 
 def test_ttc_fails_for_a_vehicle_0_5_s_ahead_at_closing_speed():

@@ -129,9 +129,13 @@ def _adjacency(scene: Scene) -> jax.Array:
 def _lane_distance(scene: Scene, p: jax.Array, holding: jax.Array) -> jax.Array:
     """[..., L] distance (m) from points p [..., 2] to each lane polygon (0 for those holding them:
     shapely's `polygon.distance`)."""
-    d = jnp.where(scene.edge_lane >= 0, geometry.segment_distance(p, scene.edge_a, scene.edge_b), jnp.inf)
+    d = jnp.where(
+        scene.edge_lane >= 0, geometry.segment_distance(p, scene.edge_a, scene.edge_b), jnp.inf
+    )
     per_lane = jax.ops.segment_min(
-        jnp.moveaxis(d, -1, 0), jnp.maximum(scene.edge_lane, 0), num_segments=scene.lane_valid.shape[0]
+        jnp.moveaxis(d, -1, 0),
+        jnp.maximum(scene.edge_lane, 0),
+        num_segments=scene.lane_valid.shape[0],
     )
     return jnp.where(holding, 0.0, jnp.moveaxis(per_lane, 0, -1))
 
@@ -212,7 +216,9 @@ def lane_route(
         out = jnp.where(active & lane_after & entering.any(), entering, out)
         return out, out
 
-    _, route = jax.lax.scan(backward, jnp.zeros_like(holding[0]), (jnp.arange(S), route), reverse=True)
+    _, route = jax.lax.scan(
+        backward, jnp.zeros_like(holding[0]), (jnp.arange(S), route), reverse=True
+    )
     return route
 
 
@@ -235,11 +241,15 @@ def corner_route(scene: Scene, corner_holding: jax.Array, adj: jax.Array) -> jax
         return after, jnp.stack(corners)
 
     S = corner_holding.shape[0]
-    _, out = jax.lax.scan(body, jnp.zeros_like(corner_holding[0, 0]), (jnp.arange(S), corner_holding))
+    _, out = jax.lax.scan(
+        body, jnp.zeros_like(corner_holding[0, 0]), (jnp.arange(S), corner_holding)
+    )
     return out
 
 
-def route_roadblocks(scene: Scene, route: jax.Array, live: jax.Array) -> tuple[jax.Array, jax.Array]:
+def route_roadblocks(
+    scene: Scene, route: jax.Array, live: jax.Array
+) -> tuple[jax.Array, jax.Array]:
     """The expert route's roadblocks (`get_route_simplified`, then
     `get_route_baseline_roadblock_linkedlist`): of the entries of `route` [S, L] (live [S]), those
     that share no lane with the last one kept, and of those each whose first lane's roadblock
@@ -284,7 +294,10 @@ def progress_along_roadblocks(
     holds &= jnp.arange(K) < count  # [P, K]
     d = lane_projection(scene, p)[:, lanes]  # [P, K]
     pts = scene.lane_points[lanes, :, :2]
-    start, end = pts[:, 0], jnp.take_along_axis(pts, (scene.lane_npoints[lanes] - 1)[:, None, None], 1)[:, 0]
+    start, end = (
+        pts[:, 0],
+        jnp.take_along_axis(pts, (scene.lane_npoints[lanes] - 1)[:, None, None], 1)[:, 0],
+    )
     end_on = lane_projection(scene, end)[:, lanes]  # [K, K]: the end of baseline c on baseline j
     start_on = lane_projection(scene, start)[:, lanes]  # [K, K]: the start of c on j
     r = jnp.arange(1, K - 1)

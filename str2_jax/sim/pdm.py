@@ -13,9 +13,11 @@ collides at fault within 2 s at an ego speed of at most 5 m/s. Where this port d
 garage (the README lists each): the leader is the nearest forecast box centred within half widths
 of the path (the garage: polygon distance to boxes touching a square-capped corridor), its first
 0.1 s step and the lead fields shared between proposals are not reproduced, and collided tracks
-are not remembered across planning steps; the drivable area is the lanes (no car parks), TTC judges
-"ahead" from the road user's position at the step (the garage: at the projected step) without the
-intersection rule, and comfort takes no lateral acceleration.
+are not remembered across planning steps; the drivable area is the lanes without car parks. TTC is
+the garage's loop (steps, then offsets; a road user's first encounter decides, judged from its
+projected position, with the intersection rule). Comfort's lateral acceleration is 0 as in the
+garage, whose bicycle sets a proposal's rear-axle lateral acceleration to 0 after its first state
+(that state's is the ego's, which nuPlan's bicycle also sets to 0 after the first iteration).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ BRAKE_MAX_SPEED = 5.0  # m/s
 ACCEL_BOUNDS = (-4.05, 2.40)
 NEAR_RADIUS = 80.0  # m: lanes farther than this from the ego are beyond a 4 s proposal's reach
 NEAR_EDGES = 8192  # lane-polygon edges the scorer tests (nuScenes: up to 3.9k within 80 m)
+NEAR_INTERSECTION_EDGES = 2048  # intersection-polygon edges the scorer's TTC tests
 OBJECT_RADIUS = 50.0  # m, PDM's map_radius
 MAX_OBJECTS = 128  # road users PDM considers (the garage: 50 + 25 + 10 + 50 by type)
 
@@ -220,23 +223,52 @@ def _pdm_comfort(states: dynamics.EgoState, factor: float = 1.0) -> jax.Array:
     return jnp.where(jnp.stack(ok).all(), 1.0, 0.0)
 
 
+def _whole_rings(owner: jax.Array, keep: jax.Array, cap: int) -> tuple[jax.Array, jax.Array]:
+    """The first `cap` edges (indices, owners; -1 = none) of the rings with keep [n]; a ring the cap
+    would cut is left out whole (a ring with missing edges has no inside)."""
+    n = keep.shape[0]
+    selected = (owner >= 0) & keep[jnp.maximum(owner, 0)]
+    order = jnp.argsort(~selected, stable=True)[:cap]
+    kept = jnp.where(selected[order], owner[order], -1)
+    ones = lambda o: jax.ops.segment_sum((o >= 0).astype(jnp.int32), jnp.maximum(o, 0), n)  # noqa: E731
+    whole = ones(kept) == ones(jnp.where(selected, owner, -1))
+    return order, jnp.where((kept >= 0) & whole[jnp.maximum(kept, 0)], kept, -1)
+
+
 def near_lane_edges(scene: Scene, xy: jax.Array):
     """The polygon edges (starts, ends, lane; -1 = none) [NEAR_EDGES] of the lanes whose baseline
     passes within NEAR_RADIUS of xy [2]: all a 4 s proposal can reach, at a fraction of a large map's
-    edges. A lane the cap would cut is left out whole (a ring with missing edges has no inside)."""
+    edges."""
     L = scene.lane_valid.shape[0]
-    E = scene.edge_a.shape[0]
-    cap = min(NEAR_EDGES, E)
     d = geometry.segment_distance(xy, scene.seg_a, scene.seg_b)
     d = jnp.where(scene.seg_lane >= 0, d, jnp.inf)
     near = jax.ops.segment_min(d, jnp.maximum(scene.seg_lane, 0), num_segments=L) < NEAR_RADIUS
-    keep = (scene.edge_lane >= 0) & near[jnp.maximum(scene.edge_lane, 0)]
-    order = jnp.argsort(~keep, stable=True)[:cap]
-    owner = jnp.where(keep[order], scene.edge_lane[order], -1)
-    ones = lambda o: jax.ops.segment_sum((o >= 0).astype(jnp.int32), jnp.maximum(o, 0), L)  # noqa: E731
-    whole = ones(owner) == ones(jnp.where(keep, scene.edge_lane, -1))
-    owner = jnp.where((owner >= 0) & whole[jnp.maximum(owner, 0)], owner, -1)
+    order, owner = _whole_rings(scene.edge_lane, near, min(NEAR_EDGES, scene.edge_a.shape[0]))
     return scene.edge_a[order], scene.edge_b[order], owner
+
+
+def near_intersection_edges(scene: Scene, xy: jax.Array):
+    """The edges (starts, ends, polygon; -1 = none) [NEAR_INTERSECTION_EDGES] of the intersection
+    polygons that hold xy [2] or have an edge within NEAR_RADIUS of it."""
+    I = scene.inter_ring.shape[0]
+    d = jnp.where(
+        scene.inter_ring >= 0, geometry.segment_distance(xy, scene.inter_a, scene.inter_b), jnp.inf
+    )
+    owner = jnp.maximum(scene.inter_ring, 0)
+    near = jax.ops.segment_min(d, owner, num_segments=I) < NEAR_RADIUS
+    near |= geometry.inside_polygons(xy, scene.inter_a, scene.inter_b, scene.inter_ring, I)
+    order, kept = _whole_rings(scene.inter_ring, near, min(NEAR_INTERSECTION_EDGES, I))
+    return scene.inter_a[order], scene.inter_b[order], kept
+
+
+def _relative_angle(states: dynamics.EgoState, xy: jax.Array) -> jax.Array:
+    """[P, N, K] angle (rad, [0, pi]; NaN on top) between the rear axle's heading and road users at
+    xy [N, K, 2] (`get_agent_relative_angle`)."""
+    rel = xy[None] - jnp.stack([states.x, states.y], -1)[:, :, None]  # [P, N, K, 2]
+    e = jnp.stack([jnp.cos(states.heading), jnp.sin(states.heading)], -1)[:, :, None]
+    norm = jnp.linalg.norm(rel, axis=-1)
+    cos = jnp.sum(rel * e, -1) / jnp.where(norm > 0, norm, 1)
+    return jnp.where(norm > 0, jnp.arccos(jnp.clip(cos, -1, 1)), jnp.nan)
 
 
 def score_proposals(
@@ -283,14 +315,7 @@ def score_proposals(
     speed = jnp.abs(states.velocity)
     ego_stopped = at_t(speed) <= STOPPED_SPEED
     track_stopped = fc.static[None] | (fc.speed[None] <= STOPPED_SPEED)
-    rel = o_xy[None] - jnp.stack([states.x, states.y], -1)[:, :, None]  # [P, N, K, 2]
-    e = jnp.stack([jnp.cos(states.heading), jnp.sin(states.heading)], -1)[:, :, None]
-    norm = jnp.linalg.norm(rel, axis=-1)
-    angle = jnp.where(
-        norm > 0,
-        jnp.arccos(jnp.clip(jnp.sum(rel * e, -1) / jnp.where(norm > 0, norm, 1), -1, 1)),
-        jnp.nan,
-    )
+    angle = _relative_angle(states, o_xy)
     angle_t = jnp.take_along_axis(angle, first[:, None], axis=1)[:, 0]  # [P, K]
     front_edge = corners[:, :, jnp.array([0, 0, 3, 3])]
     front = geometry.boxes_overlap(front_edge[:, :, None], o_corners[None])
@@ -333,9 +358,16 @@ def score_proposals(
         jnp.where(multiplier > 0, 1.0, 0.0),
     )
 
-    # TTC: the ego moved 0 .. 0.9 s ahead at its speed against the road users then
-    ttc_fail = jnp.zeros((P, fc.valid.shape[0]), bool)
-    seen = jnp.zeros_like(ttc_fail)
+    # TTC (`_calculate_ttc`): over the steps n, then the offsets f, the ego box moved f DT ahead at
+    # its speed against the road users of step n + f. A road user's first encounter decides: ahead
+    # of the rear axle (at the road user's projected position), or not behind it with the ego in
+    # several lanes, off the lanes or its rear axle in an intersection, fails TTC; any other
+    # encounter makes the garage ignore that road user from then on
+    inter = near_intersection_edges(scene, c[0, 0, :2])
+    junction = geometry.inside_area(jnp.stack([states.x, states.y], -1), *inter, jnp.asarray(False))
+    lateral = (multiple | non_drivable | junction)[..., None]  # [P, N, 1]
+    moving = (speed >= TTC_STOPPED_SPEED)[..., None]  # the garage skips speeds below it
+    meets, fails = [], []
     for f in TTC_OFFSETS:
         shift = (speed * f * DT)[..., None] * jnp.stack(
             [jnp.cos(states.heading), jnp.sin(states.heading)], -1
@@ -344,17 +376,14 @@ def score_proposals(
         j = jnp.minimum(jnp.arange(N) + f, F - 1)
         j = j - j % 2
         oc = geometry.box_corners(fc.xy[j], fc.yaw[None], fc.length[None], fc.width[None])
-        meet = (
-            geometry.boxes_overlap(moved[:, :, None], oc[None])
-            & fc.valid
-            & (speed > TTC_STOPPED_SPEED)[..., None]
-        )
-        qualifies = (angle < AHEAD) | ((multiple | non_drivable)[..., None] & ~(angle > BEHIND))
-        met, when = _first(jnp.moveaxis(meet, 1, 0))
-        q = jnp.take_along_axis(qualifies, when[:, None], axis=1)[:, 0]
-        # the first encounter of each road user decides (offsets in order at equal steps: approx.)
-        ttc_fail = ttc_fail | (met & ~seen & q)
-        seen = seen | met
+        meets.append(geometry.boxes_overlap(moved[:, :, None], oc[None]) & fc.valid & moving)
+        a = _relative_angle(states, fc.xy[j])
+        fails.append((a < AHEAD) | (lateral & ~(a > BEHIND)))
+    O = len(TTC_OFFSETS)
+    meet = jnp.stack(meets, 2).reshape(P, N * O, -1)  # [P, N x O, K], steps major
+    met, first_meet = _first(jnp.moveaxis(meet, 1, 0))  # [P, K]
+    decides = jnp.take_along_axis(jnp.stack(fails, 2).reshape(P, N * O, -1), first_meet[:, None], 1)
+    ttc_fail = met & decides[:, 0]
     ttc = jnp.where(ttc_fail.any(-1), 0.0, 1.0)
     comfort = jax.vmap(lambda st: _pdm_comfort(st, rules.comfort_factor))(states)
     weights = (rules.progress_weight, rules.ttc_weight, rules.comfort_weight)

@@ -1112,33 +1112,32 @@ def pdm_score(
         raws.append((max(progress, 0.0) if rules["clip_progress"] else progress) * mult)
         mults.append(mult)
 
-        # TTC: the ego moved f DT ahead at its speed against the road users at step n + f (even)
-        fail, seen = [False] * K, [False] * K
-        for off in PDM_TTC_OFFSETS:
-            for i in candidates:
-                when = None
-                for n in range(N):
-                    if not speed[n] > TTC_STOPPED_SPEED:
+        # TTC, the garage's loops: steps, then offsets; a road user's first encounter decides
+        def angle_at(n, i, j, states=states):
+            e = states[n]
+            return _angle(e.x, e.y, e.heading, fc.xy[j, i, 0], fc.xy[j, i, 1])
+
+        fail, ignored = [False] * K, [False] * K
+        for n in range(N):
+            if speed[n] < TTC_STOPPED_SPEED:
+                continue
+            e, c = states[n], centres[n]
+            lateral = bool(off_lanes[n]) or w.in_intersection((e.x, e.y))
+            for off in PDM_TTC_OFFSETS:
+                dx = speed[n] * off * DT * math.cos(e.heading)
+                dy = speed[n] * off * DT * math.sin(e.heading)
+                j = min(n + off, F - 1)
+                j -= j % 2
+                moved = (c[0] + dx, c[1] + dy, c[2], EGO_LENGTH, EGO_WIDTH)
+                for i in candidates:
+                    if fail[i] or ignored[i] or not in_collision(moved, obj(i, j)):
                         continue
-                    e, c = states[n], centres[n]
-                    dx = speed[n] * off * DT * math.cos(e.heading)
-                    dy = speed[n] * off * DT * math.sin(e.heading)
-                    j = min(n + off, F - 1)
-                    j -= j % 2
-                    moved = (c[0] + dx, c[1] + dy, c[2], EGO_LENGTH, EGO_WIDTH)
-                    if in_collision(moved, obj(i, j)):
-                        when = n
-                        break
-                if when is None:
-                    continue
-                a = angle(when, i)
-                behind = bool(a > BEHIND) if not np.isnan(a) else False
-                q = bool(a < AHEAD) or (bool(off_lanes[when]) and not behind)
-                # JAX: the first offset that meets a road user decides for it (the garage: the
-                # first step; equal steps of several offsets in offset order)
-                if not seen[i] and q:
-                    fail[i] = True
-                seen[i] = True
+                    a = angle_at(n, i, j)
+                    behind = bool(a > BEHIND) if not np.isnan(a) else False
+                    if bool(a < AHEAD) or (lateral and not behind):
+                        fail[i] = True
+                    else:
+                        ignored[i] = True
         comfort = pdm_comfort(states, rules["comfort_factor"])
         per.append((collision_step, 0.0 if any(fail) else 1.0, comfort))
 
