@@ -255,6 +255,34 @@ def test_pdm_ttc_counts_a_road_user_beside_the_ego_only_with_the_rear_axle_in_an
     assert float(scores.ttc[0]) == ttc
 
 
+def test_pdm_observes_the_nearest_50_vehicles_25_pedestrians_10_bicycles_and_50_objects():
+    """PDMObjectManager's caps per group, within 50 m of the ego centre: of 60 vehicles, 30
+    pedestrians, 12 bicycles and 55 cones in random places (some beyond 50 m), the nearest of
+    each group up to its cap."""
+    rng = np.random.default_rng(1)
+    types = np.repeat(
+        [AgentType.VEHICLE, AgentType.PEDESTRIAN, AgentType.BICYCLE, AgentType.CONE],
+        [60, 30, 12, 55],
+    ).astype(np.int32)
+    A = len(types)
+    xy = rng.uniform(-45.0, 45.0, (A, 2))
+    d = np.linalg.norm(xy, axis=-1)
+    z = np.zeros(A)
+    boxes = world.Boxes(
+        xy=xy, yaw=z, velocity=np.zeros((A, 2)), length=z + 4.0, width=z + 2.0,
+        valid=np.ones(A, bool), static=types == AgentType.CONE,
+    )  # fmt: skip
+    seen = jax.jit(pdm.nearest)(to_device(boxes), jnp.zeros(2), jnp.asarray(types))
+    picked = {int(k) for k in np.flatnonzero(np.asarray(seen.valid))}
+    got_xy = {tuple(np.round(v, 4)) for v in np.asarray(seen.xy)[np.asarray(seen.valid)]}
+    expected = set()
+    for kind, cap in ((AgentType.VEHICLE, 50), (AgentType.PEDESTRIAN, 25),
+                      (AgentType.BICYCLE, 10), (AgentType.CONE, 50)):  # fmt: skip
+        members = [j for j in np.argsort(d) if types[j] == kind and d[j] <= 50.0]
+        expected |= {tuple(np.round(xy[j].astype(np.float32), 4)) for j in members[:cap]}
+    assert len(picked) == len(expected) and got_xy == expected
+
+
 def test_ttc_fails_for_a_vehicle_0_5_s_ahead_at_closing_speed():
     S = 60
     x = forward(S)

@@ -119,7 +119,7 @@ def _offset_road():
 def test_the_21_candidates_have_their_paths_offsets_and_speeds():
     scene, view = _view(_offset_road())
     poses = model_poses(view.ego, _straight(view))  # along y = 0.5, the ego's line
-    fc = pdm.forecast(pdm.nearest(view.agents, view.ego.centre()[:2]), PLAN_STEPS)
+    fc = pdm.forecast(pdm.nearest(view.agents, view.ego.centre()[:2], scene.agent_type), PLAN_STEPS)
     every, _centreline, limit = _candidates(scene, view, poses, fc)
     every = np.asarray(every)
     assert every.shape == (21, PLAN_STEPS + 1, 3)
@@ -164,7 +164,7 @@ def test_candidates_vmapped_equal_a_loop_over_them():
     vehicle = dict(x=16.0 + 25.0, y=0.0, vx=0.0, type=AgentType.VEHICLE)  # 25 m ahead at START
     scene, view = _view(road(ego_speed=8.0, others=[vehicle]))
     poses = model_poses(view.ego, _straight(view, 0.8))
-    fc = pdm.forecast(pdm.nearest(view.agents, view.ego.centre()[:2]), PLAN_STEPS)
+    fc = pdm.forecast(pdm.nearest(view.agents, view.ego.centre()[:2], scene.agent_type), PLAN_STEPS)
     every, centreline, limit = _candidates(scene, view, poses, fc)
     ref = every[:, : pdm.PROPOSAL_STEPS + 1]
     simulate = jax.jit(pdm.simulate_proposals)
@@ -227,7 +227,7 @@ def test_the_model_output_for_the_first_8_steps_then_the_best_candidate():
         scene,
         view,
         jnp.asarray(want_model),
-        pdm.forecast(pdm.nearest(view.agents, view.ego.centre()[:2]), PLAN_STEPS),
+        pdm.forecast(pdm.nearest(view.agents, view.ego.centre()[:2], scene.agent_type), PLAN_STEPS),
     )
     np.testing.assert_allclose(plan.poses, every[best], atol=1e-6)
     # the ablation: the model's trajectory, always

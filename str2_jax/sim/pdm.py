@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from str2_jax.data.scenario import DT, TrafficLight
+from str2_jax.data.scenario import DT, AgentType, TrafficLight
 from str2_jax.sim import dynamics, geometry, idm
 from str2_jax.sim.scene import NO_LIGHT, Scene
 from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View
@@ -47,7 +47,17 @@ NEAR_RADIUS = 80.0  # m: lanes farther than this from the ego are beyond a 4 s p
 NEAR_EDGES = 8192  # lane-polygon edges the scorer tests (nuScenes: up to 3.9k within 80 m)
 NEAR_INTERSECTION_EDGES = 2048  # intersection-polygon edges the scorer's TTC tests
 OBJECT_RADIUS = 50.0  # m, PDM's map_radius
-MAX_OBJECTS = 128  # road users PDM considers (the garage: 50 + 25 + 10 + 50 by type)
+#: the road users PDM observes, nearest first, per group (the garage's MAX_DYNAMIC_OBJECTS and
+#: MAX_STATIC_OBJECTS; its static objects are every type but the agents)
+OBSERVED = (
+    ((AgentType.VEHICLE,), 50),
+    ((AgentType.PEDESTRIAN,), 25),
+    ((AgentType.BICYCLE,), 10),
+    (
+        (AgentType.CONE, AgentType.BARRIER, AgentType.CONSTRUCTION_ZONE, AgentType.GENERIC_STATIC),
+        50,
+    ),
+)
 
 
 class ScorerRules(NamedTuple):
@@ -77,16 +87,21 @@ class Forecast(NamedTuple):
     static: jax.Array  # [K]
 
 
-def nearest(boxes: Boxes, xy: jax.Array) -> Boxes:
-    """The road users PDM observes: those within OBJECT_RADIUS of the ego centre xy [2], the nearest
-    MAX_OBJECTS of them (the garage keeps the nearest 50 vehicles, 25 pedestrians, 10 bicycles and 50
-    objects within 50 m)."""
+def nearest(boxes: Boxes, xy: jax.Array, types: jax.Array) -> Boxes:
+    """The road users PDM observes (`PDMObjectManager`): of those within OBJECT_RADIUS of the ego
+    centre xy [2], the nearest of each group of OBSERVED (types [A] AgentType per slot, -1 for
+    none), groups in that order: [sum of caps] slots (fewer where A is smaller)."""
     d = jnp.linalg.norm(boxes.xy - xy, axis=-1)
     near = boxes.valid & (d <= OBJECT_RADIUS)
-    k = min(MAX_OBJECTS, boxes.valid.shape[0])
-    _, idx = jax.lax.top_k(jnp.where(near, -d, -jnp.inf), k)
-    picked = jax.tree.map(lambda a: a[idx], boxes)
-    return picked._replace(valid=near[idx])
+    index, valid = [], []
+    for group, cap in OBSERVED:
+        member = near & jnp.isin(types, jnp.asarray([int(g) for g in group]))
+        _, i = jax.lax.top_k(jnp.where(member, -d, -jnp.inf), min(cap, d.shape[0]))
+        index.append(i)
+        valid.append(member[i])
+    index = jnp.concatenate(index)
+    picked = jax.tree.map(lambda a: a[index], boxes)
+    return picked._replace(valid=jnp.concatenate(valid))
 
 
 def forecast(boxes: Boxes, steps: int) -> Forecast:
@@ -466,7 +481,7 @@ def pdm_closed(scene: Scene, view: View) -> Trajectory:
     ego = view.ego
     paths, path_s, valid, lane = proposal_paths(scene, ego)
     light = jnp.broadcast_to(red_lights(scene, view.t, lane), path_s.shape)
-    fc = forecast(nearest(view.agents, ego.centre()[:2]), PLAN_STEPS)
+    fc = forecast(nearest(view.agents, ego.centre()[:2], scene.agent_type), PLAN_STEPS)
     rear = jnp.stack([ego.x, ego.y])
     s_rear, _ = geometry.project_on_path(rear, paths[0, :, :2], path_s[0], valid)
     limit = lane_limit_at(scene, path_s[0], lane, s_rear)

@@ -866,7 +866,14 @@ PDM_WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
 PDM_PROGRESS_DISTANCE = 0.1
 PDM_TTC_OFFSETS = (0, 3, 6, 9)
 PDM_BRAKE_TIME, PDM_BRAKE_MAX_SPEED = 2.0, 5.0
-PDM_OBJECT_RADIUS, PDM_MAX_OBJECTS = 50.0, 128
+PDM_OBJECT_RADIUS = 50.0
+#: the garage's caps: vehicles, pedestrians, bicycles, then every other type (its static objects)
+PDM_OBSERVED = (
+    ({AgentType.VEHICLE}, 50),
+    ({AgentType.PEDESTRIAN}, 25),
+    ({AgentType.BICYCLE}, 10),
+    (STATIC, 50),
+)
 STOPPED_SPEED, TTC_STOPPED_SPEED = 0.05, 5e-3
 AHEAD, BEHIND = np.deg2rad(30.0), np.deg2rad(150.0)
 
@@ -898,17 +905,20 @@ class PdmForecast(NamedTuple):
     static: np.ndarray  # [K] bool
 
 
-def pdm_forecast(boxes: Boxes, cx: float, cy: float, steps: int) -> PdmForecast:
-    """PDMObservation: the road users within 50 m of the ego centre, the nearest 128, forecast at
-    constant velocity (the heading flipped for a track moving backwards; static objects still).
-    JAX: 128 nearest of all types (the garage: 50 vehicles, 25 pedestrians, 10 bicycles, 50
-    objects)."""
-    near = []
-    for j in range(len(boxes.valid)):
-        d = math.hypot(boxes.xy[j, 0] - cx, boxes.xy[j, 1] - cy)
-        if boxes.valid[j] and d <= PDM_OBJECT_RADIUS:
-            near.append((d, j))
-    keep = [j for _, j in sorted(near)[:PDM_MAX_OBJECTS]]
+def pdm_forecast(
+    boxes: Boxes, types: list[AgentType], cx: float, cy: float, steps: int
+) -> PdmForecast:
+    """PDMObservation: of the road users within 50 m of the ego centre, the nearest 50 vehicles,
+    25 pedestrians, 10 bicycles and 50 others (`types` per slot), forecast at constant velocity
+    (the heading flipped for a track moving backwards; static objects still)."""
+    keep = []
+    for group, cap in PDM_OBSERVED:
+        near = []
+        for j in range(len(boxes.valid)):
+            d = math.hypot(boxes.xy[j, 0] - cx, boxes.xy[j, 1] - cy)
+            if boxes.valid[j] and d <= PDM_OBJECT_RADIUS and types[j] in group:
+                near.append((d, j))
+        keep += [j for _, j in sorted(near)[:cap]]
     K = len(keep)
     xy = np.zeros((steps + 1, K, 2))
     speed = np.zeros(K)
@@ -1192,7 +1202,7 @@ def plan_pdm_closed(w: World, t: int, ego: Ego, boxes: Boxes, detail: dict | Non
     paths, lane = pdm_paths(w, ego)
     lights = red_lights(w, t, lane)
     cx, cy, _ = ego.centre()
-    fc = pdm_forecast(boxes, cx, cy, PLAN_POSES - 1)
+    fc = pdm_forecast(boxes, w.types, cx, cy, PLAN_POSES - 1)
     rear = np.array([[ego.x, ego.y]])
     s0 = [float(p.project(rear)[0][0]) for p in paths]
     # the target speeds: the limit of the lane under the centreline point nearest in arc length
@@ -1273,7 +1283,7 @@ def plan_str2(
     centre = paths[0]
     c_lights = red_lights(w, t, lane)
     cx, cy, _ = ego.centre()
-    fc = pdm_forecast(boxes, cx, cy, PLAN_POSES - 1)
+    fc = pdm_forecast(boxes, w.types, cx, cy, PLAN_POSES - 1)
     rear = np.array([[ego.x, ego.y]])
     s_rear = float(centre.project(rear)[0][0])
     limit = w.lane_speed[max(int(lane[int(np.argmin(np.abs(centre.s - s_rear)))]), 0)]

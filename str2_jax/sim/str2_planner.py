@@ -132,7 +132,7 @@ def str2_plan(
         )
         return Trajectory(poses, n), choice
     ego = view.ego
-    fc = pdm.forecast(pdm.nearest(view.agents, ego.centre()[:2]), PLAN_STEPS)
+    fc = pdm.forecast(pdm.nearest(view.agents, ego.centre()[:2], scene.agent_type), PLAN_STEPS)
     every, centreline, limit = candidates(scene, view, poses, fc)
     states = pdm.simulate_proposals(ego, every[:, : pdm.PROPOSAL_STEPS + 1])
     scores = pdm.score_proposals(scene, states, fc, centreline, STR2_RULES, limit)
