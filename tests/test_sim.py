@@ -283,6 +283,34 @@ def test_pdm_observes_the_nearest_50_vehicles_25_pedestrians_10_bicycles_and_50_
     assert len(picked) == len(expected) and got_xy == expected
 
 
+def test_pdm_idm_brakes_on_its_first_step_behind_the_generators_zeroed_leader():
+    """The garage's PDMGenerator holds a zeroed leader (arc length 0, still) at the first step and
+    searches at even steps: on a free straight 200 m path from s = 10 m at the target 10 m/s the
+    first step brakes at b = 3 m/s^2, then the IDM runs against the path's end. Written out by
+    hand (PDM's IDM: a 1.5, b 3 m/s^2, exponent 10, s0 1 m, T 1.5 s)."""
+    x = np.arange(201.0)
+    path = jnp.asarray(np.stack([x, 0 * x, 0 * x], -1))
+    light = jnp.full(201, -1)
+    none = jnp.zeros(1)
+    fc = pdm.Forecast(
+        xy=jnp.zeros((PLAN_STEPS + 1, 1, 2)), yaw=none, speed=none, length=none + 4.0,
+        width=none + 2.0, valid=jnp.zeros(1, bool), static=jnp.zeros(1, bool),
+    )  # fmt: skip
+    with jax.enable_x64(True):
+        args = (path, jnp.asarray(x), jnp.ones(201, bool), light, jnp.asarray(10.0))
+        got = np.asarray(pdm.unroll_idm(*args, jnp.asarray(10.0), 10.0, fc, 10))
+    s, v, lead, want = 10.0, 10.0, 0.0, [10.0]
+    for k in range(1, 11):
+        if k % 2 == 0:
+            lead = 200.0 - dynamics.EGO_LENGTH / 2  # the path's end: free driving
+        s_star = 1.0 + 1.5 * v + v * v / (2.0 * np.sqrt(1.5 * 3.0))
+        acc = 1.5 * (1.0 - (v / 10.0) ** 10 - (s_star / max(lead - s, 1.0)) ** 2)
+        s, v = s + 0.1 * v, v + 0.1 * min(max(acc, -3.0), 1.5)
+        want.append(s)
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    assert want[2] - want[1] == pytest.approx(0.97)  # 9.7 m/s after the first step
+
+
 def test_ttc_fails_for_a_vehicle_0_5_s_ahead_at_closing_speed():
     S = 60
     x = forward(S)

@@ -150,12 +150,14 @@ def test_the_21_candidates_have_their_paths_offsets_and_speeds():
 
 
 def _idm_progress(v: float, target: float, gap: float, steps: int) -> float:
-    """PDM's IDM (a 1.5, b 3 m/s^2, exponent 10, s0 1 m, T 1.5 s) behind a still end `gap` m ahead:
-    the distance covered in `steps` forward-Euler steps of DT."""
+    """PDM's IDM (a 1.5, b 3 m/s^2, exponent 10, s0 1 m, T 1.5 s) behind a still end `gap` m ahead,
+    after the generator's zeroed leader on the first step: the distance covered in `steps`
+    forward-Euler steps of DT."""
     s = 0.0
-    for _ in range(steps):
+    for k in range(steps):
         s_star = 1.0 + 1.5 * v + v * v / (2.0 * np.sqrt(1.5 * 3.0))
-        acc = 1.5 * (1.0 - (v / target) ** 10 - (s_star / max(gap - s, 1.0)) ** 2)
+        s_alpha = 1.0 if k == 0 else max(gap - s, 1.0)
+        acc = 1.5 * (1.0 - (v / target) ** 10 - (s_star / s_alpha) ** 2)
         s, v = s + DT * v, v + DT * min(max(acc, -3.0), 1.5)
     return s
 

@@ -36,6 +36,7 @@ LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # m, positive to the left; proposal = latera
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 FALLBACK_SPEED = 15.0  # m/s, a lane without a limit
 PROPOSAL_STEPS = 40  # 4 s
+LEADER_UPDATE_RATE = 2  # steps: the garage's leading_agent_update_rate
 PROPOSAL_IDM = idm.IDMParams(accel_max=1.5, decel_max=3.0, exponent=10.0)
 WINDOW = 256  # centreline points (1 m apart) from just behind the ego: 8 s at 30 m/s
 PROGRESS_DISTANCE = 0.1  # m: below this best progress, progress is not normalised
@@ -142,8 +143,11 @@ def unroll_idm(
 ):  # fmt: skip
     """IDM progress [steps + 1] along one path from (s0, v0), behind the forecast road users (the
     forecast of step k, even steps as the garage samples them), a red light, and the path's end.
-    The garage's BatchIDMPolicy does not clamp the speed at 0; neither does this. `projected`: the
-    forecasts' (arc length, distance) on the path [F, K] each (`project_forecast`)."""
+    As the garage's PDMGenerator, the leader is searched at every LEADER_UPDATE_RATE-th step and
+    held (its place and speed) in between, and the first step's is its zeroed leader: at arc
+    length 0, still, so that the first step brakes as hard as the IDM may. The garage's
+    BatchIDMPolicy does not clamp the speed at 0; neither does this. `projected`: the forecasts'
+    (arc length, distance) on the path [F, K] each (`project_forecast`)."""
     length = jnp.asarray(dynamics.EGO_LENGTH, path.dtype)
     width = jnp.asarray(dynamics.EGO_WIDTH, path.dtype)
     skip = jnp.zeros(fc.valid.shape, bool)
@@ -152,17 +156,23 @@ def unroll_idm(
     o_s, o_d = projected
 
     def tick(carry, k):
-        s, v = carry
+        s, v, lead_end, v_lead = carry  # lead_end: the arc length the gap runs to
         f = jnp.minimum(k - k % 2, fc.xy.shape[0] - 1)
         obstacles = idm.Obstacles(fc.xy[f], fc.yaw, fc.speed, fc.length, fc.width, fc.valid)
-        gap, v_lead = idm.leader_on_path(
+        gap, v_new = idm.leader_on_path(
             path, path_s, valid, path_light, s, length, width, obstacles, skip, (o_s[f], o_d[f])
         )
-        acc = jnp.clip(idm.idm_acceleration(v, v_target, gap, v_lead, p), -p.decel_max, p.accel_max)
+        update = k % LEADER_UPDATE_RATE == 0
+        lead_end = jnp.where(update, s + gap, lead_end)
+        v_lead = jnp.where(update, v_new, v_lead)
+        acc = jnp.clip(
+            idm.idm_acceleration(v, v_target, lead_end - s, v_lead, p), -p.decel_max, p.accel_max
+        )
         s, v = s + DT * v, v + DT * acc
-        return (s, v), s
+        return (s, v, lead_end, v_lead), s
 
-    _, s = jax.lax.scan(tick, (s0, v0), jnp.arange(1, steps + 1))
+    zero = jnp.zeros_like(s0)
+    _, s = jax.lax.scan(tick, (s0, v0, zero, zero), jnp.arange(1, steps + 1))
     return jnp.concatenate([s0[None], s])
 
 

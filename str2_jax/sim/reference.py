@@ -964,12 +964,14 @@ def pdm_unroll(
     cache: dict | None = None,
 ):  # fmt: skip
     """IDM progress [81] along a path behind the forecasts (at step k the forecast of the even step
-    k - k % 2), a red light and the path's end. No clamp of the speed at 0 (BatchIDMPolicy).
-    `cache`: the obstacles and their projections on this path per forecast step (shared by the
-    proposals of one path)."""
+    k - k % 2), a red light and the path's end, the leader searched at even steps and held at odd
+    ones, the first step's the garage's zeroed one (at arc length 0, still). No clamp of the speed
+    at 0 (BatchIDMPolicy). `cache`: the obstacles and their projections on this path per forecast
+    step (shared by the proposals of one path)."""
     K = fc.xy.shape[1]
     cache = {} if cache is None else cache
     s, v = s0, v0
+    lead_end, v_lead = 0.0, 0.0
     out = [s0]
     for k in range(1, PLAN_POSES):
         f = min(k - k % 2, fc.xy.shape[0] - 1)
@@ -981,7 +983,10 @@ def pdm_unroll(
             ]  # fmt: skip
             cache[f] = (obstacles, path.project(fc.xy[f]) if K else None)
         obstacles, projected = cache[f]
-        gap, v_lead = leader(path, stops, s, EGO_LENGTH, EGO_WIDTH, obstacles, projected)
+        if k % 2 == 0:
+            gap, v_lead = leader(path, stops, s, EGO_LENGTH, EGO_WIDTH, obstacles, projected)
+            lead_end = s + gap
+        gap = lead_end - s
         p = PDM_IDM
         s_star = (
             p["min_gap"]
