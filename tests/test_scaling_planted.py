@@ -165,6 +165,27 @@ def test_an_l_d_point_counts_only_when_early_stopped():
     assert not convergence.point_flags(rec)["early_stopped"]
 
 
+def test_an_l_d_point_with_branches_early_stops_on_its_annealed_losses():
+    """Under WSD the validation curve ends in the cooldown, so its minimum is the last evaluation
+    even where the data is used up; with branches rule 3 reads the annealed losses at S/4, S/2
+    and S: a point whose S/2 branch is the lowest is early-stopped at S/2 and fits with that loss."""
+    runs = [r for r in planted_sweep(np.random.default_rng(5)) if r["size"] == "s0"]
+    by_steps = {r["steps"]: r for r in runs}
+    for steps, loss in ((STEPS // 4, 3.0), (STEPS // 2, 2.5), (STEPS, 2.7)):  # overfits late
+        by_steps[steps]["val_loss"] = loss
+        by_steps[steps]["val_curve"] = [[steps // 2, loss + 1.0], [steps, loss]]
+    flags = convergence.sweep_flags(runs)["s0_d0_s0"]
+    assert flags["early_stop_method"] == "annealed" and flags["early_stopped"]
+    assert flags["early_stopped_loss"] == 2.5 and flags["early_stop_steps"] == STEPS // 2
+    # the full run's own curve ends at its lowest value: the old rule read it as not stopped
+    assert not convergence.point_flags(by_steps[STEPS])["early_stopped"]
+    point = fit.early_stopped(by_steps[STEPS], flags)
+    assert point["val_loss"] == 2.5 and by_steps[STEPS]["val_loss"] == 2.7
+    by_steps[STEPS]["val_loss"] = 2.2  # still improving at S
+    flags = convergence.sweep_flags(runs)["s0_d0_s0"]
+    assert not flags["early_stopped"] and flags["early_stopped_loss"] == 2.2
+
+
 def test_parametric_intervals_cover_the_planted_exponent_at_their_nominal_rate():
     """60 simulated 6-point sweeps with 3 % scenario-bootstrap SEs: the 90 % interval of alpha
     covers the planted 0.3 in 80-98 % of them (90 % +- 2.5 binomial SDs)."""

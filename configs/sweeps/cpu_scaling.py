@@ -9,7 +9,11 @@ trained on BUDGET samples of the whole 31k-window training split (D = 0: 0.76 ep
 sample is fresh), with cooldown branches at 1/4 and 1/2 of the budget: the annealed losses
 at 3 budgets give the doubling test and IsoFLOP profiles.
 L(D): ladder-0 on the windows of 6 nested scenario subsets (30 .. 960 scenarios, 1.5 decades),
-BUDGET samples each (many epochs of the small subsets), 8 evaluations, Kaplan's early stopping.
+BUDGET samples each (many epochs of the small subsets), 8 evaluations, and cooldown branches at 1/4
+and 1/2 of the budget: Kaplan's early stopping over the annealed losses at the 3 budgets (under WSD
+the validation curve ends in the cooldown, so its own minimum is biased to the last evaluation;
+convergence.annealed_early_stop). The points in results/cpu_scaling/results_L_D.jsonl predate the
+branches (folder sweeps/cpu_scaling_d, commit 298b64b).
 The smallest size has 3 seeds: the seed noise the fits' parametric bootstrap uses.
 bridge: the three smallest L(N) sizes again on the full input (16 px patches, 873 tokens), same
 budget, lr rule and branches: the issue's check that the 32 px family ranks the sizes as the full
@@ -63,9 +67,10 @@ def get_config(arg: str = "L_N"):
         c.branches = (0.25, 0.5)
         c.eval_points = 1
     elif arg == "L_D":
-        c.directory = "sweeps/cpu_scaling_d"
+        c.directory = "sweeps/cpu_scaling_d_annealed"
         c.d_unit = "scenarios"
         c.points = tuple((L_D_SIZE, d) for d in L_D_SCENARIOS)
+        c.branches = (0.25, 0.5)
         c.eval_points = 8
     elif arg == "bridge":
         c.directory = "sweeps/cpu_scaling_bridge"

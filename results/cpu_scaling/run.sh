@@ -15,7 +15,7 @@ $PY -m str2_jax.scaling.lr_rule --results $OUT/lr_calibration.jsonl --out $OUT/l
 # 2. L(N) on fresh data with cooldown branches, L(D) on nested scenario subsets, then the bridge
 # (the three smallest sizes on the full input)
 for law in L_N L_D bridge; do
-  case $law in L_N) dir=sweeps/cpu_scaling_n ;; L_D) dir=sweeps/cpu_scaling_d ;; *) dir=sweeps/cpu_scaling_bridge ;; esac
+  case $law in L_N) dir=sweeps/cpu_scaling_n ;; L_D) dir=sweeps/cpu_scaling_d_annealed ;; *) dir=sweeps/cpu_scaling_bridge ;; esac
   $PY -m str2_jax.scaling.sweep --config configs/sweeps/cpu_scaling.py:$law || true
   [ -f $dir/results.jsonl ] && cp $dir/results.jsonl $OUT/results_$law.jsonl
 done

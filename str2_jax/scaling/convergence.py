@@ -18,7 +18,13 @@ Per point (`point_flags`, stored in results.jsonl by the sweep):
 6. `fresh` (L(N) points, trained at D = infinity): the budget is at most one epoch of the training
    windows (`epochs` <= 1), so no sample was seen twice.
 3. `early_stopped` (L(D) points): the validation curve's minimum lies before its last evaluation,
-   so the point is data-limited and its minimum is Kaplan's early-stopped loss.
+   so the point is data-limited and its minimum is Kaplan's early-stopped loss. Under WSD that
+   curve is not one schedule's: its last evaluation ends the cooldown and the earlier ones sit at
+   the peak lr, so its minimum falls on the last one whether or not the data is used up. With
+   cooldown branches `sweep_flags` therefore takes the annealed losses at the budgets instead
+   (S/4, S/2, S): early-stopped when their minimum lies before S, and that minimum is the point's
+   loss (`early_stopped_loss`, the budget `early_stop_steps`; `early_stop_method` "annealed",
+   else "val_curve").
 
 Across points (`sweep_flags`, computed from the results when fitting):
 2. `doubling`: a full-budget run S with a cooldown branch at S/2. If L(S) = L_inf + A S^-gamma,
@@ -137,6 +143,7 @@ def sweep_flags(runs: list[dict[str, Any]], gamma: float | None = None) -> dict[
             flags["excess_loss"] = None
             flags["doubling"] = False  # not measured: not eligible
         flags["no_crossing"] = True
+        flags.update(annealed_early_stop(group))
         out[full["run_id"]] = flags
     fulls = [max(g, key=lambda r: r["steps"]) for g in groups.values()]
     cohorts = defaultdict(list)
@@ -166,6 +173,29 @@ def sweep_flags(runs: list[dict[str, Any]], gamma: float | None = None) -> dict[
             )
             f["sane"] = sane(f)
     return out
+
+
+def annealed_early_stop(group: list[dict[str, Any]]) -> dict[str, Any]:
+    """Rule 3 over a run and its cooldown branches (a group of `_by_base`): the budget whose
+    annealed loss is the lowest, and whether it comes before the full budget. Without branches,
+    the full run's validation curve (`point_flags`)."""
+    full = max(group, key=lambda r: r["steps"])
+    if len(group) < 2:
+        val = full.get("val_curve") or []
+        best = min(val, key=lambda v: v[1]) if val else None
+        return {
+            "early_stop_method": "val_curve",
+            "early_stopped_loss": float(best[1]) if best else None,
+            "early_stop_steps": int(best[0]) if best else None,
+        }
+    best = min(group, key=lambda r: (r["val_loss"], r["steps"]))
+    return {
+        "early_stop_method": "annealed",
+        "early_stopped": bool(best["steps"] < full["steps"]),
+        "early_stopped_loss": float(best["val_loss"]),
+        "early_stopped_loss_se": best.get("val_loss_se"),
+        "early_stop_steps": int(best["steps"]),
+    }
 
 
 def paired_spike(run: dict, other: dict, f_run: dict, f_other: dict) -> bool:

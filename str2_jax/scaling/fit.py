@@ -108,6 +108,15 @@ def select(runs, law_name: str, n_count: str, at_d=None, at_n=None) -> list[dict
     return list(runs)
 
 
+def early_stopped(run: dict[str, Any], flags: dict[str, Any] | None) -> dict[str, Any]:
+    """An L(D) point with Kaplan's early-stopped loss: with cooldown branches, the lowest annealed
+    loss over the budgets (`convergence.annealed_early_stop`); otherwise the run's own."""
+    if not flags or flags.get("early_stop_method") != "annealed":
+        return run
+    se = flags.get("early_stopped_loss_se")
+    return {**run, "val_loss": flags["early_stopped_loss"], "val_loss_se": se}
+
+
 def _arrays(points, n_count):
     logN = np.log([float(r[f"n_params_{n_count}"]) for r in points])
     logD = np.log([float(r["d_samples"]) for r in points])
@@ -283,6 +292,8 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
         points = [r for r, item in zip(points, listed, strict=True) if item["eligible"]]
     if not points:
         raise ResultsError(f"{a.results}: no {a.law} point passes its convergence flags")
+    if a.law == "L_D" and flags:
+        points = [early_stopped(r, flags.get(r["run_id"])) for r in points]
     logN, logD, logL = _arrays(points, a.n_count)
     # an unmeasured SE (none, or NaN from a single validation scenario) counts as 0: the residual
     # term of the noise model then carries the scatter
