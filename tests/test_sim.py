@@ -14,7 +14,7 @@ import shapely
 from scipy.signal import savgol_filter
 
 from str2_jax.data.scenario import AgentType, TrafficLight
-from str2_jax.sim import agents, dynamics, metrics, pdm, planners, reference, world
+from str2_jax.sim import agents, dynamics, geometry, metrics, pdm, planners, reference, world
 from str2_jax.sim.scene import START, scene_arrays
 from str2_jax.sim.world import PLAN_STEPS
 from tests.helpers.sim_world import (
@@ -253,6 +253,64 @@ def test_pdm_ttc_counts_a_road_user_beside_the_ego_only_with_the_rear_axle_in_an
     centreline = (scene.centreline, scene.centreline_s, scene.centreline_valid)
     scores = jax.jit(pdm.score_proposals)(scene, states, fc, centreline)
     assert float(scores.ttc[0]) == ttc
+
+
+def _pdm_scores(scenario, x, y):
+    """The PDM scorer on one proposal of rear-axle states at x, y [41] (heading 0, 10 m/s)."""
+    scene = to_device(scene_arrays(scenario)[0])
+    z = jnp.zeros((1, pdm.PROPOSAL_STEPS + 1))
+    states = dynamics.EgoState(
+        x=z + jnp.asarray(x), y=z + jnp.asarray(y), heading=z, velocity=z + 10.0, acceleration=z,
+        steering_angle=z, steering_rate=z, yaw_rate=z, yaw_acceleration=z,
+    )  # fmt: skip
+    one = lambda v: jnp.asarray([v])  # noqa: E731
+    fc = pdm.Forecast(
+        xy=jnp.zeros((PLAN_STEPS + 1, 1, 2)), yaw=one(0.0), speed=one(0.0), length=one(1.0),
+        width=one(1.0), valid=one(False), static=one(False),
+    )  # fmt: skip
+    centreline = (scene.centreline, scene.centreline_s, scene.centreline_valid)
+    return jax.jit(pdm.score_proposals)(scene, states, fc, centreline)
+
+
+@pytest.mark.parametrize(("split", "multiplier"), [(45.0, 1.0), (55.0, 0.0)])
+def test_pdm_drives_on_the_lanes_of_roadblocks_meeting_nuplans_100_m_square(split, multiplier):
+    """The garage's drivable-area map holds the lanes of the roadblocks that meet the square of
+    half-side 50 m around the ego centre. A proposal to x = 60 m (front 64 m) from the origin
+    ends in the second of two roadblocks split at `split`: inside the square at 45, drivable; wholly
+    beyond it at 55, not (its corners are in a lane, but not one on the map)."""
+    lanes = [
+        dict(name="a", x=(-100.0, split), successors=["b"]),
+        dict(name="b", x=(split, 300.0)),
+    ]
+    scores = _pdm_scores(straight_lanes(lanes, _expert_log()), 1.5 * np.arange(41), 0.0)
+    assert float(scores.multiplier[0]) == multiplier
+
+
+@pytest.mark.parametrize(("park", "multiplier"), [(True, 1.0), (False, 0.0)])
+def test_pdm_counts_a_car_park_as_drivable(park, multiplier):
+    """The garage's map adds the car parks (CARPARK_AREA) near the ego: a proposal that leaves its
+    lane sideways onto one keeps the drivable multiplier; without it, it loses it. (Its centre stays
+    in the lane, 1.5 m left of the baseline: off the route lanes it would lose driving direction.)"""
+    ring = [[-20.0, 1.0], [80.0, 1.0], [80.0, 12.0], [-20.0, 12.0]]
+    scenario = straight_lanes(
+        [dict(name="a", x=(-100.0, 300.0))], _expert_log(), carparks=[ring] if park else []
+    )
+    y = np.clip(0.2 * np.arange(41), 0.0, 1.5)  # the left corners over the lane's edge at 1.75
+    scores = _pdm_scores(scenario, 0.5 * np.arange(41), y)
+    assert float(scores.multiplier[0]) == multiplier
+
+
+def test_segments_meet_a_square_as_shapely_says():
+    rng = np.random.default_rng(2)
+    a, b = rng.uniform(-3, 3, (500, 2)), rng.uniform(-3, 3, (500, 2))
+    b[:50, 0] = a[:50, 0]  # vertical
+    b[50:100, 1] = a[50:100, 1]  # horizontal
+    got = np.asarray(
+        geometry.segments_meet_square(jnp.asarray(a), jnp.asarray(b), jnp.zeros(2), 1.0)
+    )
+    square = shapely.box(-1.0, -1.0, 1.0, 1.0)
+    want = [square.intersects(shapely.LineString([p, q])) for p, q in zip(a, b, strict=True)]
+    np.testing.assert_array_equal(got, want)
 
 
 def test_pdm_observes_the_nearest_50_vehicles_25_pedestrians_10_bicycles_and_50_objects():

@@ -87,6 +87,20 @@ def inside_area(p: jax.Array, a: jax.Array, b: jax.Array, ring: jax.Array, even_
     return jnp.where(even_odd, count % 2 == 1, count > 0)
 
 
+def segments_meet_square(a: jax.Array, b: jax.Array, centre: jax.Array, half: float) -> jax.Array:
+    """[E] whether segments a -> b [E, 2] meet (touching counts) the axis-aligned square of
+    half-side `half` (m) around centre [2] (Liang-Barsky clipping)."""
+    d = b - a
+    lo, hi = centre - half, centre + half
+    p = jnp.stack([-d[:, 0], d[:, 0], -d[:, 1], d[:, 1]], -1)  # [E, 4]
+    q = jnp.stack([a[:, 0] - lo[0], hi[0] - a[:, 0], a[:, 1] - lo[1], hi[1] - a[:, 1]], -1)
+    parallel_out = ((p == 0) & (q < 0)).any(-1)
+    r = q / jnp.where(p == 0, 1.0, p)
+    t0 = jnp.max(jnp.where(p < 0, r, 0.0), -1)
+    t1 = jnp.min(jnp.where(p > 0, r, 1.0), -1)
+    return ~parallel_out & (t0 <= t1)
+
+
 def distance_to_edges(p: jax.Array, a: jax.Array, b: jax.Array, valid: jax.Array) -> jax.Array:
     """Distance [...] from points p [..., 2] to the nearest valid edge (inf if none)."""
     return jnp.min(jnp.where(valid, segment_distance(p, a, b), jnp.inf), axis=-1)

@@ -13,7 +13,8 @@ collides at fault within 2 s at an ego speed of at most 5 m/s. Where this port d
 garage (the README lists each): the leader is the nearest forecast box centred within half widths
 of the path (the garage: polygon distance to boxes touching a square-capped corridor), its first
 0.1 s step and the lead fields shared between proposals are not reproduced, and collided tracks
-are not remembered across planning steps; the drivable area is the lanes without car parks. TTC is
+are not remembered across planning steps. The drivable area is the garage's map: the lanes of the
+roadblocks meeting nuPlan's 100 m proximity square around the ego, and its car parks. TTC is
 the garage's loop (steps, then offsets; a road user's first encounter decides, judged from its
 projected position, with the intersection rule). Comfort's lateral acceleration is 0 as in the
 garage, whose bicycle sets a proposal's rear-axle lateral acceleration to 0 after its first state
@@ -47,6 +48,8 @@ ACCEL_BOUNDS = (-4.05, 2.40)
 NEAR_RADIUS = 80.0  # m: lanes farther than this from the ego are beyond a 4 s proposal's reach
 NEAR_EDGES = 8192  # lane-polygon edges the scorer tests (nuScenes: up to 3.9k within 80 m)
 NEAR_INTERSECTION_EDGES = 2048  # intersection-polygon edges the scorer's TTC tests
+NEAR_PARK_EDGES = 2048  # car-park polygon edges the scorer tests
+MAP_RADIUS = 50.0  # m: PDM's drivable-area map holds what meets the square of this half-side
 OBJECT_RADIUS = 50.0  # m, PDM's map_radius
 #: the road users PDM observes, nearest first, per group (the garage's MAX_DYNAMIC_OBJECTS and
 #: MAX_STATIC_OBJECTS; its static objects are every type but the agents)
@@ -272,6 +275,37 @@ def near_lane_edges(scene: Scene, xy: jax.Array):
     return scene.edge_a[order], scene.edge_b[order], owner
 
 
+def _meeting_square(a, b, owner, n: int, xy: jax.Array) -> jax.Array:
+    """[n] which polygons (edges a, b [E, 2], owner [E], -1 = padding) meet the square of half-side
+    MAP_RADIUS around xy [2] (shapely's `intersects` with nuPlan's proximity patch): an edge meets
+    it, or the polygon holds its centre."""
+    meet = geometry.segments_meet_square(a, b, xy, MAP_RADIUS) & (owner >= 0)
+    by_edge = jax.ops.segment_max(meet.astype(jnp.int32), jnp.maximum(owner, 0), num_segments=n)
+    return (by_edge > 0) | geometry.inside_polygons(xy, a, b, owner, n)
+
+
+def drivable_map(scene: Scene, xy: jax.Array):
+    """The garage's drivable-area map around the ego centre xy [2] (`get_drivable_area_map`): the
+    lanes of every roadblock and roadblock connector that meets nuPlan's proximity square of
+    half-side MAP_RADIUS (a lane without a roadblock polygon: if its own polygon does), and the car
+    parks that do. Polygon edges (starts, ends, owner: a lane < L or L + a car park; -1 = none)
+    and the number of owners L + car-park slots."""
+    L = scene.lane_valid.shape[0]
+    blocks = _meeting_square(scene.block_a, scene.block_b, scene.block_edge, L, xy)
+    own = _meeting_square(scene.edge_a, scene.edge_b, scene.edge_lane, L, xy)
+    lanes = jnp.where(scene.lane_block >= 0, blocks[jnp.maximum(scene.lane_block, 0)], own)
+    order, owner = _whole_rings(
+        scene.edge_lane, lanes & scene.lane_valid, min(NEAR_EDGES, scene.edge_a.shape[0])
+    )
+    Q = scene.park_ring.shape[0]  # a car park per edge slot at most
+    parks = _meeting_square(scene.park_a, scene.park_b, scene.park_ring, Q, xy)
+    p_order, p_owner = _whole_rings(scene.park_ring, parks, min(NEAR_PARK_EDGES, Q))
+    a = jnp.concatenate([scene.edge_a[order], scene.park_a[p_order]])
+    b = jnp.concatenate([scene.edge_b[order], scene.park_b[p_order]])
+    owner = jnp.concatenate([owner, jnp.where(p_owner >= 0, L + p_owner, -1)])
+    return a, b, owner, L + Q
+
+
 def near_intersection_edges(scene: Scene, xy: jax.Array):
     """The edges (starts, ends, polygon; -1 = none) [NEAR_INTERSECTION_EDGES] of the intersection
     polygons that hold xy [2] or have an edge within NEAR_RADIUS of it."""
@@ -319,13 +353,16 @@ def score_proposals(
         jnp.full((P, N), dynamics.EGO_LENGTH),
         jnp.full((P, N), dynamics.EGO_WIDTH),
     )  # [P, N, 4, 2]
-    edge_a, edge_b, edge_lane = near_lane_edges(scene, c[0, 0, :2])
-    holding = geometry.inside_polygons(corners, edge_a, edge_b, edge_lane, L, strict=False)
+    edge_a, edge_b, owner, n_polygons = drivable_map(scene, c[0, 0, :2])
+    holding = geometry.inside_polygons(corners, edge_a, edge_b, owner, n_polygons, strict=False)
     corner_on = holding.any(-1)  # [P, N, 4]
     non_drivable = ~corner_on.all(-1)
     multiple = (holding.any(-2).sum(-1) > 1) & ~holding.all(-2).any(-1)
-    centre_in = geometry.inside_polygons(c[..., :2], edge_a, edge_b, edge_lane, L, strict=False)
-    oncoming = ~(centre_in & scene.lane_on_route).any(-1)  # [P, N]
+    centre_in = geometry.inside_polygons(
+        c[..., :2], edge_a, edge_b, owner, n_polygons, strict=False
+    )
+    route = jnp.concatenate([scene.lane_on_route, jnp.zeros(n_polygons - L, bool)])
+    oncoming = ~(centre_in & route).any(-1)  # [P, N]
 
     # road users at each step (forecast index = step, even steps as the garage samples them)
     F = fc.xy.shape[0]

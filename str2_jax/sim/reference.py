@@ -229,6 +229,13 @@ class World:
             if len(r) >= 3:
                 self.drivable.append(shapely.Polygon(r))
         self.even_odd = bool(scene.drive_even_odd)
+        self.carparks = []
+        for e in m.of_type(MapType.CARPARK_AREA):
+            r = m.element(int(e)).astype(np.float64)
+            if len(r) >= 2 and np.allclose(r[0], r[-1]):
+                r = r[:-1]
+            if len(r) >= 3:
+                self.carparks.append(shapely.Polygon(r))
         # the intersections (as polygons; a point strictly inside one of them is in a junction)
         self.intersections = []
         for e in m.of_type(MapType.INTERSECTION):
@@ -867,6 +874,7 @@ PDM_PROGRESS_DISTANCE = 0.1
 PDM_TTC_OFFSETS = (0, 3, 6, 9)
 PDM_BRAKE_TIME, PDM_BRAKE_MAX_SPEED = 2.0, 5.0
 PDM_OBJECT_RADIUS = 50.0
+PDM_MAP_RADIUS = 50.0  # the half-side of nuPlan's proximity square the drivable-area map holds
 #: the garage's caps: vehicles, pedestrians, bicycles, then every other type (its static objects)
 PDM_OBSERVED = (
     ({AgentType.VEHICLE}, 50),
@@ -1047,16 +1055,37 @@ PDM_RULES = {
 }
 
 
+def pdm_drivable_map(w: World, cx: float, cy: float) -> tuple[list, np.ndarray]:
+    """`get_drivable_area_map` at the ego centre: the polygons of the lanes whose roadblock meets
+    nuPlan's proximity square (half-side 50 m), then the car parks that meet it, and which of them
+    are route lanes."""
+    patch = shapely.box(
+        cx - PDM_MAP_RADIUS, cy - PDM_MAP_RADIUS, cx + PDM_MAP_RADIUS, cy + PDM_MAP_RADIUS
+    )
+    lanes = [i for i in range(w.L) if w.roadblock[i][1].intersects(patch)]
+    parks = [g for g in w.carparks if g.intersects(patch)]
+    polygons = [w.polygons[i] for i in lanes] + parks
+    return polygons, np.array([w.on_route[i] for i in lanes] + [False] * len(parks), bool)
+
+
+def _holding(polygons: list, points: np.ndarray) -> np.ndarray:
+    """[K, n] which of the polygons hold each point strictly."""
+    out = np.zeros((len(points), len(polygons)), bool)
+    for k, poly in enumerate(polygons):
+        out[:, k] = shapely.contains_xy(poly, points[:, 0], points[:, 1])
+    return out
+
+
 def pdm_score(
     w: World, proposals: list[list[Ego]], fc: PdmForecast, centreline: Path, rules: dict = PDM_RULES
 ) -> dict:
     """The PDM scorer over simulated proposals: multipliers (at-fault collision 0 with an agent,
-    0.5 with an object only; a corner off all lanes 0; the run against the route 2 m / 6 m; with
+    0.5 with an object only; a corner off the drivable-area map 0; the run against the route 2 m / 6 m; with
     a `rules["speed_limit"]` (m/s), every speed within it) times (5 progress + 5 TTC + 2 comfort)
     / 12 (`rules["weights"]`; progress clipped at 0 with `rules["clip_progress"]`, the comfort
-    bounds scaled by `rules["comfort_factor"]`). JAX: drivable by lane polygons alone (the garage: the
-    drivable-area map layers); the collisions are not remembered across planning steps; the road
-    users at step n are the forecast of the even step n - n % 2."""
+    bounds scaled by `rules["comfort_factor"]`). The map is the garage's around the ego centre
+    (`pdm_drivable_map`); the collisions are not remembered across planning steps (JAX neither); the
+    road users at step n are the forecast of the even step n - n % 2."""
     P = len(proposals)
     N = len(proposals[0])
     K = fc.xy.shape[1]
@@ -1064,16 +1093,16 @@ def pdm_score(
     out = {k: [] for k in ("score", "multiplier", "progress", "ttc", "comfort", "collision_step")}
     raws, mults = [], []
     per = []
+    polygons, on_route = pdm_drivable_map(w, *proposals[0][0].centre()[:2])
     for states in proposals:
         centres = np.array([e.centre() for e in states])  # [N, 3]
         corners = np.array([box_corners(c[0], c[1], c[2], EGO_LENGTH, EGO_WIDTH) for c in centres])
-        hold = w.lanes_holding(corners.reshape(-1, 2)).reshape(N, 4, w.L)
+        hold = _holding(polygons, corners.reshape(-1, 2)).reshape(N, 4, len(polygons))
         non_drivable = ~hold.any(-1).all(-1)  # [N]
         multiple = (hold.any(-2).sum(-1) > 1) & ~hold.all(-2).any(-1)
         off_lanes = multiple | non_drivable
-        centre_hold = w.lanes_holding(centres[:, :2])
-        on_route = np.array(w.on_route, bool)
-        against = ~(centre_hold & on_route).any(-1)  # JAX: the centre on no route lane
+        centre_hold = _holding(polygons, centres[:, :2])
+        against = ~(centre_hold & on_route).any(-1)  # the centre on no route lane
         speed = np.array([abs(e.velocity) for e in states])
         ego_box = [(c[0], c[1], c[2], EGO_LENGTH, EGO_WIDTH) for c in centres]
 

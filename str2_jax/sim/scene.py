@@ -73,15 +73,16 @@ class Bucket:
     lane_points: int  # baseline states per lane
     intersection_edges: int
     roadblock_edges: int
+    carpark_edges: int
 
     def caps(self) -> dict[str, int]:
         return {k: v for k, v in dataclasses.asdict(self).items() if k != "name"}
 
 
 BUCKETS = (
-    Bucket("small", 64, 208, 128, 1024, 2048, 2048, 512, 128, 512, 2048),
-    Bucket("medium", 256, 208, 512, 4096, 8192, 8192, 1024, 256, 2048, 8192),
-    Bucket("large", 1024, 208, 2048, 16384, 32768, 32768, 2048, 512, 8192, 32768),
+    Bucket("small", 64, 208, 128, 1024, 2048, 2048, 512, 128, 512, 2048, 512),
+    Bucket("medium", 256, 208, 512, 4096, 8192, 8192, 1024, 256, 2048, 8192, 2048),
+    Bucket("large", 1024, 208, 2048, 16384, 32768, 32768, 2048, 512, 8192, 32768, 8192),
 )
 
 
@@ -128,6 +129,9 @@ class Scene(NamedTuple):
     block_a: np.ndarray  # [K, 2] m, roadblock polygon edges
     block_b: np.ndarray  # [K, 2] m
     block_edge: np.ndarray  # [K] int32, the roadblock polygon of each edge (< L), -1 for padding
+    park_a: np.ndarray  # [Q, 2] m, car-park polygon edges (CARPARK_AREA; PDM drives on them)
+    park_b: np.ndarray  # [Q, 2] m
+    park_ring: np.ndarray  # [Q] int32, the car park of each edge, -1 for padding
     # paths
     centreline: np.ndarray  # [C, 3] m, m, rad: the route centreline (x, y, heading), 1 m apart
     centreline_s: np.ndarray  # [C] m, arc length
@@ -346,6 +350,9 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         if parent >= 0 and len(_ring_edges([m.element(parent)])[0]):
             lane_block[i] = block_of.setdefault(parent, len(block_of))
     block_a, block_b, block_edge = _polygon_edges([m.element(b) for b in block_of])
+    park_a, park_b, park_ring = _polygon_edges(
+        [m.element(int(e)) for e in m.of_type(MapType.CARPARK_AREA)]
+    )
 
     # lane attributes
     L = len(lanes)
@@ -396,6 +403,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         "lane_points": max(len(st) for st in states),
         "intersection_edges": len(inter_a),
         "roadblock_edges": len(block_a),
+        "carpark_edges": len(park_a),
     }
     bucket = bucket or choose_bucket(needs, where)
     for k, v in bucket.caps().items():
@@ -520,6 +528,9 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         block_a=_pad(block_a, bucket.roadblock_edges, 0.0),
         block_b=_pad(block_b, bucket.roadblock_edges, 0.0),
         block_edge=_pad(block_edge, bucket.roadblock_edges, -1),
+        park_a=_pad(park_a, bucket.carpark_edges, 0.0),
+        park_b=_pad(park_b, bucket.carpark_edges, 0.0),
+        park_ring=_pad(park_ring, bucket.carpark_edges, -1),
         centreline=_pad(_polyline_pose(centre), bucket.centreline_points, 0.0),
         centreline_s=_pad(s, bucket.centreline_points, s[-1]),
         centreline_speed=_pad(centre_speed, bucket.centreline_points, np.nan),

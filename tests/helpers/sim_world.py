@@ -227,14 +227,14 @@ def fork(straight_light: int, left_light: int, steps: int = 201) -> Scenario:
 
 
 def straight_lanes(
-    lanes: list[dict], ego_x, ego_y=0.0, steps: int | None = None, intersections=()
+    lanes: list[dict], ego_x, ego_y=0.0, steps: int | None = None, intersections=(), carparks=()
 ) -> Scenario:
     """Straight lanes along +x, each a dict: name; x (x0, x1) of its baseline at y (default 0);
     y_range (lo, hi) of its polygon (default y -+ HALF); connector (default False); limit (m/s,
     default 20, NaN unknown); successors (names); block (x0, x1) of its own roadblock's rectangle
     over y_range (default x); route (default True: on the route, in the order given). The drivable
-    area covers every polygon; `intersections`: rings [n, 2]; the ego's log is ego_x [T] (and
-    ego_y) at 10 m/s along +x."""
+    area covers every polygon; `intersections`, `carparks`: rings [n, 2]; the ego's log is ego_x
+    [T] (and ego_y) at 10 m/s along +x."""
     T = len(ego_x) if steps is None else steps
     t = np.arange(T) * DT
     elements, limits, left, right, parent, succ = [], {}, {}, {}, {}, {}
@@ -271,6 +271,8 @@ def straight_lanes(
     elements.append((MapType.DRIVABLE_AREA, "road", area))
     for k, ring in enumerate(intersections):
         elements.append((MapType.INTERSECTION, f"junction-{k}", np.asarray(ring, np.float64)))
+    for k, ring in enumerate(carparks):
+        elements.append((MapType.CARPARK_AREA, f"carpark-{k}", np.asarray(ring, np.float64)))
     m = build_map(elements, speed_limit=limits, left_boundary=left, right_boundary=right,
                   parent=parent, successors=succ)  # fmt: skip
     f32 = lambda v: np.broadcast_to(np.asarray(v, np.float32), (1, T)).copy()  # noqa: E731
