@@ -506,6 +506,19 @@ def test_tracker_and_bicycle_equal_the_devkit_transcription():
             )
 
 
+@pytest.mark.parametrize("kind", ["devkit", "garage"])
+def test_the_jerk_difference_is_each_codes_banded_matrix(kind):
+    """The profile fit's jerk operator on (v_0, a_0 ..): [0 | banded] with the devkit's banded
+    matrix, or with tuplan_garage's, whose slicing bug leaves a ridge (PDM-Closed's fit)."""
+    banded = {
+        "devkit": reference._banded_difference_matrix,
+        "garage": reference._garage_banded_difference_matrix,
+    }[kind]
+    for m in (5, 12, 40):
+        want = np.block([np.zeros((m - 2, 1)), banded(m - 2)])
+        np.testing.assert_array_equal(np.asarray(dynamics.jerk_difference(m, kind)), want)
+
+
 def test_a_straight_reference_is_tracked_to_within_five_centimetres():
     scenario = road(ego_speed=10.0)
     scene, _ = scene_arrays(scenario)

@@ -147,10 +147,25 @@ def propagate(state: EgoState, accel_cmd: jax.Array, steering_rate_cmd: jax.Arra
 
 
 # ---------------------------------------------------------------------- the tracker
-def fit_profiles(poses: jax.Array, num_valid: jax.Array, dt: float = DT):
+def jerk_difference(m: int, kind: str = "devkit", dtype=None) -> jax.Array:
+    """[m - 2, m] the jerk penalty's difference operator on the unknowns (v_0, a_0 .. a_{m-2}):
+    "devkit" a_{i+1} - a_i (tracker_utils' banded matrix); "garage" tuplan_garage's
+    batch_lqr_utils, whose second slice assignment overwrites the first, leaving -a_i on every
+    row and + a_{m-2} on the last one only: a ridge on the accelerations, not a jerk penalty."""
+    i = jnp.arange(m - 2)
+    diff = jnp.zeros((m - 2, m), dtype).at[i, i + 1].set(-1.0)
+    if kind == "devkit":
+        return diff.at[i, i + 2].set(1.0)
+    if kind == "garage":
+        return diff.at[m - 3, m - 1].set(1.0)
+    raise ValueError(f"jerk_difference: 'devkit' or 'garage', not {kind!r}")
+
+
+def fit_profiles(poses: jax.Array, num_valid: jax.Array, dt: float = DT, kind: str = "devkit"):
     """Velocity and curvature profiles [N - 1] of a rear-axle pose sequence [N, 3] (x, y, heading)
     sampled every `dt` s, of which the first `num_valid` (>= 2) count
-    (`get_velocity_curvature_profiles_with_derivatives_from_poses`).
+    (`get_velocity_curvature_profiles_with_derivatives_from_poses`; `kind`: whose jerk difference,
+    `jerk_difference`).
 
     Velocity: v_k = v_0 + dt sum_{j<k} a_j fitted to the displacements dx_k = dt v_k cos(theta_k),
     dy_k = dt v_k sin(theta_k), with JERK_PENALTY on (a_{i+1} - a_i)^2. Curvature: dpsi_k =
@@ -167,9 +182,7 @@ def fit_profiles(poses: jax.Array, num_valid: jax.Array, dt: float = DT):
     lower = ((j >= 1) & (j <= k)).astype(poses.dtype)
     basis = jnp.where(j == 0, dt, dt * dt * lower) * row_ok[:, None]  # [m, m]: v_k in the unknowns
     ax, ay = jnp.cos(theta)[:, None] * basis, jnp.sin(theta)[:, None] * basis
-    diff = jnp.zeros((m - 2, m), poses.dtype)
-    i = jnp.arange(m - 2)
-    diff = diff.at[i, i + 1].set(-1.0).at[i, i + 2].set(1.0)
+    diff = jerk_difference(m, kind, poses.dtype)
     # a tiny ridge on the unknowns no valid displacement reaches keeps the system regular when only
     # 2 poses count (the smoothness penalties alone leave a constant free); they are 0 otherwise
     unmeasured = (jnp.arange(m) >= num_valid - 1).astype(poses.dtype) * MASKED_RIDGE

@@ -188,13 +188,17 @@ def project_forecast(path, path_s, valid, fc: Forecast):
     return rep(o_s), rep(o_d)
 
 
-def simulate_proposals(ego: dynamics.EgoState, poses: jax.Array) -> dynamics.EgoState:
+def simulate_proposals(
+    ego: dynamics.EgoState, poses: jax.Array, fit: str = "garage"
+) -> dynamics.EgoState:
     """The ego tracking each proposal [P, N, 3] (rear axle): states [P, N] (the first the ego now),
-    with one velocity and curvature fit per proposal, stepped by index (BatchLQRTracker)."""
+    with one velocity and curvature fit per proposal, stepped by index (BatchLQRTracker). `fit`:
+    "garage", its profile fit with its jerk-difference bug (`dynamics.jerk_difference`), or
+    "devkit", nuPlan's (up to 0.12 m/s apart on a 4 s proposal)."""
     N = poses.shape[1]
 
     def one(ref):
-        v_prof, k_prof = dynamics.fit_profiles(ref, jnp.asarray(N))
+        v_prof, k_prof = dynamics.fit_profiles(ref, jnp.asarray(N), kind=fit)
 
         def tick(state, k):
             acc, rate = dynamics.commands(state, ref[k], v_prof, k_prof, k, jnp.asarray(N - 2))

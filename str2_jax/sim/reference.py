@@ -337,9 +337,22 @@ def _banded_difference_matrix(number_rows: int) -> np.ndarray:
     return banded
 
 
-def velocity_curvature_profiles(poses: np.ndarray, dt: float = DISCRETIZATION_TIME):
+def _garage_banded_difference_matrix(number_rows: int) -> np.ndarray:
+    """tuplan_garage's batch_lqr_utils version, transcribed (its second assignment overwrites the
+    first)."""
+    banded = np.zeros((number_rows, number_rows + 1), dtype=np.float64)
+    eye = np.eye(number_rows, dtype=np.float64)
+    banded[:, 1:] = eye
+    banded[:, :-1] = -eye
+    return banded
+
+
+def velocity_curvature_profiles(
+    poses: np.ndarray, dt: float = DISCRETIZATION_TIME, garage: bool = False
+):
     """(velocity [N - 1], curvature [N - 1]) of rear-axle poses [N, 3]
-    (`get_velocity_curvature_profiles_with_derivatives_from_poses`, transcribed)."""
+    (`get_velocity_curvature_profiles_with_derivatives_from_poses`, transcribed; `garage`: with
+    tuplan_garage's difference matrix)."""
     diff = np.diff(poses, axis=0)
     xy_displacements = diff[:, :2]
     heading_displacements = principal_value(diff[:, 2])
@@ -355,7 +368,7 @@ def velocity_curvature_profiles(poses: np.ndarray, dt: float = DISCRETIZATION_TI
             A[r : r + 2, 1 : 1 + k] = np.array(
                 [[np.cos(heading) * dt**2], [np.sin(heading) * dt**2]]
             )
-    banded = _banded_difference_matrix(M - 2)
+    banded = (_garage_banded_difference_matrix if garage else _banded_difference_matrix)(M - 2)
     R = np.block([np.zeros((len(banded), 1)), banded])
     z = np.linalg.pinv(A.T @ A + JERK_PENALTY * R.T @ R) @ A.T @ y
     velocity = z[0] + np.insert(np.cumsum(z[1:] * dt), 0, 0.0)
@@ -1012,7 +1025,7 @@ def pdm_unroll(
 def pdm_simulate(ego: Ego, ref: np.ndarray) -> list[Ego]:
     """The ego tracking one proposal [N, 3]: one profile fit, then N - 1 index-stepped commands."""
     N = len(ref)
-    velocity, curvature = velocity_curvature_profiles(ref)
+    velocity, curvature = velocity_curvature_profiles(ref, garage=True)
     states = [ego]
     for k in range(N - 1):
         accel, rate = _commands(states[-1], ref[k], velocity, curvature, k, N - 2)
