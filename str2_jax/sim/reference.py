@@ -158,6 +158,21 @@ class Path:
 
 
 # ---------------------------------------------------------------------- the world
+def _ring(points: np.ndarray) -> np.ndarray | None:
+    """A closed ring's points [n, 2] in float64 without the repeated first point (as
+    scene._ring_edges keeps it), None for fewer than 3."""
+    r = np.asarray(points, np.float64)
+    if len(r) >= 2 and np.allclose(r[0], r[-1]):
+        r = r[:-1]
+    return r if len(r) >= 3 else None
+
+
+def _polygons(m, kind: MapType) -> list:
+    """The map's polygons of one type (shapely)."""
+    rings = (_ring(m.element(int(e))) for e in m.of_type(kind))
+    return [shapely.Polygon(r) for r in rings if r is not None]
+
+
 class World:
     """Everything the loop and the score read of one scenario, unpadded (host-side arrays from
     `scene_arrays`, polygons with shapely)."""
@@ -204,10 +219,8 @@ class World:
         self.roadblock = []
         for i, e in enumerate(self.lanes):
             parent = int(m.parent[e])
-            ring = m.element(parent).astype(np.float64) if parent >= 0 else np.zeros((0, 2))
-            if len(ring) >= 2 and np.allclose(ring[0], ring[-1]):
-                ring = ring[:-1]
-            if len(ring) >= 3:
+            ring = _ring(m.element(parent)) if parent >= 0 else None
+            if ring is not None:
                 poly = shapely.Polygon(ring)
                 self.roadblock.append((parent, poly if poly.is_valid else shapely.make_valid(poly)))
             else:
@@ -221,29 +234,11 @@ class World:
         self.lane_light = np.asarray(scene.lane_light)  # [T_bucket, L_bucket]
 
         # the drivable area: its rings (as scene._ring_edges keeps them)
-        self.drivable = []
-        for e in m.of_type(MapType.DRIVABLE_AREA):
-            r = m.element(int(e)).astype(np.float64)
-            if len(r) >= 2 and np.allclose(r[0], r[-1]):
-                r = r[:-1]
-            if len(r) >= 3:
-                self.drivable.append(shapely.Polygon(r))
+        self.drivable = _polygons(m, MapType.DRIVABLE_AREA)
         self.even_odd = bool(scene.drive_even_odd)
-        self.carparks = []
-        for e in m.of_type(MapType.CARPARK_AREA):
-            r = m.element(int(e)).astype(np.float64)
-            if len(r) >= 2 and np.allclose(r[0], r[-1]):
-                r = r[:-1]
-            if len(r) >= 3:
-                self.carparks.append(shapely.Polygon(r))
-        # the intersections (as polygons; a point strictly inside one of them is in a junction)
-        self.intersections = []
-        for e in m.of_type(MapType.INTERSECTION):
-            r = m.element(int(e)).astype(np.float64)
-            if len(r) >= 2 and np.allclose(r[0], r[-1]):
-                r = r[:-1]
-            if len(r) >= 3:
-                self.intersections.append(shapely.Polygon(r))
+        self.carparks = _polygons(m, MapType.CARPARK_AREA)
+        # the intersections (a point strictly inside one of them is in a junction)
+        self.intersections = _polygons(m, MapType.INTERSECTION)
 
         # paths
         C = int(scene.centreline_valid.sum())

@@ -154,6 +154,12 @@ def _pad(a: np.ndarray, n: int, fill) -> np.ndarray:
     return out
 
 
+def _pad_edges(edges: tuple, cap: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Polygon edges (starts, ends, owners) padded to `cap` (owner -1)."""
+    a, b, owner = edges
+    return _pad(a, cap, 0.0), _pad(b, cap, 0.0), _pad(owner, cap, -1)
+
+
 def _ring_edges(rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Edges (starts [E, 2], ends [E, 2]) of closed rings (the last point joins the first)."""
     a, b = [], []
@@ -488,6 +494,15 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
     def log(x):
         return np.asarray(x, np.float64)
 
+    edge_a, edge_b, edge_lane = _pad_edges((edge_a, edge_b, edge_lane), bucket.lane_edges)
+    drive_a, drive_b, drive_ring = _pad_edges((drive_a, drive_b, drive_ring), bucket.drivable_edges)
+    inter_a, inter_b, inter_ring = _pad_edges(
+        (inter_a, inter_b, inter_ring), bucket.intersection_edges
+    )
+    block_a, block_b, block_edge = _pad_edges(
+        (block_a, block_b, block_edge), bucket.roadblock_edges
+    )
+    park_a, park_b, park_ring = _pad_edges((park_a, park_b, park_ring), bucket.carpark_edges)
     Ac, Tc = bucket.agents, bucket.steps
     pad_at = lambda x, fill=0.0: _pad(_pad(x.T, Tc, fill).T, Ac, fill) if x.ndim == 2 else x  # noqa: E731
     scene = Scene(
@@ -515,22 +530,22 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         lane_is_connector=_pad(m.types[lanes] == MapType.LANE_CONNECTOR, bucket.lanes, False),
         lane_valid=_pad(np.ones(L, bool), bucket.lanes, False),
         lane_light=_pad(_pad(lane_light.T, bucket.lanes, NO_LIGHT).T, Tc, NO_LIGHT),
-        edge_a=_pad(edge_a, bucket.lane_edges, 0.0),
-        edge_b=_pad(edge_b, bucket.lane_edges, 0.0),
-        edge_lane=_pad(edge_lane, bucket.lane_edges, -1),
-        drive_a=_pad(drive_a, bucket.drivable_edges, 0.0),
-        drive_b=_pad(drive_b, bucket.drivable_edges, 0.0),
-        drive_ring=_pad(drive_ring, bucket.drivable_edges, -1),
+        edge_a=edge_a,
+        edge_b=edge_b,
+        edge_lane=edge_lane,
+        drive_a=drive_a,
+        drive_b=drive_b,
+        drive_ring=drive_ring,
         drive_even_odd=np.bool_(m.drivable_rule == DrivableRule.EVEN_ODD),
-        inter_a=_pad(inter_a, bucket.intersection_edges, 0.0),
-        inter_b=_pad(inter_b, bucket.intersection_edges, 0.0),
-        inter_ring=_pad(inter_ring, bucket.intersection_edges, -1),
-        block_a=_pad(block_a, bucket.roadblock_edges, 0.0),
-        block_b=_pad(block_b, bucket.roadblock_edges, 0.0),
-        block_edge=_pad(block_edge, bucket.roadblock_edges, -1),
-        park_a=_pad(park_a, bucket.carpark_edges, 0.0),
-        park_b=_pad(park_b, bucket.carpark_edges, 0.0),
-        park_ring=_pad(park_ring, bucket.carpark_edges, -1),
+        inter_a=inter_a,
+        inter_b=inter_b,
+        inter_ring=inter_ring,
+        block_a=block_a,
+        block_b=block_b,
+        block_edge=block_edge,
+        park_a=park_a,
+        park_b=park_b,
+        park_ring=park_ring,
         centreline=_pad(_polyline_pose(centre), bucket.centreline_points, 0.0),
         centreline_s=_pad(s, bucket.centreline_points, s[-1]),
         centreline_speed=_pad(centre_speed, bucket.centreline_points, np.nan),
