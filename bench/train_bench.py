@@ -11,8 +11,9 @@
    (../shared/anchors/str_torch_bench.py: the same sizes, float32, 2 threads, random inputs) when
    `--torch-python` names its interpreter, else the figures recorded on this machine class,
    labelled so. One row per `--attention` implementation (model.attention_impl) and `--dtype`
-   (model.dtype, the compute dtype: bfloat16 computes in bf16 with f32 parameters and AdamW; the
-   anchor is float32 only, so a bf16 row's ratio is to the original's float32 step).
+   (model.dtype, the compute dtype: bfloat16 computes in bf16 with f32 parameters and AdamW; with
+   `--torch-python` a bf16 row's ratio is to the original under torch.autocast(bfloat16),
+   bench/torch_autocast.py, else to its recorded float32 figure).
 2. The input pipeline (grain, synthetic cache, rasterizing on the fly) with 0 and 2 worker
    processes, in samples/s, so the slower of the two stages is visible.
 """
@@ -51,6 +52,7 @@ train_step_setup = timing.train_step_setup  # (state, jitted train step, random 
 
 SHORT = {"float32": "f32", "bfloat16": "bf16"}
 ANCHOR = ROOT.parent / "shared" / "anchors" / "str_torch_bench.py"
+AUTOCAST = ROOT / "bench" / "torch_autocast.py"  # the anchor under torch.autocast(bfloat16)
 ANCHOR_SIZES = {  # the anchor's names for the torch-ref sizes
     "torch-ref-d64": "tiny",
     "torch-ref-d128": "ladder-s",
@@ -59,11 +61,13 @@ ANCHOR_SIZES = {  # the anchor's names for the torch-ref sizes
 }
 
 
-def anchor_rate(python: str, name: str, batch: int, steps: int) -> float:
-    """The PyTorch original's samples/s at this size, measured now by the anchor harness."""
+def anchor_rate(python: str, name: str, batch: int, steps: int, dtype: str = "float32") -> float:
+    """The PyTorch original's samples/s at this size, measured now by the anchor harness (a
+    bfloat16 row: under torch.autocast, bench/torch_autocast.py)."""
+    harness = ANCHOR if dtype == "float32" else AUTOCAST
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "anchor.jsonl"
-        command = [python, str(ANCHOR), "--size", ANCHOR_SIZES[name], "--batch", str(batch)]
+        command = [python, str(harness), "--size", ANCHOR_SIZES[name], "--batch", str(batch)]
         command += ["--steps", str(max(steps, 3)), "--json", str(out)]
         done = subprocess.run(command, capture_output=True, text=True)
         if done.returncode != 0:
@@ -133,13 +137,15 @@ def main() -> None:
     )
     rates = {}
     for name in a.sizes.split(","):
-        ref, label = TORCH_SAMPLES_PER_S.get(name), "recorded"
+        torch_rates = {}  # compute dtype -> (PyTorch samples/s, "recorded" or "measured")
         for impl, dtype in itertools.product(a.attention.split(","), a.dtype.split(",")):
             r = step_rate(name, a.steps, None if impl == "xla" else impl, dtype)
             rates[name, impl, dtype] = r["rate"]
-            if ref and a.torch_python and label == "recorded":
-                ref, label = anchor_rate(a.torch_python, name, r["batch"], a.steps), "measured"
-            # the anchor runs float32 only (it has no autocast mode): a bf16 row's ratio is to it
+            if dtype not in torch_rates and a.torch_python and name in ANCHOR_SIZES:
+                measured = anchor_rate(a.torch_python, name, r["batch"], a.steps, dtype)
+                torch_rates[dtype] = (measured, "measured")
+            # without the anchor's interpreter: the recorded float32 figure (a bf16 row's too)
+            ref, label = torch_rates.get(dtype, (TORCH_SAMPLES_PER_S.get(name), "recorded"))
             print(
                 f"   {name:<16}  {impl:<10} {SHORT.get(dtype, dtype):<8} {r['batch']:>5} {r['params'] / 1e6:6.2f}M "
                 f"{r['rate']:11.2f} {r['tokens']:10.0f} {r['flops'] / 1e9:15.1f}"
