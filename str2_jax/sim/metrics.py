@@ -277,10 +277,11 @@ def route_roadblocks(
 
 def progress_along_roadblocks(
     scene: Scene, lanes: jax.Array, count: jax.Array, p: jax.Array, holding: jax.Array,
-    live: jax.Array,
+    along: jax.Array, live: jax.Array,
 ) -> jax.Array:  # fmt: skip
-    """[] total progress (m) of poses p [P, 2] (live [P], lanes holding them [P, L]) along a
-    roadblock route (lanes [K], count: `route_roadblocks`), as `PerFrameProgressAlongRouteComputer`:
+    """[] total progress (m) of poses p [P, 2] (live [P], lanes holding them [P, L], their arc
+    lengths on every lane's baseline `along` [P, L]: `lane_projection`) along a roadblock route
+    (lanes [K], count: `route_roadblocks`), as `PerFrameProgressAlongRouteComputer`:
     inside the current roadblock, the change of the arc length on its baseline; on leaving it, the
     first later roadblock that holds the pose is entered, with the rest of the old baseline, the
     new baseline from the old one's end and each skipped baseline from the end of the one before
@@ -292,7 +293,7 @@ def progress_along_roadblocks(
     )  # [P, L]
     holds = jnp.where(block >= 0, in_blocks[:, jnp.maximum(block, 0)], holding[:, lanes])
     holds &= jnp.arange(K) < count  # [P, K]
-    d = lane_projection(scene, p)[:, lanes]  # [P, K]
+    d = along[:, lanes]  # [P, K]
     pts = scene.lane_points[lanes, :, :2]
     start, end = (
         pts[:, 0],
@@ -363,7 +364,7 @@ def _first_true(mask: jax.Array, axis: int = 0):
     return mask.any(axis), jnp.argmax(mask, axis=axis)
 
 
-def _angle_to(ego: dynamics.EgoState, xy: jax.Array) -> jax.Array:
+def angle_to(ego: dynamics.EgoState, xy: jax.Array) -> jax.Array:
     """[S, A] angle (rad, [0, pi]) between the ego's heading at its rear axle and each box centre."""
     v = xy - jnp.stack([ego.x, ego.y], -1)[:, None]
     e = jnp.stack([jnp.cos(ego.heading), jnp.sin(ego.heading)], -1)[:, None]
@@ -400,7 +401,7 @@ def score(scene: Scene, samples: Sample) -> Scores:
     hit, first = _first_true(overlap)  # [A]
     at = lambda x: jnp.take_along_axis(x, first[None], 0)[0]  # noqa: E731  value at first contact
     track_speed = jnp.linalg.norm(boxes.velocity, axis=-1)
-    angle = _angle_to(ego, boxes.xy)
+    angle = angle_to(ego, boxes.xy)
     front_edge = corners[:, jnp.array([0, 0, 3, 3])]  # FL-FR as a degenerate quadrilateral
     front = geometry.boxes_overlap(front_edge[:, None], a_corners)
     ego_stopped = speed[first] <= STOPPED_SPEED
@@ -434,9 +435,8 @@ def score(scene: Scene, samples: Sample) -> Scores:
     drivable_area = jnp.where((off.any(-1) & live).any(), 0.0, 1.0)
 
     # -- driving direction: progress along the centre's lane, summed over 1 s windows
-    s_lane = jnp.take_along_axis(
-        lane_projection(scene, c[:, :2]), jnp.maximum(route_first, 0)[:, None], 1
-    )[:, 0]
+    along = lane_projection(scene, c[:, :2])  # [S, L]: also the progress's
+    s_lane = jnp.take_along_axis(along, jnp.maximum(route_first, 0)[:, None], 1)[:, 0]
 
     def direction(carry, x):
         prev_id, prev_d = carry  # prev_d NaN: none
@@ -464,8 +464,12 @@ def score(scene: Scene, samples: Sample) -> Scores:
     e_holding = _lanes_holding(scene, ex) & scene.lane_valid
     e_route = _route_of(scene, ex, e_holding, scene.horizon, adj)
     blocks, num_blocks = route_roadblocks(scene, e_route, e_live)
-    ego_progress = progress_along_roadblocks(scene, blocks, num_blocks, c[:, :2], holding, live)
-    expert_progress = progress_along_roadblocks(scene, blocks, num_blocks, ex, e_holding, e_live)
+    ego_progress = progress_along_roadblocks(
+        scene, blocks, num_blocks, c[:, :2], holding, along, live
+    )
+    expert_progress = progress_along_roadblocks(
+        scene, blocks, num_blocks, ex, e_holding, lane_projection(scene, ex), e_live
+    )
     ratio = jnp.minimum(
         1.0,
         jnp.maximum(ego_progress, PROGRESS_FLOOR) / jnp.maximum(expert_progress, PROGRESS_FLOOR),

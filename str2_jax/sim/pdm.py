@@ -326,12 +326,10 @@ def near_intersection_edges(scene: Scene, xy: jax.Array):
 
 def _relative_angle(states: dynamics.EgoState, xy: jax.Array) -> jax.Array:
     """[P, N, K] angle (rad, [0, pi]; NaN on top) between the rear axle's heading and road users at
-    xy [N, K, 2] (`get_agent_relative_angle`)."""
-    rel = xy[None] - jnp.stack([states.x, states.y], -1)[:, :, None]  # [P, N, K, 2]
-    e = jnp.stack([jnp.cos(states.heading), jnp.sin(states.heading)], -1)[:, :, None]
-    norm = jnp.linalg.norm(rel, axis=-1)
-    cos = jnp.sum(rel * e, -1) / jnp.where(norm > 0, norm, 1)
-    return jnp.where(norm > 0, jnp.arccos(jnp.clip(cos, -1, 1)), jnp.nan)
+    xy [N, K, 2] (`get_agent_relative_angle`, `metrics.angle_to` per proposal)."""
+    from str2_jax.sim.metrics import angle_to
+
+    return jax.vmap(lambda st: angle_to(st, xy))(states)
 
 
 def score_proposals(

@@ -173,6 +173,14 @@ def _polygons(m, kind: MapType) -> list:
     return [shapely.Polygon(r) for r in rings if r is not None]
 
 
+def _holding(polygons: list, points: np.ndarray) -> np.ndarray:
+    """[K, n] which of the polygons hold each point [K, 2] strictly (shapely `contains`)."""
+    out = np.zeros((len(points), len(polygons)), bool)
+    for k, poly in enumerate(polygons):
+        out[:, k] = shapely.contains_xy(poly, points[:, 0], points[:, 1])
+    return out
+
+
 class World:
     """Everything the loop and the score read of one scenario, unpadded (host-side arrays from
     `scene_arrays`, polygons with shapely)."""
@@ -267,11 +275,7 @@ class World:
     # -- map queries
     def lanes_holding(self, points: np.ndarray) -> np.ndarray:
         """[K, L] which lane polygons hold each point strictly (shapely `contains`)."""
-        points = np.asarray(points, np.float64).reshape(-1, 2)
-        out = np.zeros((len(points), self.L), bool)
-        for lane, poly in enumerate(self.polygons):
-            out[:, lane] = shapely.contains_xy(poly, points[:, 0], points[:, 1])
-        return out
+        return _holding(self.polygons, np.asarray(points, np.float64).reshape(-1, 2))
 
     def in_drivable(self, p) -> bool:
         n = sum(bool(poly.contains(shapely.Point(p))) for poly in self.drivable)
@@ -1076,14 +1080,6 @@ def pdm_drivable_map(w: World, cx: float, cy: float) -> tuple[list, np.ndarray]:
     return polygons, np.array([w.on_route[i] for i in lanes] + [False] * len(parks), bool)
 
 
-def _holding(polygons: list, points: np.ndarray) -> np.ndarray:
-    """[K, n] which of the polygons hold each point strictly."""
-    out = np.zeros((len(points), len(polygons)), bool)
-    for k, poly in enumerate(polygons):
-        out[:, k] = shapely.contains_xy(poly, points[:, 0], points[:, 1])
-    return out
-
-
 def pdm_score(
     w: World, proposals: list[list[Ego]], fc: PdmForecast, centreline: Path, rules: dict = PDM_RULES
 ) -> dict:
@@ -1117,10 +1113,11 @@ def pdm_score(
         def obj(i, n):
             return (fc.xy[n, i, 0], fc.xy[n, i, 1], fc.yaw[i], fc.length[i], fc.width[i])
 
-        def angle(n, i, states=states):
+        def angle(n, i, j=None, states=states):
+            """From the rear axle at step n to road user i at forecast step j (default n's)."""
             e = states[n]
-            f = min(n - n % 2, F - 1)
-            return _angle(e.x, e.y, e.heading, fc.xy[f, i, 0], fc.xy[f, i, 1])
+            j = min(n - n % 2, F - 1) if j is None else j
+            return _angle(e.x, e.y, e.heading, fc.xy[j, i, 0], fc.xy[j, i, 1])
 
         # road users that no ego box (moved up to 0.9 s ahead) can reach are skipped (a shortcut
         # only: `in_collision` needs the centres nearer than the half-diagonals)
@@ -1165,10 +1162,6 @@ def pdm_score(
         mults.append(mult)
 
         # TTC, the garage's loops: steps, then offsets; a road user's first encounter decides
-        def angle_at(n, i, j, states=states):
-            e = states[n]
-            return _angle(e.x, e.y, e.heading, fc.xy[j, i, 0], fc.xy[j, i, 1])
-
         fail, ignored = [False] * K, [False] * K
         for n in range(N):
             if speed[n] < TTC_STOPPED_SPEED:
@@ -1184,7 +1177,7 @@ def pdm_score(
                 for i in candidates:
                     if fail[i] or ignored[i] or not in_collision(moved, obj(i, j)):
                         continue
-                    a = angle_at(n, i, j)
+                    a = angle(n, i, j)
                     behind = bool(a > BEHIND) if not np.isnan(a) else False
                     if bool(a < AHEAD) or (lateral and not behind):
                         fail[i] = True
