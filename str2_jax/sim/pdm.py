@@ -122,15 +122,16 @@ def forecast(boxes: Boxes, steps: int) -> Forecast:
 
 
 def proposal_paths(scene: Scene, ego: dynamics.EgoState):
-    """The route centreline from just behind the ego and its lateral offsets: paths [3, W, 3]
-    (x, y, heading), arc lengths [3, W], valid [W], the lane under each point [W]."""
-    c, cs, cv = scene.centreline, scene.centreline_s, scene.centreline_valid
+    """PDM-Closed's centreline (`pdm_route`: its Dijkstra path at the first iteration) from just
+    behind the ego and its lateral offsets: paths [3, W, 3] (x, y, heading), arc lengths [3, W],
+    valid [W], the lane under each point [W]."""
+    c, cs, cv = scene.pdm_centreline, scene.pdm_centreline_s, scene.pdm_centreline_valid
     s_ego, _ = geometry.project_on_path(jnp.stack([ego.x, ego.y]), c[:, :2], cs, cv)
     C = c.shape[0]
     W = min(WINDOW, C)
     start = jnp.clip(jnp.searchsorted(cs, s_ego) - 8, 0, C - W)
     win = lambda a: jax.lax.dynamic_slice_in_dim(a, start, W)  # noqa: E731
-    centre, valid, lane = win(c), win(cv), win(scene.centreline_lane)
+    centre, valid, lane = win(c), win(cv), win(scene.pdm_centreline_lane)
     offsets = jnp.asarray(LATERAL_OFFSETS, c.dtype)
     normal = jnp.stack([-jnp.sin(centre[:, 2]), jnp.cos(centre[:, 2])], -1)
     xy = centre[None, :, :2] + offsets[:, None, None] * normal[None]

@@ -253,6 +253,8 @@ class World:
         self.centreline = Path(scene.centreline[:C, :2], scene.centreline_s[:C])
         self.centreline_lane = np.asarray(scene.centreline_lane[:C])
         self.centreline_speed = f(scene.centreline_speed[:C])
+        C = int(scene.pdm_centreline_valid.sum())  # PDM-Closed's (`pdm_route`, built on the host)
+        self.pdm_centreline = Path(scene.pdm_centreline[:C, :2], scene.pdm_centreline_s[:C])
         # the IDM agents' lanes: baseline states, curvature, stop-line polygons
         self.lane_states = [
             np.asarray(scene.lane_points[i, : int(scene.lane_npoints[i])], np.float64)
@@ -957,18 +959,18 @@ def pdm_forecast(
 
 
 def pdm_paths(w: World, ego: Ego):
-    """The proposal paths: the route centreline's window of PDM_WINDOW points from 8 points behind
-    the ego's rear axle, and its +-1 m offsets along the centreline's normals. (paths [HeadedPath]
-    over the window's valid points, the window's lanes [n])."""
+    """The proposal paths: PDM-Closed's centreline's window of PDM_WINDOW points from 8 points
+    behind the ego's rear axle, and its +-1 m offsets along the centreline's normals. (paths
+    [HeadedPath] over the window's valid points, the window's lanes [n])."""
     sc = w.scene
-    cs = np.asarray(sc.centreline_s, np.float64)
+    cs = np.asarray(sc.pdm_centreline_s, np.float64)
     C = len(cs)
     W = min(PDM_WINDOW, C)
-    s_ego = float(w.centreline.project(np.array([[ego.x, ego.y]]))[0][0])
+    s_ego = float(w.pdm_centreline.project(np.array([[ego.x, ego.y]]))[0][0])
     start = min(max(int(np.searchsorted(cs, s_ego, side="left")) - PDM_BEHIND_POINTS, 0), C - W)
-    centre = np.asarray(sc.centreline, np.float64)[start : start + W]
-    valid = np.asarray(sc.centreline_valid, bool)[start : start + W]
-    lane = np.asarray(sc.centreline_lane)[start : start + W]
+    centre = np.asarray(sc.pdm_centreline, np.float64)[start : start + W]
+    valid = np.asarray(sc.pdm_centreline_valid, bool)[start : start + W]
+    lane = np.asarray(sc.pdm_centreline_lane)[start : start + W]
     n = int(valid.sum())  # a prefix of the window
     centre, lane = centre[:n], lane[:n]
     paths = []

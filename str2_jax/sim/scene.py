@@ -12,7 +12,7 @@ program:
 - per lane: speed limit (NaN = unknown), roadblock, successors, on-route, light state per step;
 - the roadblocks of the lanes as polygon edges [K] owned by a roadblock (what nuPlan's progress along
   the expert route tests containment in);
-- the route's centreline [C] (the path the centreline planners follow, `route.py`) and every
+- the route's centreline [C] (the path the centreline planners follow), PDM-Closed's (`pdm_route`), every
   lane's baseline as states [L, P] with its curvature at the start and the stop lines of a controlled
   connector, and every vehicle's snapped start lane and arc length (what `agents.py` builds nuPlan's
   IDM agents from).
@@ -35,6 +35,7 @@ from str2_jax.data.scenario import (
     MapType,
     Scenario,
 )
+from str2_jax.sim import pdm_route
 
 SIM_STEPS = 150  # 15 s at 10 Hz after the 2 s of history (nuPlan's closed-loop horizon)
 START = HISTORY_STEPS  # the first simulated step: 2 s of log history come before it
@@ -138,6 +139,10 @@ class Scene(NamedTuple):
     centreline_speed: np.ndarray  # [C] m/s, the speed limit along it (NaN unknown)
     centreline_lane: np.ndarray  # [C] int32, the lane under each point
     centreline_valid: np.ndarray  # [C] bool
+    pdm_centreline: np.ndarray  # [C, 3] PDM-Closed's centreline (`pdm_route`), as the route's
+    pdm_centreline_s: np.ndarray  # [C] m
+    pdm_centreline_lane: np.ndarray  # [C] int32
+    pdm_centreline_valid: np.ndarray  # [C] bool
     lane_points: np.ndarray  # [L, P, 3] baseline states (x, y, heading), padded with the last
     lane_npoints: np.ndarray  # [L] int32 states (>= 2 for a valid lane)
     lane_curvature: np.ndarray  # [L] 1/m, |curvature| at its start (IDM agents go straightest)
@@ -239,7 +244,17 @@ def _lane_curvature_at_start(points: np.ndarray) -> float:
     return abs(2.0 * cross / (a * b * c))
 
 
-def _lane_states(base: np.ndarray) -> np.ndarray:
+def box_polygon(x: float, y: float, yaw: float, length: float, width: float):
+    """The shapely polygon of a box centred at (x, y) m with heading yaw rad and size length x width m."""
+    import shapely
+
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    u, v = np.array([c, s_]) * length / 2, np.array([-s_, c]) * width / 2
+    p = np.array([x, y])
+    return shapely.Polygon([p + u + v, p - u + v, p - u - v, p + u - v])
+
+
+def lane_states(base: np.ndarray) -> np.ndarray:
     """A baseline's states [n, 3] (x, y, heading): repeated points dropped, headings by
     `_polyline_pose` (the devkit's discrete path)."""
     base = np.asarray(base, np.float64)
@@ -326,7 +341,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
     states = []
     for i, e in enumerate(lanes):
         base = m.element(int(e)).astype(np.float64)
-        states.append(_lane_states(base))
+        states.append(lane_states(base))
         step = np.linalg.norm(np.diff(base, axis=0), axis=-1)
         seg_a.append(base[:-1])
         seg_b.append(base[1:])
@@ -380,19 +395,18 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         if int(e) in lane_of:
             lane_light[:, lane_of[int(e)]] = scenario.traffic_lights.states[:, k]
 
-    # the route centreline (the centreline planners follow it), 1 m apart
-    chain = [m.element(int(e)).astype(np.float64) for e in scenario.route.lanes]
-    owner = np.concatenate(
-        [np.full(len(c), lane_of[int(e)]) for c, e in zip(chain, scenario.route.lanes, strict=True)]
-    )
-    pts = np.concatenate(chain)
-    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=-1) > 1e-6]
-    pts, owner = pts[keep], owner[keep]
-    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
-    s = np.arange(0.0, cum[-1] + 1e-9, 1.0)
-    centre = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1)
-    centre_owner = owner[np.clip(np.searchsorted(cum, s, side="right"), 1, len(owner) - 1)]
+    # the route centreline (the centreline planners follow it) and PDM-Closed's (its Dijkstra path
+    # from the lane of the ego at START), 1 m apart
+    centre, s, centre_owner = _centreline(m, scenario.route.lanes, lane_of)
     centre_speed = m.speed_limit[lanes[centre_owner]].astype(np.float64)
+    route_polygons = {e: polygons[lane_of[e]] for e in map(int, lanes) if on_route[lane_of[e]]}
+    pdm_lanes = pdm_route.centreline_lanes(
+        scenario,
+        route_polygons,
+        np.array([a.x[a.ego, START], a.y[a.ego, START]]),
+        float(a.yaw[a.ego, START]),
+    )
+    pdm_centre, pdm_s, pdm_owner = _centreline(m, pdm_lanes, lane_of)
 
     # the other agents' log and IDM paths
     others = np.array([k for k in range(a.num) if k != a.ego], np.int64)
@@ -405,7 +419,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         "lane_segments": len(seg_a),
         "lane_edges": len(edge_a),
         "drivable_edges": len(drive_a),
-        "centreline_points": len(centre),
+        "centreline_points": max(len(centre), len(pdm_centre)),
         "lane_points": max(len(st) for st in states),
         "intersection_edges": len(inter_a),
         "roadblock_edges": len(block_a),
@@ -452,21 +466,17 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         for k, q in enumerate(quads):
             lane_stop[i, k], lane_stop_valid[i, k] = q, True
 
-    def box(x, y, yaw, length, width):
-        c, s_ = np.cos(yaw), np.sin(yaw)
-        u, v = np.array([c, s_]) * length / 2, np.array([-s_, c]) * width / 2
-        p = np.array([x, y])
-        return shapely.Polygon([p + u + v, p - u + v, p - u - v, p + u - v])
-
     # nuPlan builds IDM agents in log order and drops a vehicle whose box, snapped to its lane,
     # overlaps the ego, an open-loop object or a vehicle accepted before it
     occupied = [
-        box(a.x[e, START], a.y[e, START], a.yaw[e, START], a.length[e, START], a.width[e, START])
+        box_polygon(
+            a.x[e, START], a.y[e, START], a.yaw[e, START], a.length[e, START], a.width[e, START]
+        )
     ]
     for k in others:
         if a.valid[k, START] and a.types[k] in OPEN_LOOP:
             occupied.append(
-                box(
+                box_polygon(
                     a.x[k, START],
                     a.y[k, START],
                     a.yaw[k, START],
@@ -485,7 +495,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
             continue
         lane = lane_of[start[0]]
         pose = state_on(states[lane], start[1])
-        snapped = box(pose[0], pose[1], pose[2], a.length[k, START], a.width[k, START])
+        snapped = box_polygon(pose[0], pose[1], pose[2], a.length[k, START], a.width[k, START])
         if any(snapped.intersects(o) for o in occupied):
             continue
         occupied.append(snapped)
@@ -551,6 +561,10 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         centreline_speed=_pad(centre_speed, bucket.centreline_points, np.nan),
         centreline_lane=_pad(centre_owner.astype(np.int32), bucket.centreline_points, -1),
         centreline_valid=_pad(np.ones(len(centre), bool), bucket.centreline_points, False),
+        pdm_centreline=_pad(_polyline_pose(pdm_centre), bucket.centreline_points, 0.0),
+        pdm_centreline_s=_pad(pdm_s, bucket.centreline_points, pdm_s[-1]),
+        pdm_centreline_lane=_pad(pdm_owner.astype(np.int32), bucket.centreline_points, -1),
+        pdm_centreline_valid=_pad(np.ones(len(pdm_centre), bool), bucket.centreline_points, False),
         lane_points=lane_points,
         lane_npoints=lane_npoints,
         lane_curvature=lane_curvature,
@@ -560,6 +574,22 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         agent_lane_s=agent_lane_s,
     )
     return scene, bucket
+
+
+def _centreline(m, chain_lanes, lane_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The baselines of lanes `chain_lanes` (map elements, in order) joined and resampled 1 m apart:
+    points [C, 2] m, arc lengths [C] m and the lane (scene index) under each point [C]."""
+    chain = [m.element(int(e)).astype(np.float64) for e in chain_lanes]
+    owner = np.concatenate(
+        [np.full(len(c), lane_of[int(e)]) for c, e in zip(chain, chain_lanes, strict=True)]
+    )
+    pts = np.concatenate(chain)
+    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=-1) > 1e-6]
+    pts, owner = pts[keep], owner[keep]
+    cum = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=-1))]
+    s = np.arange(0.0, cum[-1] + 1e-9, 1.0)
+    centre = np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1)
+    return centre, s, owner[np.clip(np.searchsorted(cum, s, side="right"), 1, len(owner) - 1)]
 
 
 def _metric_speed_limits(scenario: Scenario, lanes: np.ndarray, lane_of: dict) -> np.ndarray:

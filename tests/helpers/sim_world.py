@@ -232,7 +232,8 @@ def straight_lanes(
     """Straight lanes along +x, each a dict: name; x (x0, x1) of its baseline at y (default 0);
     y_range (lo, hi) of its polygon (default y -+ HALF); connector (default False); limit (m/s,
     default 20, NaN unknown); successors (names); block (x0, x1) of its own roadblock's rectangle
-    over y_range (default x); route (default True: on the route, in the order given). The drivable
+    over y_range (default x); block_with (the name of a lane whose roadblock it joins); route
+    (default True: on the route, in the order given). The drivable
     area covers every polygon; `intersections`, `carparks`: rings [n, 2]; the ego's log is ego_x
     [T] (and ego_y) at 10 m/s along +x."""
     T = len(ego_x) if steps is None else steps
@@ -254,11 +255,19 @@ def straight_lanes(
         limits[i], left[i], right[i] = spec.get("limit", 20.0), i + 1, i + 2
         succ[i] = [index[s] for s in spec.get("successors", [])]
         bx0, bx1 = spec.get("block", (x0, x1))
-        ring = np.array([[bx0, lo], [bx1, lo], [bx1, hi], [bx0, hi]])
-        blocks.append((MapType.ROADBLOCK_CONNECTOR if connector else MapType.ROADBLOCK, ring))
-    for k, (kind, ring) in enumerate(blocks):
-        parent[3 * k] = len(elements)
-        elements.append((kind, f"block-{k}", ring))
+        kind = MapType.ROADBLOCK_CONNECTOR if connector else MapType.ROADBLOCK
+        blocks.append((spec.get("block_with", spec["name"]), kind, (bx0, lo, bx1, hi)))
+    block_element = {}
+    for name, kind, _ in blocks:  # a block's rectangle covers all its lanes'
+        if name not in block_element:
+            rects = np.array([r for n, _, r in blocks if n == name])
+            x0, y0 = rects[:, :2].min(0)
+            x1, y1 = rects[:, 2:].max(0)
+            block_element[name] = len(elements)
+            ring = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+            elements.append((kind, f"block-{name}", ring))
+    for k, (name, _, _) in enumerate(blocks):
+        parent[3 * k] = block_element[name]
     xs = [x for spec in lanes for x in (*spec["x"], *spec.get("block", spec["x"]))]
     ys = [
         v
@@ -288,7 +297,7 @@ def straight_lanes(
         map=m,
         route=Route(
             lanes=np.array(on_route, np.int32),
-            roadblocks=np.array([parent[e] for e in on_route], np.int32),
+            roadblocks=np.array(list(dict.fromkeys(parent[e] for e in on_route)), np.int32),
         ),
         traffic_lights=TrafficLights(lanes=np.zeros(0, np.int32), states=np.zeros((T, 0), np.int8)),
         metadata=Metadata("test", "lanes", "lanes", "", "<test lanes>", (0.0, 0.0)),
