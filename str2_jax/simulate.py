@@ -34,6 +34,10 @@ BASELINES = ("log_replay", "idm")
 LEARNED = ("str2", "str2_raw")  # planners around a trained model (--config, --checkpoint)
 
 
+#: the planners built from `sim/pdm.py`'s pieces, whose reports carry its VERSION
+PDM_PLANNERS = ("pdm_closed", "str2")
+
+
 def _scenes(cache_dir: str, split: str, limit: int | None):
     """(scenario ids, scenes, buckets, scenarios, raster plans) of a cache split, in record order."""
     from str2_jax.data.cache_source import SPLITS, ScenarioCache
@@ -289,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
             scenes, buckets, a.planner, reactive, a.batch, sequential, videos, a.steps
         )
     from str2_jax.sim.metrics import VERSION as METRICS_VERSION
+    from str2_jax.sim.pdm import VERSION as PDM_VERSION
 
     steps = int(table["num_samples"].sum())
     report = {
@@ -316,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         **extra,
         "deviations": DEVIATIONS,
         "metrics_version": METRICS_VERSION,
+        **({"planner_version": PDM_VERSION} if a.planner in PDM_PLANNERS else {}),
     }
     lines = [f"{a.planner:>18s}  {mode} {report['cls']:.4f}"]
     if not a.no_baselines:

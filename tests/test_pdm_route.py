@@ -7,7 +7,7 @@ import numpy as np
 import shapely
 
 from str2_jax.sim import pdm_route
-from str2_jax.sim.scene import START, scene_arrays
+from str2_jax.sim.scene import scene_arrays
 from tests.helpers.sim_world import straight_lanes
 
 

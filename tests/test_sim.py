@@ -718,6 +718,35 @@ def test_a_scenario_alone_equals_it_inside_a_padded_batch_without_recompiling():
     assert run._cache_size() == 1
 
 
+def test_the_world_remembers_the_road_users_the_ego_touched_and_pdm_stops_seeing_them():
+    """PDMObservation's collided tracks: a vehicle passing through the ego's box at START (1 m/s
+    faster, its rear 0.6 m inside the ego's front) is in `touched` from the next step on, and stays
+    there after it has left; a vehicle 30 m ahead never is. PDM's observation leaves the touched
+    one out (its forecast slot invalid) and keeps the other."""
+    t = np.arange(201) * 0.1
+    through = dict(x=19.0 + 9.0 * (t - 2.0), vx=9.0, type=AgentType.VEHICLE)
+    ahead = dict(x=46.0 + 8.0 * (t - 2.0), vx=8.0, type=AgentType.VEHICLE)
+    scene = to_device(scene_arrays(road(ego_speed=8.0, others=[through, ahead]))[0])
+
+    @jax.jit
+    def advance(state):
+        plan = planners.log_replay(scene, world.view(scene, state, False))
+        return world.step(scene, state, plan, False)
+
+    state = world.initial_state(scene)
+    assert not np.asarray(state.touched).any()
+    seen = []
+    for _ in range(30):  # 3 s: `through` is 9 m past the ego's box after it
+        state = advance(state)
+        seen.append(np.asarray(state.touched[:2]))
+    np.testing.assert_array_equal(np.array(seen), np.broadcast_to([True, False], (30, 2)))
+    view = world.view(scene, state, False)
+    assert np.asarray(view.agents.valid[:2]).all()  # both still observed by the world
+    fc = pdm.observation(scene, view)
+    kept = np.asarray(fc.xy[0][np.asarray(fc.valid)])
+    assert len(kept) == 1 and abs(kept[0, 0] - (46.0 + 8.0 * 3.0)) < 1e-3
+
+
 def test_pdm_closed_plans_and_scores_on_a_free_road():
     scenario = road(ego_speed=8.0)
     _scene, out = run(scenario, planners.PLANNERS["pdm_closed"], reactive=False, steps=20)

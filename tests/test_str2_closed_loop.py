@@ -57,7 +57,7 @@ def _view(scenario: Scenario, t: int | None = None):
     """(scene on the device, the View at START with the logged ego and road users)."""
     scene = to_device(scene_arrays(scenario)[0])
     state = world.initial_state(scene)
-    return scene, View(state.t, state.ego, world.observe(scene, state, False))
+    return scene, world.view(scene, state, False)
 
 
 def _straight(view: View, y: float = 0.0) -> jax.Array:

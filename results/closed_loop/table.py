@@ -1,5 +1,6 @@
 """The README's closed-loop table from the reports in this folder (missing runs print as -; a score
-from an older version of the metrics, `sim/metrics.py`'s VERSION, with a dagger).
+from an older version of the metrics, `sim/metrics.py`'s VERSION, with a dagger; one of PDM-Closed
+or STR2 planned with an older `sim/pdm.py`, its VERSION, with a double dagger).
 
 .venv/bin/python results/closed_loop/table.py
 """
@@ -9,7 +10,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from str2_jax.sim import pdm
 from str2_jax.sim.metrics import VERSION
+from str2_jax.simulate import PDM_PLANNERS
 
 HERE = Path(__file__).parent
 ROWS = [
@@ -25,21 +28,23 @@ ROWS = [
 PLANNERS = ("log_replay", "constant_velocity", "idm", "pdm_closed", "str2_raw", "str2")
 
 
-def cls(name: str, agents: str, planner: str) -> tuple[float, bool] | None:
-    """The planner's CLS on a row and whether the metrics were today's: its own report first, else
-    a baseline in another planner's report (today's metrics first)."""
+def cls(name: str, agents: str, planner: str) -> tuple[float, str] | None:
+    """The planner's CLS on a row and its marks (empty if made with today's metrics and planner): its
+    own report first, else a baseline in another planner's report (today's first)."""
     found = []
     for path in sorted(HERE.glob(f"{name}-{agents}-*.json")):
         report = json.loads(path.read_text())
-        current = report.get("metrics_version", 1) == VERSION
+        marks = "" if report.get("metrics_version", 1) == VERSION else "†"
         if report["planner"] == planner:
-            found.append((not current, 0, report["cls"]))
+            if planner in PDM_PLANNERS and report.get("planner_version", 1) < pdm.VERSION:
+                marks += "‡"
+            found.append((len(marks), 0, report["cls"], marks))
         elif planner in report["baselines"]:
-            found.append((not current, 1, report["baselines"][planner]["cls"]))
+            found.append((len(marks), 1, report["baselines"][planner]["cls"], marks))
     if not found:
         return None
-    stale, _, value = min(found)
-    return value, not stale
+    _, _, value, marks = min(found)
+    return value, marks
 
 
 def main() -> None:
@@ -47,7 +52,7 @@ def main() -> None:
     print("| --- | --- |" + " ---: |" * len(PLANNERS))
     for label, name, agents, score in ROWS:
         cells = [cls(name, agents, p) for p in PLANNERS]
-        text = ["-" if c is None else f"{c[0]:.3f}" + ("" if c[1] else " †") for c in cells]
+        text = ["-" if c is None else f"{c[0]:.3f}" + (f" {c[1]}" if c[1] else "") for c in cells]
         print(f"| {label} | {score} | " + " | ".join(text) + " |")
 
 

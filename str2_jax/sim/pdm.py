@@ -1,4 +1,4 @@
-"""PDM-Closed (tuplan_garage, Dauner et al. 2023): proposals around the route centreline, each
+"""PDM-Closed (tuplan_garage, Dauner et al. 2023): proposals around its centreline, each
 simulated with the LQR and bicycle and scored, and the best one's path as the plan.
 
 The pieces are separate functions because STR2's closed-loop planner reuses them:
@@ -9,11 +9,14 @@ proposal as the garage's BatchLQRTracker), `score_proposals` (the PDM scorer) an
 Defaults from `pdm_closed_planner.yaml`: 3 paths (0, -1, +1 m) x 5 speeds (0.2 .. 1.0 of the
 current lane's limit, 15 m/s unknown) = 15 proposals of 4 s; IDM with a 1.5 m/s^2, b 3 m/s^2,
 exponent 10; scorer weights progress 5, TTC 5, comfort 2; emergency brake when the best proposal
-collides at fault within 2 s at an ego speed of at most 5 m/s. Where this port differs from the
+collides at fault within 2 s at an ego speed of at most 5 m/s. The centreline is the garage's
+(`pdm_route`: its Dijkstra path from the starting lane, found at the first iteration), and the
+road users whose box met the ego's footprint at an earlier step are left out of the observation
+(`observation`), as the garage's memory of collided tracks. Where this port differs from the
 garage (the README lists each): the leader is the nearest forecast box centred within half widths
-of the path (the garage: polygon distance to boxes touching a square-capped corridor), its first
-0.1 s step and the lead fields shared between proposals are not reproduced, and collided tracks
-are not remembered across planning steps. The drivable area is the garage's map: the lanes of the
+of the path (the garage: polygon distance to boxes touching a square-capped corridor), the lead
+fields shared between the proposals of a path are not reproduced, nor the route correction of
+the first iteration or the memory of red lights the ego is within. The drivable area is the garage's map: the lanes of the
 roadblocks meeting nuPlan's 100 m proximity square around the ego, and its car parks. TTC is
 the garage's loop (steps, then offsets; a road user's first encounter decides, judged from its
 projected position, with the intersection rule). Comfort's lateral acceleration is 0 as in the
@@ -33,6 +36,10 @@ from str2_jax.sim import dynamics, geometry, idm
 from str2_jax.sim.scene import NO_LIGHT, Scene
 from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View
 
+#: what a PDM-Closed or STR2 report was planned with: 1, the Scenario's route lanes and no memory of
+#: touched road users (to 2026-12-24 afternoon); 2, the garage's Dijkstra centreline (`pdm_route`)
+#: and its memory of collided tracks (2026-12-24 evening)
+VERSION = 2
 LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # m, positive to the left; proposal = lateral * 5 + speed
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 FALLBACK_SPEED = 15.0  # m/s, a lane without a limit
@@ -119,6 +126,14 @@ def forecast(boxes: Boxes, steps: int) -> Forecast:
     t = DT * jnp.arange(steps + 1)
     xy = boxes.xy[None] + t[:, None, None] * step[None]
     return Forecast(xy, boxes.yaw, speed, boxes.length, boxes.width, boxes.valid, boxes.static)
+
+
+def observation(scene: Scene, view: View) -> Forecast:
+    """What PDM-Closed plans against (`PDMObservation.update`): the forecasts of the nearest road
+    users (`nearest`) but those whose box met the ego's footprint at an earlier step, which the
+    garage's observation leaves out from then on (`view.touched`)."""
+    seen = view.agents._replace(valid=view.agents.valid & ~view.touched)
+    return forecast(nearest(seen, view.ego.centre()[:2], scene.agent_type), PLAN_STEPS)
 
 
 def proposal_paths(scene: Scene, ego: dynamics.EgoState):
@@ -531,7 +546,7 @@ def pdm_closed(scene: Scene, view: View) -> Trajectory:
     ego = view.ego
     paths, path_s, valid, lane = proposal_paths(scene, ego)
     light = jnp.broadcast_to(red_lights(scene, view.t, lane), path_s.shape)
-    fc = forecast(nearest(view.agents, ego.centre()[:2], scene.agent_type), PLAN_STEPS)
+    fc = observation(scene, view)
     rear = jnp.stack([ego.x, ego.y])
     s_rear, _ = geometry.project_on_path(rear, paths[0, :, :2], path_s[0], valid)
     limit = lane_limit_at(scene, path_s[0], lane, s_rear)

@@ -1381,18 +1381,26 @@ def rollout(
     ego, ag, t = initial_ego(w), init_agents(w), START
     history = History(scenario, START + w.S + 1) if planner.startswith("str2") else None
     rows = []
+    touched = np.zeros(w.A, bool)  # PDMObservation's collided tracks
     for i in range(w.S):
         boxes = observe(w, t, ag, reactive)
         rows.append((ego, boxes))
         if i == w.S - 1:
             break
+        seen = boxes._replace(valid=boxes.valid & ~touched)  # what PDM's observation keeps
         if history is not None:
             history.record(t, ego.centre(), ego.velocity, boxes)
             sample = history.sample(t)
             prediction = np.asarray(predict({k: v[None] for k, v in sample.items()}))[0]
-            poses = plan_str2(w, t, ego, boxes, prediction, i, planner == "str2")
+            poses = plan_str2(w, t, ego, seen, prediction, i, planner == "str2")
+        elif planner == "pdm_closed":
+            poses = plan(w, planner, t, ego, seen)
         else:
             poses = plan(w, planner, t, ego, boxes)
+        footprint = box(*ego.centre(), EGO_LENGTH, EGO_WIDTH)
+        for j in np.flatnonzero(boxes.valid):
+            b = box(*boxes.xy[j], boxes.yaw[j], boxes.length[j], boxes.width[j])
+            touched[j] |= footprint.intersects(b)
         accel, rate = track(ego, poses)
         new_ego = propagate(ego, accel, rate)
         if reactive:

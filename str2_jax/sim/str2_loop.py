@@ -70,9 +70,7 @@ class StepTimes:
 
 @functools.partial(jax.jit, static_argnames=("reactive",))
 def _observe(scenes: Scene, state: world.SimState, reactive: bool) -> world.View:
-    return jax.vmap(lambda sc, st: world.View(st.t, st.ego, world.observe(sc, st, reactive)))(
-        scenes, state
-    )
+    return jax.vmap(lambda sc, st: world.view(sc, st, reactive))(scenes, state)
 
 
 @functools.partial(jax.jit, static_argnames=("use_candidates",))

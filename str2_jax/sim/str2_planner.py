@@ -4,7 +4,8 @@ tuplan_garage/planning/simulation/planner/pdm_planner/pdm_str_closed_planner.py 
 `str_closed_planner.yaml`). Pure and jittable per scene; the model runs outside (`sim.str2_loop`).
 
 The candidates, in order (the selection's tie order):
-- 0-4: the route centreline at IDM speeds 0.2 .. 1.0 of the current lane's limit (15 m/s unknown);
+- 0-4: PDM-Closed's centreline (`pdm_route`) at IDM speeds 0.2 .. 1.0 of the current lane's limit
+  (15 m/s unknown);
 - 5-19: the model's path (its 81 rear-axle poses, now first), then that path shifted by -1 m and
   +1 m along each pose's left normal, each at the same 5 IDM speeds;
 - 20: the model's trajectory itself.
@@ -132,7 +133,7 @@ def str2_plan(
         )
         return Trajectory(poses, n), choice
     ego = view.ego
-    fc = pdm.forecast(pdm.nearest(view.agents, ego.centre()[:2], scene.agent_type), PLAN_STEPS)
+    fc = pdm.observation(scene, view)
     every, centreline, limit = candidates(scene, view, poses, fc)
     states = pdm.simulate_proposals(ego, every[:, : pdm.PROPOSAL_STEPS + 1])
     scores = pdm.score_proposals(scene, states, fc, centreline, STR2_RULES, limit)

@@ -55,6 +55,9 @@ class View(NamedTuple):
     t: jax.Array  # [] int32, the log step
     ego: dynamics.EgoState
     agents: Boxes
+    #: [A] bool, the road users whose box met the ego's footprint at an earlier step: what
+    #: PDM-Closed's observation remembers and stops seeing (`PDMObservation.collided_track_ids`)
+    touched: jax.Array
 
 
 Planner = Callable[[Scene, View], Trajectory]
@@ -64,6 +67,7 @@ class SimState(NamedTuple):
     t: jax.Array  # [] int32, the log step of this sample
     ego: dynamics.EgoState
     agents: agents.AgentsState  # reactive mode only (inactive in log replay)
+    touched: jax.Array  # [A] bool, View.touched
 
 
 class Sample(NamedTuple):
@@ -125,7 +129,28 @@ def initial_state(scene: Scene) -> SimState:
     speed = lambda k: scene.ego_vel[k] @ heading  # noqa: E731
     accel = (speed(t + 1) - speed(t - 1)) / (2 * DT)
     ego = dynamics.ego_from_centre(scene.ego_xy[t], yaw, speed(t), accel)
-    return SimState(t=t, ego=ego, agents=agents.init_agents(scene))
+    touched = jnp.zeros(scene.agent_type.shape, bool)
+    return SimState(t=t, ego=ego, agents=agents.init_agents(scene), touched=touched)
+
+
+def view(scene: Scene, state: SimState, reactive: bool) -> View:
+    """What the planner gets at the state's step."""
+    return View(state.t, state.ego, observe(scene, state, reactive), state.touched)
+
+
+def touching(ego: dynamics.EgoState, boxes: Boxes) -> jax.Array:
+    """[A] bool: the road users whose box meets the ego's footprint (shapely's `intersects`)."""
+    return geometry.boxes_overlap(_ego_box(ego), _box_corners(boxes)) & boxes.valid
+
+
+def _ego_box(ego: dynamics.EgoState) -> jax.Array:
+    c = ego.centre()
+    size = jnp.asarray([dynamics.EGO_LENGTH, dynamics.EGO_WIDTH], c.dtype)
+    return geometry.box_corners(c[:2], c[2], size[0], size[1])
+
+
+def _box_corners(boxes: Boxes) -> jax.Array:
+    return geometry.box_corners(boxes.xy, boxes.yaw, boxes.length, boxes.width)
 
 
 def _obstacles(boxes: Boxes) -> idm.Obstacles:
@@ -139,19 +164,17 @@ def step(
     """One tick: the ego tracks the plan (LQR + bicycle), the IDM agents react to the ego as it was,
     the step advances."""
     ego = dynamics.track_and_propagate(state.ego, plan.poses, plan.num_valid)
+    touched = state.touched | touching(state.ego, observe(scene, state, reactive))
     moved = state.agents
     if reactive:
         nxt = jnp.minimum(state.t + 1, scene.agent_xy.shape[1] - 1)
         logged = log_boxes(scene, nxt)
-        c = state.ego.centre()
-        size = jnp.asarray([dynamics.EGO_LENGTH, dynamics.EGO_WIDTH], c.dtype)
-        ego_box = geometry.box_corners(c[:2], c[2], size[0], size[1])
-        open_loop = geometry.box_corners(logged.xy, logged.yaw, logged.length, logged.width)
+        open_loop = _box_corners(logged)
         moved = agents.agents_step(
             scene,
             moved,
             state.t,
-            ego_box,
+            _ego_box(state.ego),
             state.ego.velocity,
             state.ego.heading,
             open_loop,
@@ -159,7 +182,7 @@ def step(
             DT,
             sequential,
         )
-    return SimState(t=state.t + 1, ego=ego, agents=moved)
+    return SimState(t=state.t + 1, ego=ego, agents=moved, touched=touched)
 
 
 def rollout(
@@ -173,9 +196,9 @@ def rollout(
     `scene.horizon - 1` are computed but not scored)."""
 
     def body(state: SimState, _):
-        view = View(t=state.t, ego=state.ego, agents=observe(scene, state, reactive))
-        plan = planner(scene, view)
-        record = Sample(ego=state.ego, agents=view.agents, plan=plan.poses)
+        seen = view(scene, state, reactive)
+        plan = planner(scene, seen)
+        record = Sample(ego=state.ego, agents=seen.agents, plan=plan.poses)
         return step(scene, state, plan, reactive, sequential), record
 
     _, samples = jax.lax.scan(body, initial_state(scene), None, length=steps)
