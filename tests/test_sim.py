@@ -15,7 +15,7 @@ from scipy.signal import savgol_filter
 
 from str2_jax.data.scenario import AgentType, TrafficLight
 from str2_jax.sim import agents, dynamics, geometry, metrics, pdm, planners, reference, world
-from str2_jax.sim.scene import START, scene_arrays
+from str2_jax.sim.scene import NO_LIGHT, START, scene_arrays
 from str2_jax.sim.world import PLAN_STEPS
 from tests.helpers.sim_world import (
     fork,
@@ -745,6 +745,55 @@ def test_the_world_remembers_the_road_users_the_ego_touched_and_pdm_stops_seeing
     fc = pdm.observation(scene, view)
     kept = np.asarray(fc.xy[0][np.asarray(fc.valid)])
     assert len(kept) == 1 and abs(kept[0, 0] - (46.0 + 8.0 * 3.0)) < 1e-3
+
+
+def test_quad_within_polygons_is_shapelys_within():
+    """Random boxes against random polygons, convex and not (stars), near their boundaries."""
+    rng = np.random.default_rng(3)
+    polygons, edges = [], []
+    for k in range(12):
+        n = int(rng.integers(3, 9))
+        angle = np.sort(rng.uniform(0, 2 * np.pi, n))
+        radius = rng.uniform(2.0, 6.0, n) if k % 2 else np.full(n, 5.0)
+        ring = np.stack([radius * np.cos(angle), radius * np.sin(angle)], -1)
+        polygons.append(shapely.Polygon(ring))
+        edges += [(ring[i], ring[(i + 1) % n], k) for i in range(n)]
+    a, b, owner = (np.array([e[i] for e in edges]) for i in range(3))
+    fn = jax.jit(lambda q: geometry.quad_within_polygons(q, a, b, owner, len(polygons)))
+    got, want = [], []
+    for _ in range(300):
+        c, yaw, size = rng.uniform(-3, 3, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 3.0, 2)
+        quad = reference.box_corners(*c, yaw, *size)
+        got.append(np.asarray(fn(jnp.asarray(quad))))
+        want.append([shapely.Polygon(quad).within(p) for p in polygons])
+    got, want = np.array(got), np.array(want)
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize(("ego_speed", "within"), [(10.0, True), (0.0, False)])
+def test_the_world_remembers_the_red_lanes_that_held_the_ego_and_pdm_ignores_their_lights(
+    ego_speed, within
+):
+    """The garage's observation drops a red light once the ego's footprint is within its lane
+    connector's polygon. A red connector from x 0 to 100 (after the lane from -100): at 10 m/s the
+    ego's box at START (x 17.4 .. 22.6) is within it, and from the next step PDM sees no red there;
+    standing at x 0, its box straddles the lane and the connector, and the light stays."""
+    red = np.full(201, TrafficLight.RED)
+    scene = to_device(scene_arrays(road(ego_speed=ego_speed, length=200.0, lights=red))[0])
+    state = world.initial_state(scene)
+    assert not np.asarray(state.red_within).any()
+    state = jax.jit(world.step, static_argnums=3)(
+        scene, state, planners.log_replay(scene, world.view(scene, state, False)), False
+    )
+    connector = 1  # the scene's lanes: the lane, then the connector
+    assert bool(state.red_within[connector]) == within
+    assert int(np.asarray(state.red_within).sum()) == int(within)
+    lanes = jnp.asarray([0, connector, connector])
+    seen = np.asarray(pdm.red_lights(scene, state.t, lanes, state.red_within))
+    blind = np.asarray(pdm.red_lights(scene, state.t, lanes))
+    np.testing.assert_array_equal(blind, [NO_LIGHT, TrafficLight.RED, TrafficLight.RED])
+    np.testing.assert_array_equal(seen, [NO_LIGHT] * 3 if within else blind)
 
 
 def test_pdm_closed_plans_and_scores_on_a_free_road():

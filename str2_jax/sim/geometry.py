@@ -183,6 +183,27 @@ def segment_segment_distance(a, b, c, d) -> jax.Array:
     return jnp.where(crossing, 0.0, ends)
 
 
+def quad_within_polygons(
+    quad: jax.Array, a: jax.Array, b: jax.Array, owner: jax.Array, n: int
+) -> jax.Array:
+    """Which of n polygons (edges a, b [E, 2], owner [E], -1 = padding) hold a convex quad [4, 2]
+    (shapely's `within`: its corners inside or on an edge, no edge crossing its sides, no polygon
+    vertex strictly inside it). [n] bool."""
+    corners = inside_polygons(quad, a, b, owner, n, strict=False).all(0)
+    q0, q1 = quad[:, None], jnp.roll(quad, -1, axis=0)[:, None]  # [4, 1, 2] sides
+    o1, o2 = _cross(q1 - q0, a - q0), _cross(q1 - q0, b - q0)  # [4, E]
+    o3, o4 = _cross(b - a, q0 - a), _cross(b - a, q1 - a)
+    crossing = ((o1 * o2 < 0) & (o3 * o4 < 0)).any(0)
+    side = _cross(jnp.roll(quad, -1, axis=0) - quad, a[:, None] - quad)  # [E, 4]
+    strictly_in = jnp.all(side > 0, -1) | jnp.all(side < 0, -1)
+    broken = jax.ops.segment_max(
+        ((crossing | strictly_in) & (owner >= 0)).astype(jnp.int32),
+        jnp.maximum(owner, 0),
+        num_segments=n,
+    )
+    return corners & (broken <= 0)
+
+
 def _inside_quad(p: jax.Array, quad: jax.Array) -> jax.Array:
     """Whether points p [..., 2] lie in convex quads [..., 4, 2] (either winding; edges count)."""
     c = _cross(jnp.roll(quad, -1, axis=-2) - quad, p[..., None, :] - quad)  # [..., 4]

@@ -12,7 +12,8 @@ exponent 10; scorer weights progress 5, TTC 5, comfort 2; emergency brake when t
 collides at fault within 2 s at an ego speed of at most 5 m/s. The centreline is the garage's
 (`pdm_route`: its Dijkstra path from the starting lane, found at the first iteration), and the
 road users whose box met the ego's footprint at an earlier step are left out of the observation
-(`observation`), as the garage's memory of collided tracks. Where this port differs from the
+(`observation`), as the garage's memory of collided tracks, and so are the red lights of the lanes
+that held the ego's footprint while red (`View.red_within`). Where this port differs from the
 garage (the README lists each): the leader is the nearest forecast box centred within half widths
 of the path (the garage: polygon distance to boxes touching a square-capped corridor), the lead
 fields shared between the proposals of a path are not reproduced, nor the route correction of
@@ -36,9 +37,9 @@ from str2_jax.sim import dynamics, geometry, idm
 from str2_jax.sim.scene import NO_LIGHT, Scene
 from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View
 
-#: what a PDM-Closed or STR2 report was planned with: 1, the Scenario's route lanes and no memory of
-#: touched road users (to 2026-12-24 afternoon); 2, the garage's Dijkstra centreline (`pdm_route`)
-#: and its memory of collided tracks (2026-12-24 evening)
+#: what a PDM-Closed or STR2 report was planned with: 1, the Scenario's route lanes and no memory
+#: (to 2026-12-24 afternoon); 2, the garage's Dijkstra centreline (`pdm_route`) and its memories of
+#: collided tracks and of red lights the ego was within (2026-12-24 evening)
 VERSION = 2
 LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # m, positive to the left; proposal = lateral * 5 + speed
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -486,10 +487,15 @@ def emergency_brake(ego: dynamics.EgoState) -> jax.Array:
     return dynamics.rear_axle(centre)
 
 
-def red_lights(scene: Scene, t: jax.Array, lane: jax.Array) -> jax.Array:
+def red_lights(
+    scene: Scene, t: jax.Array, lane: jax.Array, ignored: jax.Array | None = None
+) -> jax.Array:
     """The light at step t of each path point's lane [...] (-1 = none), red only (the garage stops
-    at red lights alone): TrafficLight.RED or NO_LIGHT [...]."""
+    at red lights alone), but for the lanes `ignored` [L] (`View.red_within`): TrafficLight.RED or
+    NO_LIGHT [...]."""
     lights = scene.lane_light[jnp.minimum(t, scene.lane_light.shape[0] - 1)]
+    if ignored is not None:
+        lights = jnp.where(ignored, NO_LIGHT, lights)
     light = jnp.where(lane >= 0, lights[jnp.maximum(lane, 0)], NO_LIGHT)
     return jnp.where(light == TrafficLight.RED, light, NO_LIGHT)
 
@@ -545,7 +551,7 @@ def pdm_closed(scene: Scene, view: View) -> Trajectory:
     scored; the best one's 8 s path (its IDM continued to 8 s), or the emergency brake."""
     ego = view.ego
     paths, path_s, valid, lane = proposal_paths(scene, ego)
-    light = jnp.broadcast_to(red_lights(scene, view.t, lane), path_s.shape)
+    light = jnp.broadcast_to(red_lights(scene, view.t, lane, view.red_within), path_s.shape)
     fc = observation(scene, view)
     rear = jnp.stack([ego.x, ego.y])
     s_rear, _ = geometry.project_on_path(rear, paths[0, :, :2], path_s[0], valid)

@@ -1224,20 +1224,23 @@ def pdm_emergency_brake(ego: Ego) -> np.ndarray:
     return np.array(out)
 
 
-def red_lights(w: World, t: int, lane) -> list[int]:
-    """The lights at t of the lanes under a path's points, red only (the garage stops at red alone)."""
+def red_lights(w: World, t: int, lane, ignored=frozenset()) -> list[int]:
+    """The lights at t of the lanes under a path's points, red only (the garage stops at red alone),
+    none for the lanes `ignored` (the red lights PDM's observation has dropped)."""
     row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
-    lights = [int(row[k]) if k >= 0 else NO_LIGHT for k in lane]
+    lights = [int(row[k]) if k >= 0 and k not in ignored else NO_LIGHT for k in lane]
     return [x if x == TrafficLight.RED else NO_LIGHT for x in lights]
 
 
-def plan_pdm_closed(w: World, t: int, ego: Ego, boxes: Boxes, detail: dict | None = None):
+def plan_pdm_closed(
+    w: World, t: int, ego: Ego, boxes: Boxes, detail: dict | None = None, ignored=frozenset()
+):
     """PDM-Closed (`sim.pdm.pdm_closed`): 15 IDM proposals (3 paths x 5 target speeds), each
     simulated with the tracker and bicycle for 4 s and scored; the best one's 81 poses (its IDM
     continued to 8 s; ties: the lowest proposal), or the emergency brake when it collides at fault
     within 2 s at an ego speed of at most 5 m/s. `detail`, if given, receives the scores."""
     paths, lane = pdm_paths(w, ego)
-    lights = red_lights(w, t, lane)
+    lights = red_lights(w, t, lane, ignored)
     cx, cy, _ = ego.centre()
     fc = pdm_forecast(boxes, w.types, cx, cy, PLAN_POSES - 1)
     rear = np.array([[ego.x, ego.y]])
@@ -1287,7 +1290,7 @@ def str2_model_poses(ego: Ego, prediction: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def _red_under(w: World, t: int, ego: Ego, xy: np.ndarray) -> list[int]:
+def _red_under(w: World, t: int, ego: Ego, xy: np.ndarray, ignored=frozenset()) -> list[int]:
     """RED for each point [n, 2] inside a lane whose light is red at t, else NO_LIGHT (JAX: lanes
     whose baseline passes within NEAR_LANES_RADIUS of the ego's rear axle)."""
     row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
@@ -1295,7 +1298,9 @@ def _red_under(w: World, t: int, ego: Ego, xy: np.ndarray) -> list[int]:
     red = [
         k
         for k in range(w.L)
-        if row[k] == TrafficLight.RED and w.baselines[k].distance(rear) < NEAR_LANES_RADIUS
+        if row[k] == TrafficLight.RED
+        and k not in ignored
+        and w.baselines[k].distance(rear) < NEAR_LANES_RADIUS
     ]
     hit = np.zeros(len(xy), bool)
     for k in red:
@@ -1305,7 +1310,7 @@ def _red_under(w: World, t: int, ego: Ego, xy: np.ndarray) -> list[int]:
 
 def plan_str2(
     w: World, t: int, ego: Ego, boxes: Boxes, prediction: np.ndarray, iteration: int,
-    use_candidates: bool = True, detail: dict | None = None,
+    use_candidates: bool = True, detail: dict | None = None, ignored=frozenset(),
 ) -> np.ndarray:  # fmt: skip
     """STR2's closed-loop planner (`sim.str2_planner`): the route centreline x 5 IDM speeds, the
     model's path and its -1 / +1 m offsets along each pose's normal x 5 speeds, and the model's
@@ -1318,7 +1323,7 @@ def plan_str2(
         return model
     paths, lane = pdm_paths(w, ego)
     centre = paths[0]
-    c_lights = red_lights(w, t, lane)
+    c_lights = red_lights(w, t, lane, ignored)
     cx, cy, _ = ego.centre()
     fc = pdm_forecast(boxes, w.types, cx, cy, PLAN_POSES - 1)
     rear = np.array([[ego.x, ego.y]])
@@ -1331,7 +1336,7 @@ def plan_str2(
         xy = np.array([[p[0] - off * math.sin(p[2]), p[1] + off * math.cos(p[2])] for p in model])
         arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
         path = HeadedPath(xy, arc, model[:, 2])
-        groups.append((path, _red_under(w, t, ego, xy)))
+        groups.append((path, _red_under(w, t, ego, xy, ignored)))
     poses = []
     for path, lights in groups:
         s0 = float(path.project(rear)[0][0])
@@ -1382,6 +1387,7 @@ def rollout(
     history = History(scenario, START + w.S + 1) if planner.startswith("str2") else None
     rows = []
     touched = np.zeros(w.A, bool)  # PDMObservation's collided tracks
+    red_within: set[int] = set()  # and its red lights the ego was within
     for i in range(w.S):
         boxes = observe(w, t, ag, reactive)
         rows.append((ego, boxes))
@@ -1392,12 +1398,19 @@ def rollout(
             history.record(t, ego.centre(), ego.velocity, boxes)
             sample = history.sample(t)
             prediction = np.asarray(predict({k: v[None] for k, v in sample.items()}))[0]
-            poses = plan_str2(w, t, ego, seen, prediction, i, planner == "str2")
+            poses = plan_str2(
+                w, t, ego, seen, prediction, i, planner == "str2", ignored=frozenset(red_within)
+            )
         elif planner == "pdm_closed":
-            poses = plan(w, planner, t, ego, seen)
+            poses = plan_pdm_closed(w, t, ego, seen, ignored=frozenset(red_within))
         else:
             poses = plan(w, planner, t, ego, boxes)
         footprint = box(*ego.centre(), EGO_LENGTH, EGO_WIDTH)
+        row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
+        for k in range(w.L):
+            red = row[k] == TrafficLight.RED and w.on_route[k] and w.polygons[k] is not None
+            if red and footprint.within(w.polygons[k]):
+                red_within.add(k)
         for j in np.flatnonzero(boxes.valid):
             b = box(*boxes.xy[j], boxes.yaw[j], boxes.length[j], boxes.width[j])
             touched[j] |= footprint.intersects(b)

@@ -81,10 +81,14 @@ def model_paths(poses: jax.Array):
     return paths, s, jnp.ones(poses.shape[0], bool)
 
 
-def red_lights_under(scene: Scene, t: jax.Array, points: jax.Array) -> jax.Array:
-    """TrafficLight.RED where a point [..., 2] lies in a lane whose light is red at step t, else
-    NO_LIGHT [...] (the stops of a path that follows no lane)."""
+def red_lights_under(
+    scene: Scene, t: jax.Array, points: jax.Array, ignored: jax.Array | None = None
+) -> jax.Array:
+    """TrafficLight.RED where a point [..., 2] lies in a lane whose light is red at step t (but for
+    the lanes `ignored` [L]), else NO_LIGHT [...] (the stops of a path that follows no lane)."""
     lights = scene.lane_light[jnp.minimum(t, scene.lane_light.shape[0] - 1)]
+    if ignored is not None:
+        lights = jnp.where(ignored, NO_LIGHT, lights)
     L = scene.lane_valid.shape[0]
     edge_a, edge_b, edge_lane = pdm.near_lane_edges(scene, points.reshape(-1, 2)[0])
     holding = geometry.inside_polygons(points, edge_a, edge_b, edge_lane, L, strict=False)
@@ -106,10 +110,10 @@ def candidates(scene: Scene, view: View, poses: jax.Array, fc: pdm.Forecast):
     targets = jnp.where(known, limit, pdm.FALLBACK_SPEED) * jnp.asarray(
         pdm.SPEED_FRACTIONS, poses.dtype
     )
-    c_light = pdm.red_lights(scene, view.t, c_lane)[None]
+    c_light = pdm.red_lights(scene, view.t, c_lane, view.red_within)[None]
     on_centreline = pdm.idm_proposals(*centre, c_light, ego, targets, fc)  # [5, 81, 3]
     m_paths, m_s, m_valid = model_paths(poses)
-    m_light = red_lights_under(scene, view.t, m_paths[..., :2])
+    m_light = red_lights_under(scene, view.t, m_paths[..., :2], view.red_within)
     on_model = pdm.idm_proposals(m_paths, m_s, m_valid, m_light, ego, targets, fc)  # [15, 81, 3]
     every = jnp.concatenate([on_centreline, on_model, poses[None]])
     return every, (c_paths[0], c_s[0], c_valid), jnp.where(known, limit, jnp.inf)

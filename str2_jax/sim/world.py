@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from str2_jax.data.scenario import DT, AgentType
+from str2_jax.data.scenario import DT, AgentType, TrafficLight
 from str2_jax.sim import agents, dynamics, geometry, idm
 from str2_jax.sim.scene import OPEN_LOOP, SIM_STEPS, START, Scene
 
@@ -58,6 +58,9 @@ class View(NamedTuple):
     #: [A] bool, the road users whose box met the ego's footprint at an earlier step: what
     #: PDM-Closed's observation remembers and stops seeing (`PDMObservation.collided_track_ids`)
     touched: jax.Array
+    #: [L] bool, the route lanes whose polygon held the ego's footprint while their light was red,
+    #: at an earlier step: red lights PDM-Closed's observation ignores from then on (the same list)
+    red_within: jax.Array
 
 
 Planner = Callable[[Scene, View], Trajectory]
@@ -67,7 +70,10 @@ class SimState(NamedTuple):
     t: jax.Array  # [] int32, the log step of this sample
     ego: dynamics.EgoState
     agents: agents.AgentsState  # reactive mode only (inactive in log replay)
+    # the two memories of PDM-Closed's observation, kept by the world because the planner
+    # interface is stateless (they follow from the history alone, not from the planner's insides)
     touched: jax.Array  # [A] bool, View.touched
+    red_within: jax.Array  # [L] bool, View.red_within
 
 
 class Sample(NamedTuple):
@@ -129,13 +135,30 @@ def initial_state(scene: Scene) -> SimState:
     speed = lambda k: scene.ego_vel[k] @ heading  # noqa: E731
     accel = (speed(t + 1) - speed(t - 1)) / (2 * DT)
     ego = dynamics.ego_from_centre(scene.ego_xy[t], yaw, speed(t), accel)
-    touched = jnp.zeros(scene.agent_type.shape, bool)
-    return SimState(t=t, ego=ego, agents=agents.init_agents(scene), touched=touched)
+    return SimState(
+        t=t,
+        ego=ego,
+        agents=agents.init_agents(scene),
+        touched=jnp.zeros(scene.agent_type.shape, bool),
+        red_within=jnp.zeros(scene.lane_valid.shape, bool),
+    )
 
 
 def view(scene: Scene, state: SimState, reactive: bool) -> View:
     """What the planner gets at the state's step."""
-    return View(state.t, state.ego, observe(scene, state, reactive), state.touched)
+    agents_now = observe(scene, state, reactive)
+    return View(state.t, state.ego, agents_now, state.touched, state.red_within)
+
+
+def within_red(scene: Scene, t: jax.Array, ego: dynamics.EgoState) -> jax.Array:
+    """[L] bool: the route lanes red at step t whose polygon holds the ego's footprint (shapely's
+    `within`, as the garage tests it)."""
+    L = scene.lane_valid.shape[0]
+    inside = geometry.quad_within_polygons(
+        _ego_box(ego), scene.edge_a, scene.edge_b, scene.edge_lane, L
+    )
+    light = scene.lane_light[jnp.minimum(t, scene.lane_light.shape[0] - 1)]
+    return inside & (light == TrafficLight.RED) & scene.lane_on_route & scene.lane_valid
 
 
 def touching(ego: dynamics.EgoState, boxes: Boxes) -> jax.Array:
@@ -165,6 +188,7 @@ def step(
     the step advances."""
     ego = dynamics.track_and_propagate(state.ego, plan.poses, plan.num_valid)
     touched = state.touched | touching(state.ego, observe(scene, state, reactive))
+    red_within = state.red_within | within_red(scene, state.t, state.ego)
     moved = state.agents
     if reactive:
         nxt = jnp.minimum(state.t + 1, scene.agent_xy.shape[1] - 1)
@@ -182,7 +206,7 @@ def step(
             DT,
             sequential,
         )
-    return SimState(t=state.t + 1, ego=ego, agents=moved, touched=touched)
+    return SimState(t=state.t + 1, ego=ego, agents=moved, touched=touched, red_within=red_within)
 
 
 def rollout(
