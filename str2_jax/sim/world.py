@@ -4,6 +4,10 @@ and the rollout over a whole scenario (one `lax.scan`, vmapped over a batch of s
 Time: sample i is log step START + i. A scenario of N = `scene.horizon` iterations yields N - 1
 history samples (nuPlan's history: its last iteration is never recorded), the first the logged
 state; the expert (the log) has N.
+
+The state also carries the two memories of PDM-Closed's observation (the road users the ego has
+touched, the red lanes that held it), which its planners read from the `View`: the interface
+`planner(scene, view)` is stateless, and both follow from the history alone.
 """
 
 from __future__ import annotations
