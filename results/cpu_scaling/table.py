@@ -45,12 +45,11 @@ def main(path: str = str(HERE / "results_L_N.jsonl"), law: str = "L_N") -> None:
         branch = " (branch)" if r.get("parent") else ""
         cells = [""] * 5
         if f:
-            excess = f.get("excess_loss")
             cells = [
                 str(f["drop_step"] or "-"),
                 yes(f["past_drop"]),
                 yes(f["sane"]),
-                "-" if excess is None else f"{excess / r['val_loss']:.0%}",
+                excess(f, r),
                 yes(convergence.eligible(f, "L_N")),
             ]
         print(
@@ -64,9 +63,9 @@ def data_table(runs: list[dict], flags: dict[str, dict]) -> None:
     print(
         "| point | scenarios (windows) | epochs | annealed loss per budget in samples (m²) "
         "| early-stopped loss +- SE | ADE 8 s (m) | drop step | past drop | sane | early stopped "
-        "| eligible |"
+        "| eligible | excess / L(S) |"
     )
-    print("| --- | ---: | ---: | --- | ---: | ---: | ---: | --- | --- | --- | --- |")
+    print("| --- | ---: | ---: | --- | ---: | ---: | ---: | --- | --- | --- | --- | ---: |")
     fulls = sorted((r for r in runs if not r.get("parent")), key=lambda r: r["d_samples"])
     for full in fulls:
         f = flags[full["run_id"]]
@@ -82,8 +81,14 @@ def data_table(runs: list[dict], flags: dict[str, dict]) -> None:
             f"{full['epochs']:.1f} | {losses} | {best['val_loss']:.2f} +- {best['val_loss_se']:.2f} | "
             f"{best['val_ade']:.2f} | {f['drop_step'] or '-'} | {yes(f['past_drop'])} | "
             f"{yes(f['sane'])} | {yes(f.get('early_stopped'))} | "
-            f"{yes(convergence.eligible(f, 'L_D'))} |"
+            f"{yes(convergence.eligible(f, 'L_D'))} | {excess(f, full)} |"
         )
+
+
+def excess(f: dict, full: dict) -> str:
+    """The doubling test's excess loss over L(S) (not an L(D) flag: how far S is from its limit)."""
+    e = f.get("excess_loss")
+    return "-" if e is None else f"{e / full['val_loss']:.0%}"
 
 
 if __name__ == "__main__":
