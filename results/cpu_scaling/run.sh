@@ -16,6 +16,11 @@ $PY -m str2_jax.scaling.lr_rule --results $OUT/lr_calibration.jsonl --out $OUT/l
 # (the three smallest sizes on the full input)
 for law in L_N L_D bridge; do
   case $law in L_N) dir=sweeps/cpu_scaling_n ;; L_D) dir=sweeps/cpu_scaling_d_annealed ;; *) dir=sweeps/cpu_scaling_bridge ;; esac
+  # a fresh checkout has no sweep folder: seed it with the committed lines, so that the finished
+  # points are skipped (the unfinished ones start over: their checkpoints are not committed)
+  if [ ! -f $dir/results.jsonl ] && [ -f $OUT/results_$law.jsonl ]; then
+    mkdir -p $dir && cp $OUT/results_$law.jsonl $dir/results.jsonl
+  fi
   $PY -m str2_jax.scaling.sweep --config configs/sweeps/cpu_scaling.py:$law || true
   [ -f $dir/results.jsonl ] && cp $dir/results.jsonl $OUT/results_$law.jsonl
 done
