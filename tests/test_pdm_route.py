@@ -132,3 +132,26 @@ def test_pdm_centreline_on_a_map_without_successors_is_the_route():
     scene, _ = scene_arrays(straight_lanes(lanes, 10.0 + np.arange(101.0)))
     np.testing.assert_array_equal(_points(scene, "pdm_centreline"), _points(scene, "centreline"))
     assert len(_points(scene, "centreline")) == 201
+
+
+def test_a_route_lane_without_a_listed_roadblock_stands_for_its_own_in_its_place():
+    """Lanes a -> b -> c, the route's roadblocks listing a's and c's only: b is a roadblock of its own
+    between them, and the search goes a, b, c."""
+    import dataclasses
+
+    lanes = [
+        {"name": "a", "x": (0, 100), "successors": ["b"]},
+        {"name": "b", "x": (100, 150), "successors": ["c"]},
+        {"name": "c", "x": (150, 250)},
+    ]
+    scenario = straight_lanes(lanes, 10.0 + np.arange(101.0))
+    b = int(scenario.route.lanes[1])
+    listed = scenario.route.roadblocks[[0, 2]]
+    scenario = dataclasses.replace(
+        scenario, route=dataclasses.replace(scenario.route, roadblocks=listed)
+    )
+    order, blocks = pdm_route.route_lanes(scenario)
+    assert order == [int(listed[0]), -1 - b, int(listed[1])]
+    assert blocks[-1 - b] == [b]
+    pdm = _points(scene_arrays(scenario)[0], "pdm_centreline")
+    np.testing.assert_allclose(pdm[:, 0], np.arange(251.0))

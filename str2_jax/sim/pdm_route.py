@@ -27,16 +27,20 @@ SEARCH_DEPTH = 30  # roadblocks from the starting one the search may reach (the 
 
 def route_lanes(scenario: Scenario) -> tuple[list[int], dict[int, list[int]]]:
     """The route's roadblocks in order, once each (`_load_route_dicts`), and the lanes of each (its
-    interior edges, in map order). A route lane whose roadblock is missing stands for its own."""
+    interior edges, in map order). A route lane whose roadblock is not on the route stands for its own
+    (key -1 - lane), in its place along the route's lanes."""
     m = scenario.map
-    blocks: dict[int, list[int]] = {}
-    for b in scenario.route.roadblocks:
-        blocks.setdefault(int(b), [int(e) for e in np.flatnonzero(m.parent == int(b))])
-    for e in scenario.route.lanes:
-        parent = int(m.parent[int(e)])
-        if parent < 0 or parent not in blocks:
-            blocks.setdefault(-1 - int(e), [int(e)])
-    return list(blocks), blocks
+    listed = [int(b) for b in scenario.route.roadblocks]
+    keys = []
+    for e in (int(e) for e in scenario.route.lanes):
+        parent = int(m.parent[e])
+        keys.append(parent if parent in listed else -1 - e)
+    # the garage's order is the route's roadblocks'; with a lane of its own, the lanes' order
+    order = list(dict.fromkeys(listed if min(keys, default=0) >= 0 else keys + listed))
+    blocks = {
+        b: [-1 - b] if b < 0 else [int(e) for e in np.flatnonzero(m.parent == b)] for b in order
+    }
+    return order, blocks
 
 
 def starting_lane(
