@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from str2_jax.data.geometry import polyline_length
 from str2_jax.data.scenario import Scenario
 
 SEARCH_DEPTH = 30  # roadblocks from the starting one the search may reach (the garage's default)
@@ -61,9 +62,8 @@ def starting_lane(
 
     axle = shapely.Point(*rear_axle)
     best, best_error = -1, np.inf
-    lanes = [
-        e for e in lanes if polygons.get(e) is not None
-    ]  # a lane without an area holds nothing
+    # a lane without an area holds nothing
+    lanes = [e for e in lanes if polygons.get(e) is not None]
     for e in lanes:
         if not polygons[e].intersects(axle):
             continue
@@ -158,7 +158,7 @@ def centreline_lanes(
     start = start if start >= 0 else lanes[0]  # no route lane has an area
     window = order[order.index(lane_block[start]) :][:SEARCH_DEPTH]
     m = scenario.map
-    length = {e: float(np.linalg.norm(np.diff(m.element(e), axis=0), axis=-1).sum()) for e in lanes}
+    length = {e: polyline_length(m.element(e)) for e in lanes}
     successors = {e: [int(s) for s in m.successors_of(e)] for e in lanes}
     path, _ = dijkstra(successors, start, set(lanes), lane_block, window[-1], length)
     return path

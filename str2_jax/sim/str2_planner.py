@@ -86,9 +86,7 @@ def red_lights_under(
 ) -> jax.Array:
     """TrafficLight.RED where a point [..., 2] lies in a lane whose light is red at step t (but for
     the lanes `ignored` [L]), else NO_LIGHT [...] (the stops of a path that follows no lane)."""
-    lights = scene.lane_light[jnp.minimum(t, scene.lane_light.shape[0] - 1)]
-    if ignored is not None:
-        lights = jnp.where(ignored, NO_LIGHT, lights)
+    lights = pdm.lights_at(scene, t, ignored)
     L = scene.lane_valid.shape[0]
     edge_a, edge_b, edge_lane = pdm.near_lane_edges(scene, points.reshape(-1, 2)[0])
     holding = geometry.inside_polygons(points, edge_a, edge_b, edge_lane, L, strict=False)
