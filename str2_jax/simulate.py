@@ -34,8 +34,24 @@ BASELINES = ("log_replay", "idm")
 LEARNED = ("str2", "str2_raw")  # planners around a trained model (--config, --checkpoint)
 
 
-#: the planners built from `sim/pdm.py`'s pieces, whose reports carry its VERSION
-PDM_PLANNERS = ("pdm_closed", "str2")
+def planner_version(planner: str) -> int | None:
+    """The version of a planner's code that its reports carry (`planner_version`, in the report and
+    in each baseline): `sim/planners.py`'s IDM_VERSION for `idm`, `sim/pdm.py`'s VERSION for the
+    planners built from its pieces (`pdm_closed`, `str2`); None for the others."""
+    if planner == "idm":
+        from str2_jax.sim.planners import IDM_VERSION
+
+        return IDM_VERSION
+    if planner in ("pdm_closed", "str2"):
+        from str2_jax.sim.pdm import VERSION
+
+        return VERSION
+    return None
+
+
+def _versioned(planner: str) -> dict:
+    version = planner_version(planner)
+    return {} if version is None else {"planner_version": version}
 
 
 def _scenes(cache_dir: str, split: str, limit: int | None):
@@ -293,7 +309,6 @@ def main(argv: list[str] | None = None) -> int:
             scenes, buckets, a.planner, reactive, a.batch, sequential, videos, a.steps
         )
     from str2_jax.sim.metrics import VERSION as METRICS_VERSION
-    from str2_jax.sim.pdm import VERSION as PDM_VERSION
 
     steps = int(table["num_samples"].sum())
     report = {
@@ -321,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         **extra,
         "deviations": DEVIATIONS,
         "metrics_version": METRICS_VERSION,
-        **({"planner_version": PDM_VERSION} if a.planner in PDM_PLANNERS else {}),
+        **_versioned(a.planner),
     }
     lines = [f"{a.planner:>18s}  {mode} {report['cls']:.4f}"]
     if not a.no_baselines:
@@ -331,7 +346,11 @@ def main(argv: list[str] | None = None) -> int:
             t, _, _, _ = simulate(
                 scenes, buckets, base, reactive, a.batch, sequential, None, a.steps
             )
-            report["baselines"][base] = {"cls": float(t["cls"].mean()), "metrics": _summary(t)}
+            report["baselines"][base] = {
+                "cls": float(t["cls"].mean()),
+                "metrics": _summary(t),
+                **_versioned(base),
+            }
             lines.append(f"{base:>18s}  {mode} {report['baselines'][base]['cls']:.4f}")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(report, indent=1) + "\n")

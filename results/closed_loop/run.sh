@@ -69,3 +69,11 @@ run synthw2 $W2 val idm str2 --no-baselines "${MODEL[@]}"
 run av2 cache/av2-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
 run nuscenes cache/nuscenes-fixtures all idm str2_raw --no-baselines "${MODEL[@]}"
 run synthw2 $W2 val idm str2_raw --no-baselines "${MODEL[@]}"
+# The `idm` planner along nuPlan's breadth-first path (IDM_VERSION 2, `sim/idm_route.py`; it followed
+# the route's lanes before): its own reports, in place of the older baselines
+run synthw2 $W2 val log_replay idm --no-baselines
+run av2 cache/av2-fixtures all log_replay idm --no-baselines
+run nuscenes cache/nuscenes-fixtures all log_replay idm --no-baselines
+run synthw2 $W2 val idm idm --no-baselines
+run av2 cache/av2-fixtures all idm idm --no-baselines
+run nuscenes cache/nuscenes-fixtures all idm idm --no-baselines

@@ -1,6 +1,7 @@
 """The README's closed-loop table from the reports in this folder (missing runs print as -; a score
-from an older version of the metrics, `sim/metrics.py`'s VERSION, with a dagger; one of PDM-Closed
-or STR2 planned with an older `sim/pdm.py`, its VERSION, with a double dagger).
+from an older version of the metrics, `sim/metrics.py`'s VERSION, with a dagger; one planned with an
+older version of the planner's code, `simulate.planner_version`: the `idm` planner's, PDM-Closed's and
+STR2's, with a double dagger).
 
 .venv/bin/python results/closed_loop/table.py
 """
@@ -10,9 +11,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from str2_jax.sim import pdm
 from str2_jax.sim.metrics import VERSION
-from str2_jax.simulate import PDM_PLANNERS
+from str2_jax.simulate import planner_version
 
 HERE = Path(__file__).parent
 ROWS = [
@@ -31,16 +31,17 @@ PLANNERS = ("log_replay", "constant_velocity", "idm", "pdm_closed", "str2_raw", 
 def cls(name: str, agents: str, planner: str) -> tuple[float, str] | None:
     """The planner's CLS on a row and its marks (empty if made with today's metrics and planner): its
     own report first, else a baseline in another planner's report (today's first)."""
-    found = []
+    found, today = [], planner_version(planner)
     for path in sorted(HERE.glob(f"{name}-{agents}-*.json")):
         report = json.loads(path.read_text())
+        own = report["planner"] == planner
+        run = report if own else report["baselines"].get(planner)
+        if run is None:
+            continue
         marks = "" if report.get("metrics_version", 1) == VERSION else "†"
-        if report["planner"] == planner:
-            if planner in PDM_PLANNERS and report.get("planner_version", 1) < pdm.VERSION:
-                marks += "‡"
-            found.append((len(marks), 0, report["cls"], marks))
-        elif planner in report["baselines"]:
-            found.append((len(marks), 1, report["baselines"][planner]["cls"], marks))
+        if today is not None and run.get("planner_version", 1) < today:
+            marks += "‡"
+        found.append((len(marks), 0 if own else 1, run["cls"], marks))
     if not found:
         return None
     _, _, value, marks = min(found)

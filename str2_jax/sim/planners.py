@@ -2,7 +2,7 @@
 
 - `log_replay`: the logged future (the ceiling);
 - `constant_velocity`: straight on at the current speed;
-- `idm`: the route centreline at IDM speeds (nuPlan's IDMPlanner, the floor).
+- `idm`: nuPlan's IDMPlanner (the floor): IDM speeds along its breadth-first path (`idm_route`).
 
 PDM-Closed (proposals around the centreline, scored) builds on `idm.idm_step` and `metrics`.
 """
@@ -17,6 +17,9 @@ from str2_jax.sim import dynamics, geometry, idm
 from str2_jax.sim.scene import NO_LIGHT, START, Scene
 from str2_jax.sim.world import PLAN_STEPS, Trajectory, View, _obstacles
 
+#: the `idm` planner's version, in its reports (`simulate.planner_version`). 1: along the Scenario's
+#: route lanes joined end to end; 2: along nuPlan's breadth-first path (`idm_route`)
+IDM_VERSION = 2
 IDM_PLANNER = idm.IDMParams(decel_max=3.0)  # idm_planner.yaml
 IDM_PLANNER_STEP = 0.5  # s: the devkit's IDMPlanner plans 16 samples 0.5 s apart
 IDM_PLANNER_RADIUS = 40.0  # m: obstacles it considers
@@ -48,10 +51,10 @@ def constant_velocity(scene: Scene, view: View) -> Trajectory:
 
 
 def idm_planner(scene: Scene, view: View) -> Trajectory:
-    """nuPlan's IDMPlanner: the route centreline, IDM speeds behind the nearest obstacle on it
-    (objects within 40 m, not forecast; lights not green; the centreline's end), 16 samples 0.5 s
-    apart interpolated to DT. Target speed: the first route lane's limit (10 m/s unknown) or the
-    ego's logged starting speed if higher, fixed for the scenario."""
+    """nuPlan's IDMPlanner: along its breadth-first path (`scene.centreline`, `idm_route`), IDM
+    speeds behind the nearest obstacle on it (objects within 40 m, not forecast; lights not green;
+    the path's end), 16 samples 0.5 s apart interpolated to DT. Target speed: the path's first lane's
+    limit (10 m/s unknown) or the ego's logged starting speed if higher, fixed for the scenario."""
     path, path_s, valid = scene.centreline, scene.centreline_s, scene.centreline_valid
     lights = scene.lane_light[jnp.minimum(view.t, scene.lane_light.shape[0] - 1)]
     owner = scene.centreline_lane

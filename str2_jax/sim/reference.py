@@ -8,7 +8,7 @@ plain Python loops over steps, agents and samples, and with its own geometry: sh
 crossing counts and separating axes. It imports no JAX and no JAX module of the simulator; the host
 preprocessing (`scene.scene_arrays`: nuPlan's filter of the vehicles
 whose snapped box overlaps another at START, their start lanes, the lanes' baseline states and
-curvature, the route centreline, the per-lane speed limits,
+curvature, the planners' paths (`idm_route`, `pdm_route`), the per-lane speed limits,
 successors and lights; `scene.lane_polygon`) is shared on purpose.
 
 Where the JAX code knowingly departs from the devkit, or departs from it without saying so, this
@@ -838,9 +838,9 @@ def plan_constant_velocity(ego: Ego) -> np.ndarray:
 
 
 def plan_idm(w: World, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
-    """nuPlan's IDMPlanner on the route centreline (the listed leader rule; lights not green stop
-    it; target speed fixed: the first route lane's limit or 10 m/s, or the logged start speed if
-    higher); 16 steps of 0.5 s, linearly interpolated to DT."""
+    """nuPlan's IDMPlanner along its breadth-first path (`scene.centreline`; the listed leader rule;
+    lights not green stop it; target speed fixed: the path's first lane's limit or 10 m/s, or the
+    logged start speed if higher); 16 steps of 0.5 s, linearly interpolated to DT."""
     path = w.centreline
     stops = stops_on(path, _path_lights(w, w.centreline_lane, t))
     cx, cy, _ = ego.centre()

@@ -12,7 +12,7 @@ program:
 - per lane: speed limit (NaN = unknown), roadblock, successors, on-route, light state per step;
 - the roadblocks of the lanes as polygon edges [K] owned by a roadblock (what nuPlan's progress along
   the expert route tests containment in);
-- the route's centreline [C] (the path the centreline planners follow), PDM-Closed's (`pdm_route`), every
+- the `idm` planner's path [C] (`idm_route`), PDM-Closed's centreline (`pdm_route`), every
   lane's baseline as states [L, P] with its curvature at the start and the stop lines of a controlled
   connector, and every vehicle's snapped start lane and arc length (what `agents.py` builds nuPlan's
   IDM agents from).
@@ -35,7 +35,7 @@ from str2_jax.data.scenario import (
     MapType,
     Scenario,
 )
-from str2_jax.sim import pdm_route
+from str2_jax.sim import idm_route, pdm_route
 
 SIM_STEPS = 150  # 15 s at 10 Hz after the 2 s of history (nuPlan's closed-loop horizon)
 START = HISTORY_STEPS  # the first simulated step: 2 s of log history come before it
@@ -134,12 +134,13 @@ class Scene(NamedTuple):
     park_b: np.ndarray  # [Q, 2] m
     park_ring: np.ndarray  # [Q] int32, the car park of each edge, -1 for padding
     # paths
-    centreline: np.ndarray  # [C, 3] m, m, rad: the route centreline (x, y, heading), 1 m apart
+    centreline: np.ndarray  # [C, 3] m, m, rad: the `idm` planner's path (`idm_route`; x, y,
+    # heading), 1 m apart
     centreline_s: np.ndarray  # [C] m, arc length
     centreline_speed: np.ndarray  # [C] m/s, the speed limit along it (NaN unknown)
     centreline_lane: np.ndarray  # [C] int32, the lane under each point
     centreline_valid: np.ndarray  # [C] bool
-    pdm_centreline: np.ndarray  # [C, 3] PDM-Closed's centreline (`pdm_route`), as the route's
+    pdm_centreline: np.ndarray  # [C, 3] PDM-Closed's centreline (`pdm_route`), as `centreline`
     pdm_centreline_s: np.ndarray  # [C] m
     pdm_centreline_lane: np.ndarray  # [C] int32
     pdm_centreline_valid: np.ndarray  # [C] bool
@@ -395,17 +396,15 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         if int(e) in lane_of:
             lane_light[:, lane_of[int(e)]] = scenario.traffic_lights.states[:, k]
 
-    # the route centreline (the centreline planners follow it) and PDM-Closed's (its Dijkstra path
-    # from the lane of the ego at START), 1 m apart
-    centre, s, centre_owner = _centreline(m, scenario.route.lanes, lane_of)
-    centre_speed = m.speed_limit[lanes[centre_owner]].astype(np.float64)
+    # the `idm` planner's path (nuPlan's IDMPlanner: its breadth-first path) and PDM-Closed's
+    # centreline (its Dijkstra path), both from the ego at START, 1 m apart
     route_polygons = {e: polygons[lane_of[e]] for e in map(int, lanes) if on_route[lane_of[e]]}
-    pdm_lanes = pdm_route.centreline_lanes(
-        scenario,
-        route_polygons,
-        np.array([a.x[a.ego, START], a.y[a.ego, START]]),
-        float(a.yaw[a.ego, START]),
-    )
+    ego_centre = np.array([a.x[a.ego, START], a.y[a.ego, START]])
+    ego_yaw = float(a.yaw[a.ego, START])
+    idm_lanes = idm_route.path_lanes(scenario, route_polygons, ego_centre, ego_yaw)
+    centre, s, centre_owner = _centreline(m, idm_lanes, lane_of)
+    centre_speed = m.speed_limit[lanes[centre_owner]].astype(np.float64)
+    pdm_lanes = pdm_route.centreline_lanes(scenario, route_polygons, ego_centre, ego_yaw)
     pdm_centre, pdm_s, pdm_owner = _centreline(m, pdm_lanes, lane_of)
 
     # the other agents' log and IDM paths

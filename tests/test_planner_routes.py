@@ -1,12 +1,14 @@
-"""PDM-Closed's centreline (`sim.pdm_route`): the garage's Dijkstra search and starting lane on
-hand-made lane graphs, and the scene's `pdm_centreline` where the route changes lanes."""
+"""The planners' paths on hand-made lane graphs: PDM-Closed's centreline (`sim.pdm_route`: the
+garage's Dijkstra search and starting lane) and the `idm` planner's (`sim.idm_route`: nuPlan's
+IDMPlanner breadth-first search and starting edge), and the scene's paths where the route changes
+lanes."""
 
 from __future__ import annotations
 
 import numpy as np
 import shapely
 
-from str2_jax.sim import pdm_route
+from str2_jax.sim import idm_route, pdm_route
 from str2_jax.sim.scene import scene_arrays
 from tests.helpers.sim_world import straight_lanes
 
@@ -41,6 +43,44 @@ def test_dijkstra_without_a_path_ends_at_the_cheapest_of_the_deepest_lanes():
     assert _search({0: [7]}, {0: 5.0}, {0: 0}, 9) == ([0], False)
 
 
+def _breadth_first(successors, blocks, target, depth, start=0):
+    return idm_route.breadth_first(successors, start, set(blocks), blocks, target, depth)
+
+
+def test_breadth_first_wants_the_target_roadblock_at_the_route_s_depth():
+    """3 is in the target roadblock 9, reached at depth 3 by 0 -> 2 -> 3 and at depth 4 by
+    0 -> 1 -> 2 -> 3 (the search keeps no visited set, so 2 is queued at depths 2 and 3): with the
+    target depth 4 only the longer path is found; with 3 the shorter. A successor outside the
+    candidates (5) is never entered."""
+    successors = {0: [1, 2, 5], 1: [2], 2: [3]}
+    blocks = {0: 0, 1: 1, 2: 2, 3: 9}
+    assert _breadth_first(successors, blocks, 9, 4) == ([0, 1, 2, 3], True)
+    assert _breadth_first(successors, blocks, 9, 3) == ([0, 2, 3], True)
+
+
+def test_breadth_first_without_a_path_ends_at_the_last_lane_queued():
+    """No lane reaches roadblock 9: the path ends at the lane queued last, which is neither the
+    longest path (0 -> 1 -> 3 with 3 queued before 2's successors: here 2 has none, so 3) nor
+    bounded by the target depth (one lane past it)."""
+    blocks = {e: e for e in range(5)}
+    assert _breadth_first({0: [1, 2], 1: [3]}, blocks, 9, 5) == ([0, 1, 3], False)
+    assert _breadth_first({0: [1, 2]}, blocks, 9, 5) == ([0, 2], False)
+    assert _breadth_first({0: [1], 1: [2], 2: [3]}, blocks, 9, 2) == ([0, 1, 2], False)
+    assert _breadth_first({0: [7]}, {0: 0}, 9, 3) == ([0], False)
+
+
+def test_the_starting_edge_is_the_first_holding_the_box_centre_else_the_nearest():
+    """nuPlan's IDMPlanner tests the box centre (not the rear axle) and takes the first lane that
+    holds it, whatever its heading; off every lane, the one nearest the footprint."""
+    scenario, a, b = _two_lanes(0.5, 1.0, first_heading=0.2)  # both hold y 0.5
+    assert _start(scenario, 0.5, "idm") == a
+    assert _start(scenario, 2.0, "idm") == b  # a spans y -1.75..1.75, b -0.75..2.75
+    scenario, a, b = _two_lanes(6.5, 10.0)
+    assert _start(scenario, 6.5, "idm") == b
+    scenario, a, b = _two_lanes(3.0, 10.0)
+    assert _start(scenario, 3.0, "idm") == a
+
+
 def _two_lanes(ego_y: float, second_y: float, first_heading: float = 0.0):
     """Lanes a (y 0, its baseline turned by first_heading about its start) and b (at second_y),
     both from x 0 to 100 (their polygons from the unturned boundaries); the ego's box centre at
@@ -58,7 +98,7 @@ def _two_lanes(ego_y: float, second_y: float, first_heading: float = 0.0):
     return scenario, 0, 3
 
 
-def _start(scenario, ego_y):
+def _start(scenario, ego_y, planner="pdm_closed"):
     from str2_jax.sim import dynamics
     from str2_jax.sim.scene import box_polygon, lane_polygon
 
@@ -67,6 +107,8 @@ def _start(scenario, ego_y):
     centre = np.array([10.0, ego_y])
     rear = centre - np.array([dynamics.REAR_AXLE_TO_CENTRE, 0.0])
     footprint = box_polygon(*centre, 0.0, dynamics.EGO_LENGTH, dynamics.EGO_WIDTH)
+    if planner == "idm":
+        return idm_route.starting_edge(lanes, polygons, centre, footprint)
     return pdm_route.starting_lane(scenario, lanes, polygons, rear, 0.0, centre, footprint)
 
 
@@ -111,32 +153,35 @@ def _points(scene, prefix):
     return np.asarray(getattr(scene, prefix))[:n]
 
 
-def test_pdm_centreline_keeps_the_starting_lane_where_the_route_changes_lanes():
+def test_both_paths_keep_the_starting_lane_where_the_route_changes_lanes():
+    """The route's lanes a, b, d change lanes in R0; PDM-Closed's and the `idm` planner's paths
+    (where the latter followed the route's lanes before IDM_VERSION 2) stay on a."""
     scene = _lane_change_scene(through_on_route=True)
-    pdm = _points(scene, "pdm_centreline")
-    np.testing.assert_allclose(pdm[:, 0], np.arange(201.0))  # a then c, 1 m apart
-    np.testing.assert_allclose(pdm[:, 1:], 0.0)
-    route = _points(scene, "centreline")
-    assert route[-1, 1] == 3.5 and len(route) != len(pdm)  # the route's lanes end on d
+    for path in ("pdm_centreline", "centreline"):
+        points = _points(scene, path)
+        np.testing.assert_allclose(points[:, 0], np.arange(201.0))  # a then c, 1 m apart
+        np.testing.assert_allclose(points[:, 1:], 0.0)
 
     scene = _lane_change_scene(through_on_route=False)
-    pdm = _points(scene, "pdm_centreline")
-    np.testing.assert_allclose(pdm[:, 0], np.arange(101.0))  # a alone
-    np.testing.assert_allclose(pdm[:, 1], 0.0)
+    for path in ("pdm_centreline", "centreline"):
+        points = _points(scene, path)
+        np.testing.assert_allclose(points[:, 0], np.arange(101.0))  # a alone
+        np.testing.assert_allclose(points[:, 1], 0.0)
 
 
-def test_pdm_centreline_on_a_map_without_successors_is_the_route():
-    """A map with no lane graph (ScenarioNet's nuScenes) gets the route's lanes: the search
+def test_both_paths_on_a_map_without_successors_are_the_route():
+    """A map with no lane graph (ScenarioNet's nuScenes) gets the route's lanes: the searches
     could not leave the starting lane."""
     lanes = [{"name": "a", "x": (0, 100)}, {"name": "b", "x": (100, 200)}]
     scene, _ = scene_arrays(straight_lanes(lanes, 10.0 + np.arange(101.0)))
-    np.testing.assert_array_equal(_points(scene, "pdm_centreline"), _points(scene, "centreline"))
-    assert len(_points(scene, "centreline")) == 201
+    for path in ("pdm_centreline", "centreline"):
+        points = _points(scene, path)
+        np.testing.assert_allclose(points[:, 0], np.arange(201.0))
 
 
 def test_a_route_lane_without_a_listed_roadblock_stands_for_its_own_in_its_place():
     """Lanes a -> b -> c, the route's roadblocks listing a's and c's only: b is a roadblock of its own
-    between them, and the search goes a, b, c."""
+    between them, and both searches go a, b, c."""
     import dataclasses
 
     lanes = [
@@ -153,5 +198,6 @@ def test_a_route_lane_without_a_listed_roadblock_stands_for_its_own_in_its_place
     order, blocks = pdm_route.route_lanes(scenario)
     assert order == [int(listed[0]), -1 - b, int(listed[1])]
     assert blocks[-1 - b] == [b]
-    pdm = _points(scene_arrays(scenario)[0], "pdm_centreline")
-    np.testing.assert_allclose(pdm[:, 0], np.arange(251.0))
+    scene = scene_arrays(scenario)[0]
+    for path in ("pdm_centreline", "centreline"):
+        np.testing.assert_allclose(_points(scene, path)[:, 0], np.arange(251.0))
