@@ -201,3 +201,74 @@ def test_a_route_lane_without_a_listed_roadblock_stands_for_its_own_in_its_place
     scene = scene_arrays(scenario)[0]
     for path in ("pdm_centreline", "centreline"):
         np.testing.assert_allclose(_points(scene, path)[:, 0], np.arange(251.0))
+
+
+def _corrected(scenario):
+    """The garage's corrected route roadblocks for the ego at START (heading 0 along +x)."""
+    from str2_jax.sim import dynamics
+    from str2_jax.sim.scene import START
+
+    a = scenario.agents
+    axle = np.array([a.x[0, START] - dynamics.REAR_AXLE_TO_CENTRE, a.y[0, START]], np.float64)
+    return pdm_route.corrected_roadblocks(scenario, axle, 0.0)
+
+
+def _blocks(scenario, *lanes):
+    return [int(scenario.map.parent[3 * k]) for k in lanes]  # straight_lanes: lane k is element 3k
+
+
+def test_the_route_correction_fills_a_missing_roadblock_between_unlinked_neighbours():
+    """a -> b -> c with b's roadblock missing from the route: the search inserts it, and the
+    centreline runs a, b, c (without the correction, a has no successor on the route: a alone)."""
+    lanes = [
+        {"name": "a", "x": (0, 100), "successors": ["b"]},
+        {"name": "b", "x": (100, 150), "successors": ["c"], "route": False},
+        {"name": "c", "x": (150, 250)},
+    ]
+    scenario = straight_lanes(lanes, 10.0 + np.arange(101.0))
+    assert _corrected(scenario) == _blocks(scenario, 0, 1, 2)
+    pdm = _points(scene_arrays(scenario)[0], "pdm_centreline")
+    np.testing.assert_allclose(pdm[:, 0], np.arange(251.0))
+
+
+def test_the_route_correction_joins_an_off_route_start():
+    """The ego starts on z, off the route a -> b. z leads into a: the backward search from a finds
+    z, prepended (the centreline starts under the ego, not 80 m ahead on a). z leading into b
+    instead (a unreachable backward): the forward search from z meets b, and the route is z, b."""
+    ego = 10.0 + np.arange(101.0)
+    lanes = [
+        {"name": "z", "x": (0, 100), "successors": ["a"], "route": False},
+        {"name": "a", "x": (100, 200), "successors": ["b"]},
+        {"name": "b", "x": (200, 300)},
+    ]
+    scenario = straight_lanes(lanes, ego)
+    assert _corrected(scenario) == _blocks(scenario, 0, 1, 2)
+    pdm = _points(scene_arrays(scenario)[0], "pdm_centreline")
+    np.testing.assert_allclose(pdm[:, 0], np.arange(301.0))
+
+    lanes = [
+        {"name": "z", "x": (0, 100), "successors": ["b"], "route": False},
+        {"name": "a", "x": (0, 100), "y": 10.0, "successors": ["b"]},
+        {"name": "b", "x": (100, 200)},
+    ]
+    scenario = straight_lanes(lanes, ego)
+    assert _corrected(scenario) == _blocks(scenario, 0, 2)
+
+
+def test_the_route_correction_cuts_the_route_at_a_connector_overlapping_an_earlier_one():
+    """Connectors c1 (x 100..120) and c2 (x 110..130, overlapping c1 by 10 x 3.5 m²) on the route
+    a, c1, b, c2: the route ends before c2. Overlapping by 1 m² or less is no loop."""
+    def route(c2_x):
+        lanes = [
+            {"name": "a", "x": (0, 100), "successors": ["c1"]},
+            {"name": "c1", "x": (100, 120), "connector": True, "successors": ["b"]},
+            {"name": "b", "x": (120, 200), "successors": ["c2"]},
+            {"name": "c2", "x": c2_x, "connector": True, "y": 0.0},
+        ]
+        scenario = straight_lanes(lanes, 10.0 + np.arange(101.0))
+        return _corrected(scenario), _blocks(scenario, 0, 1, 2, 3)
+
+    corrected, blocks = route((110, 130))
+    assert corrected == blocks[:3]
+    corrected, blocks = route((119.8, 130))  # 0.2 x 3.5 = 0.7 m²
+    assert corrected == blocks

@@ -84,8 +84,8 @@ def breadth_first(
 
 def path_lanes(scenario: Scenario, polygons: dict, centre: np.ndarray, yaw: float) -> list[int]:
     """The lanes of the `idm` planner's path for the ego box at `centre` (m) with heading `yaw`
-    (rad), its state at the first planning iteration. `polygons` maps each route lane to its
-    shapely polygon."""
+    (rad), its state at the first planning iteration. `polygons` maps each lane to its shapely
+    polygon."""
     from str2_jax.sim import dynamics
     from str2_jax.sim.scene import box_polygon
 

@@ -398,13 +398,13 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
 
     # the `idm` planner's path (nuPlan's IDMPlanner: its breadth-first path) and PDM-Closed's
     # centreline (its Dijkstra path), both from the ego at START, 1 m apart
-    route_polygons = {e: polygons[lane_of[e]] for e in map(int, lanes) if on_route[lane_of[e]]}
+    lane_polygons = {int(e): polygons[i] for i, e in enumerate(lanes)}
     ego_centre = np.array([a.x[a.ego, START], a.y[a.ego, START]])
     ego_yaw = float(a.yaw[a.ego, START])
-    idm_lanes = idm_route.path_lanes(scenario, route_polygons, ego_centre, ego_yaw)
+    idm_lanes = idm_route.path_lanes(scenario, lane_polygons, ego_centre, ego_yaw)
     centre, s, centre_owner = _centreline(m, idm_lanes, lane_of)
     centre_speed = m.speed_limit[lanes[centre_owner]].astype(np.float64)
-    pdm_lanes = pdm_route.centreline_lanes(scenario, route_polygons, ego_centre, ego_yaw)
+    pdm_lanes = pdm_route.centreline_lanes(scenario, lane_polygons, ego_centre, ego_yaw)
     pdm_centre, pdm_s, pdm_owner = _centreline(m, pdm_lanes, lane_of)
 
     # the other agents' log and IDM paths
