@@ -258,6 +258,7 @@ def test_the_route_correction_joins_an_off_route_start():
 def test_the_route_correction_cuts_the_route_at_a_connector_overlapping_an_earlier_one():
     """Connectors c1 (x 100..120) and c2 (x 110..130, overlapping c1 by 10 x 3.5 m²) on the route
     a, c1, b, c2: the route ends before c2. Overlapping by 1 m² or less is no loop."""
+
     def route(c2_x):
         lanes = [
             {"name": "a", "x": (0, 100), "successors": ["c1"]},
