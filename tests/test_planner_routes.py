@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from str2_jax.sim import idm_route, pdm_route
+from str2_jax.sim import idm_route, pdm_route, route_graph
 from str2_jax.sim.scene import scene_arrays
 from tests.helpers.sim_world import straight_lanes
 
@@ -108,7 +108,7 @@ def _start(scenario, ego_y, planner="pdm_closed"):
     rear = centre - np.array([dynamics.REAR_AXLE_TO_CENTRE, 0.0])
     footprint = box_polygon(*centre, 0.0, dynamics.EGO_LENGTH, dynamics.EGO_WIDTH)
     if planner == "idm":
-        return idm_route.starting_edge(lanes, polygons, centre, footprint)
+        return route_graph.holding_else_nearest(lanes, polygons, centre, footprint)
     return pdm_route.starting_lane(scenario, lanes, polygons, rear, 0.0, centre, footprint)
 
 
@@ -195,7 +195,7 @@ def test_a_route_lane_without_a_listed_roadblock_stands_for_its_own_in_its_place
     scenario = dataclasses.replace(
         scenario, route=dataclasses.replace(scenario.route, roadblocks=listed)
     )
-    order, blocks = pdm_route.route_lanes(scenario)
+    order, blocks = route_graph.route_lanes(scenario)
     assert order == [int(listed[0]), -1 - b, int(listed[1])]
     assert blocks[-1 - b] == [b]
     scene = scene_arrays(scenario)[0]

@@ -17,30 +17,10 @@ successors (no lane graph: ScenarioNet's nuScenes) gets the route's lanes, as fo
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from str2_jax.data.scenario import Scenario
-from str2_jax.sim.pdm_route import route_lanes
-
-
-def starting_edge(lanes: list[int], polygons: dict, centre: np.ndarray, footprint) -> int:
-    """`_get_starting_edge`: the first of `lanes` whose polygon holds the box centre `centre` (m),
-    else the one nearest the footprint (the first of equal distances); -1 if none has an area."""
-    import shapely
-
-    point, best, closest = shapely.Point(*centre), -1, np.inf
-    for e in lanes:
-        polygon = polygons.get(e)
-        if polygon is None:
-            continue
-        if polygon.contains(point):
-            return e
-        distance = polygon.distance(footprint)
-        if distance < closest:
-            best, closest = e, distance
-    return best
+from str2_jax.sim import route_graph
 
 
 def breadth_first(
@@ -52,34 +32,14 @@ def breadth_first(
     target_depth: int,
 ) -> tuple[list[int], bool]:
     """`BreadthFirstSearch.search`: the lanes from `start` (depth 1) along successors within
-    `candidates` to a lane of `target_block` at depth `target_depth`; if none, the path to the last lane
-    queued. Returns the lanes and whether the target was met."""
-    queue: deque[int | None] = deque([start, None])
-    parent: dict[tuple[int, int], int | None] = {(start, 1): None}
-    end, end_depth, depth, found = start, 1, 1, False
-    while queue:
-        current = queue.popleft()
-        if depth > target_depth:
-            break
-        if current is None:  # the end of a depth's lanes
-            depth += 1
-            queue.append(None)
-            if queue[0] is None:
-                break
-            continue
-        if lane_block[current] == target_block and depth == target_depth:
-            end, end_depth, found = current, depth, True
-            break
-        for nxt in successors.get(current, ()):
-            if nxt in candidates:
-                queue.append(nxt)
-                parent[(nxt, depth + 1)] = current
-                end, end_depth = nxt, depth + 1
-    path = [end]
-    while parent[(path[-1], end_depth)] is not None:
-        path.append(parent[(path[-1], end_depth)])
-        end_depth -= 1
-    return path[::-1], found
+    `candidates` to a lane of `target_block` at depth `target_depth`; if none, the path to the last
+    lane queued. Returns the lanes and whether the target was met."""
+    links = {e: [s for s in nxt if s in candidates] for e, nxt in successors.items()}
+
+    def goal(lane: int, depth: int) -> bool:
+        return lane_block[lane] == target_block and depth == target_depth
+
+    return route_graph.breadth_first(links, start, goal, target_depth)
 
 
 def path_lanes(scenario: Scenario, polygons: dict, centre: np.ndarray, yaw: float) -> list[int]:
@@ -91,10 +51,12 @@ def path_lanes(scenario: Scenario, polygons: dict, centre: np.ndarray, yaw: floa
 
     if len(scenario.map.successors) == 0:
         return [int(e) for e in scenario.route.lanes]
-    order, blocks = route_lanes(scenario)
+    order, blocks = route_graph.route_lanes(scenario)
     first_two = order[:2] if len(order) >= 2 else order * 2
     footprint = box_polygon(*centre, yaw, dynamics.EGO_LENGTH, dynamics.EGO_WIDTH)
-    start = starting_edge([e for b in first_two for e in blocks[b]], polygons, centre, footprint)
+    # `_get_starting_edge`: the first lane of the two holding the box centre, else the nearest
+    lanes = [e for b in first_two for e in blocks[b]]
+    start = route_graph.holding_else_nearest(lanes, polygons, centre, footprint)
     start = start if start >= 0 else blocks[order[0]][0]  # no lane of the two has an area
     lane_block = {e: b for b in order for e in blocks[b]}
     # the target depth is one less where the search starts in the second roadblock

@@ -29,12 +29,11 @@ nuScenes) gets the route's lanes.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from str2_jax.data.geometry import polyline_length
 from str2_jax.data.scenario import MapType, Scenario
+from str2_jax.sim.route_graph import breadth_first, holding_else_nearest, route_lanes
 
 SEARCH_DEPTH = 30  # roadblocks from the starting one the search may reach (the garage's default)
 # route_roadblock_correction's defaults
@@ -43,27 +42,6 @@ DISPLACEMENT_LIMIT = 3.0  # m
 PROXIMITY = 1.0  # m: half the side of the square around the rear axle
 SEARCH_BACK, SEARCH_FORWARD = 15, 30  # roadblocks, the correction's searches
 LOOP_AREA = 1.0  # m²: the overlap of two connectors that makes a loop
-
-
-def route_lanes(
-    scenario: Scenario, roadblocks: list[int] | None = None
-) -> tuple[list[int], dict[int, list[int]]]:
-    """The route's roadblocks (the Scenario's, or `roadblocks`) in order, once each
-    (`_load_route_dicts`), and the lanes of each (its interior edges, in map order). A route lane
-    whose roadblock is not on the route stands for its own (key -1 - lane), in its place along the
-    route's lanes."""
-    m = scenario.map
-    listed = [int(b) for b in (scenario.route.roadblocks if roadblocks is None else roadblocks)]
-    keys = []
-    for e in (int(e) for e in scenario.route.lanes):
-        parent = int(m.parent[e])
-        keys.append(parent if parent in listed else -1 - e)
-    # the garage's order is the route's roadblocks'; with a lane of its own, the lanes' order
-    order = list(dict.fromkeys(listed if min(keys, default=0) >= 0 else keys + listed))
-    blocks = {
-        b: [-1 - b] if b < 0 else [int(e) for e in np.flatnonzero(m.parent == b)] for b in order
-    }
-    return order, blocks
 
 
 def starting_lane(
@@ -96,14 +74,7 @@ def starting_lane(
             best, best_error = e, error
     if best >= 0:
         return best
-    point, closest = shapely.Point(*centre), np.inf
-    for e in lanes:
-        if polygons[e].contains(point):
-            return e
-        distance = polygons[e].distance(footprint)
-        if distance < closest:
-            best, closest = e, distance
-    return best
+    return holding_else_nearest(lanes, polygons, centre, footprint)
 
 
 def dijkstra(
@@ -180,31 +151,8 @@ def roadblock_search(
     searching forward, incoming backward) to any of `targets` within `max_depth`; if none, the path
     to the last roadblock queued. The path runs from the start forward, or from the end found to the
     start backward (so in driving order both ways). Returns it and whether a target was met."""
-    queue: deque[int | None] = deque([start, None])
-    parent: dict[tuple[int, int], int | None] = {(start, 1): None}
-    end, end_depth, depth, found = start, 1, 1, False
-    while queue:
-        current = queue.popleft()
-        if depth > max_depth:
-            break
-        if current is None:
-            depth += 1
-            queue.append(None)
-            if queue[0] is None:
-                break
-            continue
-        if current in targets:
-            end, end_depth, found = current, depth, True
-            break
-        for nxt in links.get(current, ()):
-            queue.append(nxt)
-            parent[(nxt, depth + 1)] = current
-            end, end_depth = nxt, depth + 1
-    path = [end]
-    while parent[(path[-1], end_depth)] is not None:
-        path.append(parent[(path[-1], end_depth)])
-        end_depth -= 1
-    return (path[::-1] if forward else path), found
+    path, found = breadth_first(links, start, lambda b, _: b in targets, max_depth)
+    return (path if forward else path[::-1]), found
 
 
 def starting_roadblock(
