@@ -4,6 +4,7 @@ a float64 transcription of the devkit's, IDM behaviour, and batching that does n
 from __future__ import annotations
 
 import types
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -829,6 +830,43 @@ def test_simulate_cli_reports_scores_per_scenario_and_a_video(tmp_path, capsys):
     assert pq.read_table(tmp_path / "cls.parquet").num_rows == 2
     assert len(list((tmp_path / "video").glob("*.gif"))) == 1
     assert "NR-CLS" in capsys.readouterr().out
+
+
+def test_the_closed_loop_table_marks_scores_planned_with_older_code(tmp_path, monkeypatch):
+    """results/closed_loop/table.py: an idm score that is only a baseline made before IDM_VERSION 2
+    gets a double dagger; the idm planner's own report of today replaces it, unmarked; a report of
+    older metrics gets a dagger whatever its planner."""
+    import importlib.util
+    import json
+
+    from str2_jax import simulate
+    from str2_jax.sim.metrics import VERSION
+
+    spec = importlib.util.spec_from_file_location(
+        "closed_loop_table", Path(__file__).parents[1] / "results/closed_loop/table.py"
+    )
+    table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table)
+    monkeypatch.setattr(table, "HERE", tmp_path)
+
+    def report(planner, cls, version, baselines=None, metrics=VERSION):
+        return {"planner": planner, "cls": cls, "planner_version": version, "metrics_version": metrics,
+                "baselines": baselines or {}}  # fmt: skip
+
+    today = simulate.planner_version("pdm_closed")
+    old_idm = {"idm": {"cls": 0.5}, "log_replay": {"cls": 0.9}}  # no planner_version: version 1
+    (tmp_path / "r-log_replay-pdm_closed.json").write_text(
+        json.dumps(report("pdm_closed", 0.8, today, old_idm))
+    )
+    assert table.cls("r", "log_replay", "idm") == (0.5, "‡")
+    assert table.cls("r", "log_replay", "pdm_closed") == (0.8, "")
+    assert table.cls("r", "log_replay", "log_replay") == (0.9, "")  # no version: never marked
+    idm = report("idm", 0.7, simulate.planner_version("idm"))
+    (tmp_path / "r-log_replay-idm.json").write_text(json.dumps(idm))
+    assert table.cls("r", "log_replay", "idm") == (0.7, "")
+    stale = report("pdm_closed", 0.6, today - 1, metrics=VERSION - 1)
+    (tmp_path / "s-log_replay-pdm_closed.json").write_text(json.dumps(stale))
+    assert table.cls("s", "log_replay", "pdm_closed") == (0.6, "†‡")
 
 
 def test_simulate_cli_says_a_missing_cache_in_one_line(tmp_path, capsys):
