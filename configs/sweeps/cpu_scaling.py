@@ -90,7 +90,5 @@ def get_config(arg: str = "L_N"):
         c.branches = (0.25, 0.5)
         c.eval_points = 1
     else:
-        raise SystemExit(
-            f"error: cpu_scaling: 'L_N', 'L_D', 'L_D_long' or 'bridge', not {arg!r}"
-        )
+        raise SystemExit(f"error: cpu_scaling: 'L_N', 'L_D', 'L_D_long' or 'bridge', not {arg!r}")
     return c
