@@ -54,7 +54,7 @@ def path_lanes(scenario: Scenario, polygons: dict, centre: np.ndarray, yaw: floa
     order, blocks = route_graph.route_lanes(scenario)
     first_two = order[:2] if len(order) >= 2 else order * 2
     footprint = box_polygon(*centre, yaw, dynamics.EGO_LENGTH, dynamics.EGO_WIDTH)
-    # `_get_starting_edge`: the first lane of the two holding the box centre, else the nearest
+    # `_get_starting_edge`: the first lane of the first two roadblocks holding the box centre
     lanes = [e for b in first_two for e in blocks[b]]
     start = route_graph.holding_else_nearest(lanes, polygons, centre, footprint)
     start = start if start >= 0 else blocks[order[0]][0]  # no lane of the two has an area
