@@ -16,8 +16,8 @@ road users whose box met the ego's footprint at an earlier step are left out of 
 that held the ego's footprint while red (`View.red_within`). Where this port differs from the
 garage (the README lists each): the leader is the nearest forecast box centred within half widths
 of the path (the garage: polygon distance to boxes touching a square-capped corridor), and the
-lead fields shared between the proposals of a path and the route correction of the first
-iteration are not reproduced. The drivable area is the garage's map: the lanes of the roadblocks
+lead fields shared between the proposals of a path are not reproduced (its centreline, with the
+route correction of the first iteration, is `pdm_route`'s). The drivable area is the garage's map: the lanes of the roadblocks
 meeting nuPlan's 100 m proximity square around the ego, and its car parks. TTC is
 the garage's loop (steps, then offsets; a road user's first encounter decides, judged from its
 projected position, with the intersection rule). Comfort's lateral acceleration is 0 as in the
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 from str2_jax.data.scenario import DT, AgentType, TrafficLight
 from str2_jax.sim import dynamics, geometry, idm
 from str2_jax.sim.scene import NO_LIGHT, Scene
-from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View
+from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View, lights_at
 
 #: what a PDM-Closed or STR2 report was planned with: 1, the Scenario's route lanes and no memory
 #: (to 2026-12-24 afternoon); 2, the garage's Dijkstra centreline (`pdm_route`) and its memories of
@@ -487,19 +487,12 @@ def emergency_brake(ego: dynamics.EgoState) -> jax.Array:
     return dynamics.rear_axle(centre)
 
 
-def lights_at(scene: Scene, t: jax.Array, ignored: jax.Array | None = None) -> jax.Array:
-    """The lanes' light states at step t [L], NO_LIGHT for the lanes `ignored` [L] (`View.red_within`:
-    the red lights PDM-Closed's observation has dropped)."""
-    lights = scene.lane_light[jnp.minimum(t, scene.lane_light.shape[0] - 1)]
-    return lights if ignored is None else jnp.where(ignored, NO_LIGHT, lights)
-
-
 def red_lights(
     scene: Scene, t: jax.Array, lane: jax.Array, ignored: jax.Array | None = None
 ) -> jax.Array:
     """The light at step t of each path point's lane [...] (-1 = none), red only (the garage stops
-    at red lights alone), but for the lanes `ignored` (`lights_at`): TrafficLight.RED or NO_LIGHT
-    [...]."""
+    at red lights alone), but for the lanes `ignored` (`world.lights_at`): TrafficLight.RED or
+    NO_LIGHT [...]."""
     lights = lights_at(scene, t, ignored)
     light = jnp.where(lane >= 0, lights[jnp.maximum(lane, 0)], NO_LIGHT)
     return jnp.where(light == TrafficLight.RED, light, NO_LIGHT)

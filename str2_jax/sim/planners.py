@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from str2_jax.data.scenario import DT
 from str2_jax.sim import dynamics, geometry, idm
 from str2_jax.sim.scene import NO_LIGHT, START, Scene
-from str2_jax.sim.world import PLAN_STEPS, Trajectory, View, _obstacles
+from str2_jax.sim.world import PLAN_STEPS, Trajectory, View, _obstacles, lights_at
 
 #: the `idm` planner's version, in its reports (`simulate.planner_version`). 1: along the Scenario's
 #: route lanes joined end to end; 2: along nuPlan's breadth-first path (`idm_route`)
@@ -56,7 +56,7 @@ def idm_planner(scene: Scene, view: View) -> Trajectory:
     the path's end), 16 samples 0.5 s apart interpolated to DT. Target speed: the path's first lane's
     limit (10 m/s unknown) or the ego's logged starting speed if higher, fixed for the scenario."""
     path, path_s, valid = scene.centreline, scene.centreline_s, scene.centreline_valid
-    lights = scene.lane_light[jnp.minimum(view.t, scene.lane_light.shape[0] - 1)]
+    lights = lights_at(scene, view.t)
     owner = scene.centreline_lane
     path_light = jnp.where(owner >= 0, lights[jnp.maximum(owner, 0)], NO_LIGHT)
     centre = view.ego.centre()

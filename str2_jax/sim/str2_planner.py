@@ -35,7 +35,7 @@ import jax.numpy as jnp
 from str2_jax.data.scenario import TrafficLight
 from str2_jax.sim import dynamics, geometry, pdm
 from str2_jax.sim.scene import NO_LIGHT, Scene
-from str2_jax.sim.world import PLAN_STEPS, Trajectory, View
+from str2_jax.sim.world import PLAN_STEPS, Trajectory, View, lights_at
 
 MODEL_OFFSETS = (0.0, -1.0, 1.0)  # m to the left of each model pose (str_lateral_offsets + 0)
 CENTRELINE_CANDIDATES = len(pdm.SPEED_FRACTIONS)  # 5
@@ -86,7 +86,7 @@ def red_lights_under(
 ) -> jax.Array:
     """TrafficLight.RED where a point [..., 2] lies in a lane whose light is red at step t (but for
     the lanes `ignored` [L]), else NO_LIGHT [...] (the stops of a path that follows no lane)."""
-    lights = pdm.lights_at(scene, t, ignored)
+    lights = lights_at(scene, t, ignored)
     L = scene.lane_valid.shape[0]
     edge_a, edge_b, edge_lane = pdm.near_lane_edges(scene, points.reshape(-1, 2)[0])
     holding = geometry.inside_polygons(points, edge_a, edge_b, edge_lane, L, strict=False)

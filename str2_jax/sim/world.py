@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from str2_jax.data.scenario import DT, AgentType, TrafficLight
 from str2_jax.sim import agents, dynamics, geometry, idm
-from str2_jax.sim.scene import OPEN_LOOP, SIM_STEPS, START, Scene
+from str2_jax.sim.scene import NO_LIGHT, OPEN_LOOP, SIM_STEPS, START, Scene
 
 OPEN_LOOP_TYPES = OPEN_LOOP
 
@@ -154,6 +154,13 @@ def view(scene: Scene, state: SimState, reactive: bool) -> View:
     return View(state.t, state.ego, agents_now, state.touched, state.red_within)
 
 
+def lights_at(scene: Scene, t: jax.Array, ignored: jax.Array | None = None) -> jax.Array:
+    """The lanes' light states at step t [L] (the log's last beyond it), NO_LIGHT for the lanes
+    `ignored` [L] (`View.red_within`: the red lights PDM-Closed's observation has dropped)."""
+    lights = scene.lane_light[jnp.minimum(t, scene.lane_light.shape[0] - 1)]
+    return lights if ignored is None else jnp.where(ignored, NO_LIGHT, lights)
+
+
 def within_red(scene: Scene, t: jax.Array, ego: dynamics.EgoState) -> jax.Array:
     """[L] bool: the route lanes red at step t whose polygon holds the ego's footprint (shapely's
     `within`, as the garage tests it)."""
@@ -161,8 +168,9 @@ def within_red(scene: Scene, t: jax.Array, ego: dynamics.EgoState) -> jax.Array:
     inside = geometry.quad_within_polygons(
         _ego_box(ego), scene.edge_a, scene.edge_b, scene.edge_lane, L
     )
-    light = scene.lane_light[jnp.minimum(t, scene.lane_light.shape[0] - 1)]
-    return inside & (light == TrafficLight.RED) & scene.lane_on_route & scene.lane_valid
+    return (
+        inside & (lights_at(scene, t) == TrafficLight.RED) & scene.lane_on_route & scene.lane_valid
+    )
 
 
 def touching(ego: dynamics.EgoState, boxes: Boxes) -> jax.Array:
