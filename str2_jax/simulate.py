@@ -391,8 +391,9 @@ DEVIATIONS = [
     "IDM agents: a path's last baseline state kept (the devkit's create_path_from_se2 drops it)",
     "IDM agents: buffered paths as GEOS's pieces near their ends, capsules between (within 2 mm of shapely)",
     "IDM agents: a connector's stop lines are the STOP_LINE polygons meeting it or a lane entering it",
-    "PDM-Closed: its leader from arc lengths (no corridor polygons, no leader fields shared "
-    "between proposals); its route correction on the roadblock graph the lanes imply",
+    "PDM-Closed: its leader among the 16 road users nearest along each corridor and the 16 red "
+    "route lanes nearest the ego (512 polygon edges), ties in slot order; the corridor from a "
+    "centreline window of 256 points; its route correction on the roadblock graph the lanes imply",
     "idm planner: its leader from arc lengths (no occupancy map of its path-to-go)",
     "initial ego: logged speed along the heading, central-difference acceleration, steering angle 0",
 ]

@@ -15,8 +15,18 @@ import shapely
 from scipy.signal import savgol_filter
 
 from str2_jax.data.scenario import AgentType, TrafficLight
-from str2_jax.sim import agents, dynamics, geometry, metrics, pdm, planners, reference, world
-from str2_jax.sim.scene import NO_LIGHT, START, scene_arrays
+from str2_jax.sim import (
+    agents,
+    dynamics,
+    geometry,
+    metrics,
+    pdm,
+    pdm_leader,
+    planners,
+    reference,
+    world,
+)
+from str2_jax.sim.scene import START, scene_arrays
 from str2_jax.sim.world import PLAN_STEPS
 from tests.helpers.sim_world import (
     fork,
@@ -348,16 +358,19 @@ def test_pdm_idm_brakes_on_its_first_step_behind_the_generators_zeroed_leader():
     first step brakes at b = 3 m/s^2, then the IDM runs against the path's end. Written out by
     hand (PDM's IDM: a 1.5, b 3 m/s^2, exponent 10, s0 1 m, T 1.5 s)."""
     x = np.arange(201.0)
-    path = jnp.asarray(np.stack([x, 0 * x, 0 * x], -1))
-    light = jnp.full(201, -1)
-    none = jnp.zeros(1)
-    fc = pdm.Forecast(
-        xy=jnp.zeros((PLAN_STEPS + 1, 1, 2)), yaw=none, speed=none, length=none + 4.0,
-        width=none + 2.0, valid=jnp.zeros(1, bool), static=jnp.zeros(1, bool),
-    )  # fmt: skip
     with jax.enable_x64(True):
-        args = (path, jnp.asarray(x), jnp.ones(201, bool), light, jnp.asarray(10.0))
-        got = np.asarray(pdm.unroll_idm(*args, jnp.asarray(10.0), 10.0, fc, 10))
+        path = jnp.asarray(np.stack([x, 0 * x, 0 * x], -1))
+        none = jnp.zeros(1)
+        fc = pdm.Forecast(
+            xy=jnp.zeros((PLAN_STEPS + 1, 1, 2)), yaw=none, speed=none, length=none + 4.0,
+            width=none + 2.0, valid=jnp.zeros(1, bool), static=jnp.zeros(1, bool),
+        )  # fmt: skip
+        no_red = pdm_leader.RedLanes(
+            a=jnp.zeros((1, 2)), b=jnp.zeros((1, 2)), owner=jnp.full(1, -1),
+            centroid=jnp.zeros((1, 2)), valid=jnp.zeros(1, bool),
+        )  # fmt: skip
+        args = (path, jnp.asarray(x), jnp.ones(201, bool), jnp.asarray(10.0), jnp.asarray(10.0))
+        got = np.asarray(pdm.unroll_path(*args, jnp.asarray([10.0]), fc, no_red, 10))[0]
     s, v, lead, want = 10.0, 10.0, 0.0, [10.0]
     for k in range(1, 11):
         if k % 2 == 0:
@@ -790,11 +803,9 @@ def test_the_world_remembers_the_red_lanes_that_held_the_ego_and_pdm_ignores_the
     connector = 1  # the scene's lanes: the lane, then the connector
     assert bool(state.red_within[connector]) == within
     assert int(np.asarray(state.red_within).sum()) == int(within)
-    lanes = jnp.asarray([0, connector, connector])
-    seen = np.asarray(pdm.red_lights(scene, state.t, lanes, state.red_within))
-    blind = np.asarray(pdm.red_lights(scene, state.t, lanes))
-    np.testing.assert_array_equal(blind, [NO_LIGHT, TrafficLight.RED, TrafficLight.RED])
-    np.testing.assert_array_equal(seen, [NO_LIGHT] * 3 if within else blind)
+    # PDM's observation (the route's red lanes) leaves the connector out from then on
+    seen = pdm.observed_red_lanes(scene, world.view(scene, state, False))
+    assert int(np.asarray(seen.valid).sum()) == (0 if within else 1)
 
 
 def test_pdm_closed_plans_and_scores_on_a_free_road():

@@ -136,6 +136,18 @@ def interpolate_path(path: jax.Array, path_s: jax.Array, valid: jax.Array, s: ja
     return jnp.concatenate([xy, path[k, 2:3]], axis=-1)
 
 
+def whole_rings(owner: jax.Array, keep: jax.Array, cap: int) -> tuple[jax.Array, jax.Array]:
+    """The first `cap` edges (indices, owners; -1 = none) of the rings with keep [n]; a ring the cap
+    would cut is left out whole (a ring with missing edges has no inside)."""
+    n = keep.shape[0]
+    selected = (owner >= 0) & keep[jnp.maximum(owner, 0)]
+    order = jnp.argsort(~selected, stable=True)[:cap]
+    kept = jnp.where(selected[order], owner[order], -1)
+    ones = lambda o: jax.ops.segment_sum((o >= 0).astype(jnp.int32), jnp.maximum(o, 0), n)  # noqa: E731
+    whole = ones(kept) == ones(jnp.where(selected, owner, -1))
+    return order, jnp.where((kept >= 0) & whole[jnp.maximum(kept, 0)], kept, -1)
+
+
 # ---------------------------------------------------------------------- shapes: quads and capsules
 # nuPlan's IDM agents measure gaps between shapely polygons: boxes, stop-line polygons, and
 # paths buffered with flat caps and round joins. A buffered path is exactly the union of a

@@ -3,8 +3,8 @@
 `idm_acceleration` is nuPlan's `IDMPolicy` (exponent 4; PDM's proposals use 10) and `idm_step` its
 forward-Euler solve over one tick; nuPlan's reactive agents built on them are `agents.py`.
 
-`leader_on_path` is the centreline planners' leader rule (nuPlan's IDMPlanner and PDM-Closed's
-proposals): the nearest thing ahead on a path, another road user whose box centre lies within half
+`leader_on_path` is the idm planner's leader rule (nuPlan's IDMPlanner; PDM-Closed's is
+`pdm_leader`): the nearest thing ahead on a path, another road user whose box centre lies within half
 their widths of the path, a controlled lane whose light is not green (a stop at its start), or the
 end of the path.
 """

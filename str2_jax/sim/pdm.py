@@ -1,28 +1,27 @@
 """PDM-Closed (tuplan_garage, Dauner et al. 2023): proposals around its centreline, each
 simulated with the LQR and bicycle and scored, and the best one's path as the plan.
 
-The pieces are separate functions because STR2's closed-loop planner reuses them:
-`proposal_paths` (the centreline and its lateral offsets), `unroll_idm` (IDM speeds along a path
-behind constant-velocity forecasts), `simulate_proposals` (the tracker and bicycle, one fit per
-proposal as the garage's BatchLQRTracker), `score_proposals` (the PDM scorer) and `emergency_brake`.
+The pieces are separate functions because STR2's closed-loop planner reuses them: `proposal_paths`
+(the centreline and its lateral offsets), `unroll_path` (IDM speeds along a path behind the garage's
+leader, `pdm_leader`), `simulate_proposals` (the tracker and bicycle, one fit per proposal as the
+garage's BatchLQRTracker), `score_proposals` (the PDM scorer) and `emergency_brake`.
 
-Defaults from `pdm_closed_planner.yaml`: 3 paths (0, -1, +1 m) x 5 speeds (0.2 .. 1.0 of the
-current lane's limit, 15 m/s unknown) = 15 proposals of 4 s; IDM with a 1.5 m/s^2, b 3 m/s^2,
-exponent 10; scorer weights progress 5, TTC 5, comfort 2; emergency brake when the best proposal
-collides at fault within 2 s at an ego speed of at most 5 m/s. The centreline is the garage's
-(`pdm_route`: its Dijkstra path from the starting lane, found at the first iteration), and the
-road users whose box met the ego's footprint at an earlier step are left out of the observation
-(`observation`), as the garage's memory of collided tracks, and so are the red lights of the lanes
-that held the ego's footprint while red (`View.red_within`). Where this port differs from the
-garage (the README lists each): the leader is the nearest forecast box centred within half widths
-of the path (the garage: polygon distance to boxes touching a square-capped corridor), and the
-lead fields shared between the proposals of a path are not reproduced (its centreline, with the
-route correction of the first iteration, is `pdm_route`'s). The drivable area is the garage's map: the lanes of the roadblocks
-meeting nuPlan's 100 m proximity square around the ego, and its car parks. TTC is
-the garage's loop (steps, then offsets; a road user's first encounter decides, judged from its
-projected position, with the intersection rule). Comfort's lateral acceleration is 0 as in the
-garage, whose bicycle sets a proposal's rear-axle lateral acceleration to 0 after its first state
-(that state's is the ego's, which nuPlan's bicycle also sets to 0 after the first iteration).
+Defaults from `pdm_closed_planner.yaml`: 3 paths (0, -1, +1 m) x 5 speeds (0.2 .. 1.0 of the current
+lane's limit, 15 m/s unknown) = 15 proposals of 4 s; IDM with a 1.5 m/s^2, b 3 m/s^2, exponent 10;
+scorer weights progress 5, TTC 5, comfort 2; emergency brake when the best proposal collides at
+fault within 2 s at an ego speed of at most 5 m/s. The centreline is the garage's (`pdm_route`: its
+Dijkstra path from the starting lane, found at the first iteration), and the road users whose box
+met the ego's footprint at an earlier step are left out of the observation (`observation`), as the
+garage's memory of collided tracks, and so are the red lights of the lanes that held the ego's
+footprint while red (`View.red_within`). The leader of each proposal is the garage's (`pdm_leader`:
+the nearest road user or red route lane ahead that meets the path's square-capped corridor, by
+polygon distance, with the fields a path's proposals share); where it departs (caps on what is
+tested, ties) the README lists it. The drivable area is the garage's map: the lanes of the
+roadblocks meeting nuPlan's 100 m proximity square around the ego, and its car parks. TTC is the
+garage's loop (steps, then offsets; a road user's first encounter decides, judged from its projected
+position, with the intersection rule). Comfort's lateral acceleration is 0 as in the garage, whose
+bicycle sets a proposal's rear-axle lateral acceleration to 0 after its first state (that state's is
+the ego's, which nuPlan's bicycle also sets to 0 after the first iteration).
 """
 
 from __future__ import annotations
@@ -32,15 +31,16 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from str2_jax.data.scenario import DT, AgentType, TrafficLight
-from str2_jax.sim import dynamics, geometry, idm
-from str2_jax.sim.scene import NO_LIGHT, Scene
-from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View, lights_at
+from str2_jax.data.scenario import DT, AgentType
+from str2_jax.sim import dynamics, geometry, idm, pdm_leader
+from str2_jax.sim.scene import Scene
+from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View
 
 #: what a PDM-Closed or STR2 report was planned with: 1, the Scenario's route lanes and no memory
 #: (to 2026-12-24 afternoon); 2, the garage's Dijkstra centreline (`pdm_route`) and its memories of
-#: collided tracks and of red lights the ego was within (2026-12-24 evening)
-VERSION = 2
+#: collided tracks and of red lights the ego was within (2026-12-24 evening); 3, the garage's leader
+#: rule along the proposals' corridors (`pdm_leader`) and its red route lanes (2026-12-25)
+VERSION = 3
 LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # m, positive to the left; proposal = lateral * 5 + speed
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 FALLBACK_SPEED = 15.0  # m/s, a lane without a limit
@@ -157,43 +157,65 @@ def proposal_paths(scene: Scene, ego: dynamics.EgoState):
     return paths, s, valid, lane
 
 
-def unroll_idm(
-    path, path_s, valid, path_light, s0, v0, v_target, fc: Forecast, steps: int, p=PROPOSAL_IDM,
-    projected=None,
+def unroll_path(
+    path, path_s, valid, s0, v0, targets, fc: Forecast, red: pdm_leader.RedLanes, steps: int,
+    p=PROPOSAL_IDM, projected=None,
 ):  # fmt: skip
-    """IDM progress [steps + 1] along one path from (s0, v0), behind the forecast road users (the
-    forecast of step k, even steps as the garage samples them), a red light, and the path's end.
-    As the garage's PDMGenerator, the leader is searched at every LEADER_UPDATE_RATE-th step and
-    held (its place and speed) in between, and the first step's is its zeroed leader: at arc
-    length 0, still, so that the first step brakes as hard as the IDM may. The garage's
-    BatchIDMPolicy does not clamp the speed at 0; neither does this. `projected`: the forecasts'
-    (arc length, distance) on the path [F, K] each (`project_forecast`)."""
-    length = jnp.asarray(dynamics.EGO_LENGTH, path.dtype)
-    width = jnp.asarray(dynamics.EGO_WIDTH, path.dtype)
-    skip = jnp.zeros(fc.valid.shape, bool)
+    """IDM progress [V, steps + 1] of V proposals along one path [W, 3] (arc lengths [W], valid
+    [W]) from (s0, v0) at the target speeds [V] (m/s), behind the leader of `pdm_leader`: the
+    forecast road users and red route lanes (`red`) meeting the path's corridor, else the path's
+    end. As the garage's PDMGenerator, the leader is searched at every LEADER_UPDATE_RATE-th step
+    and held in between, the first step's is its zeroed record (at arc length 0, still: the first
+    step brakes as hard as the IDM may), and over the first PROPOSAL_STEPS the proposals share the
+    record's fields (`pdm_leader.shared_fields`). The garage's BatchIDMPolicy does not clamp the
+    speed at 0; neither does this. `projected`: the forecasts' (arc length, distance) on the path
+    [F, K] each (`project_forecast`)."""
     if projected is None:
         projected = project_forecast(path, path_s, valid, fc)
-    o_s, o_d = projected
+    o_s = projected[0]
+    reach = pdm_leader.CORRIDOR_SECONDS * jnp.max(jnp.abs(targets))
+    lane = pdm_leader.corridor(path, path_s, valid, s0, reach, 0.5 * dynamics.EGO_WIDTH)
+    candidates = pdm_leader.meeting_boxes(lane, s0, fc, projected)
+    red_s, _ = geometry.project_on_path(red.centroid, path[:, :2], path_s, valid)
+    red_meets = pdm_leader.red_meeting(lane, red)
+    end = path_s[jnp.maximum(valid.sum(), 1) - 1]
+    last = fc.xy.shape[0] - 1
 
-    def tick(carry, k):
-        s, v, lead_end, v_lead = carry  # lead_end: the arc length the gap runs to
-        f = jnp.minimum(k - k % 2, fc.xy.shape[0] - 1)
-        obstacles = idm.Obstacles(fc.xy[f], fc.yaw, fc.speed, fc.length, fc.width, fc.valid)
-        gap, v_new = idm.leader_on_path(
-            path, path_s, valid, path_light, s, length, width, obstacles, skip, (o_s[f], o_d[f])
-        )
-        update = k % LEADER_UPDATE_RATE == 0
-        lead_end = jnp.where(update, s + gap, lead_end)
-        v_lead = jnp.where(update, v_new, v_lead)
+    def tick(carry, k, update: bool):
+        s, v, lead = carry  # lead: the records (place, speed, rear length) [V] each
+        if update:
+            f = jnp.minimum(k, last)
+            i, meets = candidates.index[f], candidates.meets[f]
+            boxes = geometry.box_corners(fc.xy[f, i], fc.yaw[i], fc.length[i], fc.width[i])
+            pose = geometry.interpolate_path(path, path_s, valid, s)
+            ahead = pdm_leader.nearest_ahead(
+                pose, s, boxes, o_s[f, i], meets, fc.yaw[i], fc.speed[i], red, red_s, red_meets
+            )
+            shared = pdm_leader.shared_fields(ahead, s, end, shared=True)
+            alone = pdm_leader.shared_fields(ahead, s, end, shared=False)
+            lead = jax.tree.map(lambda a, b: jnp.where(k <= PROPOSAL_STEPS, a, b), shared, alone)
+        place, v_lead, rear = lead
         acc = jnp.clip(
-            idm.idm_acceleration(v, v_target, lead_end - s, v_lead, p), -p.decel_max, p.accel_max
+            idm.idm_acceleration(v, targets, place - s - rear, v_lead, p), -p.decel_max, p.accel_max
         )
         s, v = s + DT * v, v + DT * acc
-        return (s, v, lead_end, v_lead), s
+        return (s, v, lead), s
 
+    def pair(carry, j):  # steps 2j - 1 (the record held) and 2j (searched): LEADER_UPDATE_RATE 2
+        carry, first = tick(carry, 2 * j - 1, update=False)
+        carry, second = tick(carry, 2 * j, update=True)
+        return carry, jnp.stack([first, second])
+
+    V = targets.shape[0]
+    s0 = jnp.broadcast_to(s0, (V,)).astype(path.dtype)
     zero = jnp.zeros_like(s0)
-    _, s = jax.lax.scan(tick, (s0, v0, zero, zero), jnp.arange(1, steps + 1))
-    return jnp.concatenate([s0[None], s])
+    carry = (s0, jnp.broadcast_to(v0, (V,)).astype(path.dtype), (zero, zero, zero))
+    carry, s = jax.lax.scan(pair, carry, jnp.arange(1, steps // 2 + 1))
+    s = s.reshape(-1, V)  # [2 (steps // 2), V]
+    if steps % 2:
+        _, odd = tick(carry, steps, update=False)
+        s = jnp.concatenate([s, odd[None]])
+    return jnp.concatenate([s0[None], s]).T
 
 
 def project_forecast(path, path_s, valid, fc: Forecast):
@@ -272,18 +294,6 @@ def _pdm_comfort(states: dynamics.EgoState, factor: float = 1.0) -> jax.Array:
     return jnp.where(jnp.stack(ok).all(), 1.0, 0.0)
 
 
-def _whole_rings(owner: jax.Array, keep: jax.Array, cap: int) -> tuple[jax.Array, jax.Array]:
-    """The first `cap` edges (indices, owners; -1 = none) of the rings with keep [n]; a ring the cap
-    would cut is left out whole (a ring with missing edges has no inside)."""
-    n = keep.shape[0]
-    selected = (owner >= 0) & keep[jnp.maximum(owner, 0)]
-    order = jnp.argsort(~selected, stable=True)[:cap]
-    kept = jnp.where(selected[order], owner[order], -1)
-    ones = lambda o: jax.ops.segment_sum((o >= 0).astype(jnp.int32), jnp.maximum(o, 0), n)  # noqa: E731
-    whole = ones(kept) == ones(jnp.where(selected, owner, -1))
-    return order, jnp.where((kept >= 0) & whole[jnp.maximum(kept, 0)], kept, -1)
-
-
 def near_lane_edges(scene: Scene, xy: jax.Array):
     """The polygon edges (starts, ends, lane; -1 = none) [NEAR_EDGES] of the lanes whose baseline
     passes within NEAR_RADIUS of xy [2]: all a 4 s proposal can reach, at a fraction of a large map's
@@ -292,7 +302,9 @@ def near_lane_edges(scene: Scene, xy: jax.Array):
     d = geometry.segment_distance(xy, scene.seg_a, scene.seg_b)
     d = jnp.where(scene.seg_lane >= 0, d, jnp.inf)
     near = jax.ops.segment_min(d, jnp.maximum(scene.seg_lane, 0), num_segments=L) < NEAR_RADIUS
-    order, owner = _whole_rings(scene.edge_lane, near, min(NEAR_EDGES, scene.edge_a.shape[0]))
+    order, owner = geometry.whole_rings(
+        scene.edge_lane, near, min(NEAR_EDGES, scene.edge_a.shape[0])
+    )
     return scene.edge_a[order], scene.edge_b[order], owner
 
 
@@ -315,12 +327,12 @@ def drivable_map(scene: Scene, xy: jax.Array):
     blocks = _meeting_square(scene.block_a, scene.block_b, scene.block_edge, L, xy)
     own = _meeting_square(scene.edge_a, scene.edge_b, scene.edge_lane, L, xy)
     lanes = jnp.where(scene.lane_block >= 0, blocks[jnp.maximum(scene.lane_block, 0)], own)
-    order, owner = _whole_rings(
+    order, owner = geometry.whole_rings(
         scene.edge_lane, lanes & scene.lane_valid, min(NEAR_EDGES, scene.edge_a.shape[0])
     )
     Q = scene.park_ring.shape[0]  # a car park per edge slot at most
     parks = _meeting_square(scene.park_a, scene.park_b, scene.park_ring, Q, xy)
-    p_order, p_owner = _whole_rings(scene.park_ring, parks, min(NEAR_PARK_EDGES, Q))
+    p_order, p_owner = geometry.whole_rings(scene.park_ring, parks, min(NEAR_PARK_EDGES, Q))
     a = jnp.concatenate([scene.edge_a[order], scene.park_a[p_order]])
     b = jnp.concatenate([scene.edge_b[order], scene.park_b[p_order]])
     owner = jnp.concatenate([owner, jnp.where(p_owner >= 0, L + p_owner, -1)])
@@ -337,7 +349,7 @@ def near_intersection_edges(scene: Scene, xy: jax.Array):
     owner = jnp.maximum(scene.inter_ring, 0)
     near = jax.ops.segment_min(d, owner, num_segments=I) < NEAR_RADIUS
     near |= geometry.inside_polygons(xy, scene.inter_a, scene.inter_b, scene.inter_ring, I)
-    order, kept = _whole_rings(scene.inter_ring, near, min(NEAR_INTERSECTION_EDGES, I))
+    order, kept = geometry.whole_rings(scene.inter_ring, near, min(NEAR_INTERSECTION_EDGES, I))
     return scene.inter_a[order], scene.inter_b[order], kept
 
 
@@ -487,50 +499,32 @@ def emergency_brake(ego: dynamics.EgoState) -> jax.Array:
     return dynamics.rear_axle(centre)
 
 
-def red_lights(
-    scene: Scene, t: jax.Array, lane: jax.Array, ignored: jax.Array | None = None
-) -> jax.Array:
-    """The light at step t of each path point's lane [...] (-1 = none), red only (the garage stops
-    at red lights alone), but for the lanes `ignored` (`world.lights_at`): TrafficLight.RED or
-    NO_LIGHT [...]."""
-    lights = lights_at(scene, t, ignored)
-    light = jnp.where(lane >= 0, lights[jnp.maximum(lane, 0)], NO_LIGHT)
-    return jnp.where(light == TrafficLight.RED, light, NO_LIGHT)
-
-
 def lane_limit_at(scene: Scene, path_s: jax.Array, lane: jax.Array, s: jax.Array) -> jax.Array:
     """The speed limit (m/s; NaN unknown) of the lane under the path point nearest arc length s:
     the garage's current lane."""
     return scene.lane_speed[jnp.maximum(lane[jnp.argmin(jnp.abs(path_s - s))], 0)]
 
 
-def idm_proposals(paths, path_s, valid, path_light, ego: dynamics.EgoState, targets, fc: Forecast):
-    """IDM proposals along each of P paths [P, W, 3] (arc lengths [P, W], valid [W], light [P, W])
-    at each of the target speeds [V] (m/s), from the ego's rear axle projected on the path at its
-    speed: rear-axle poses [P * V, PLAN_STEPS + 1, 3], path-major (proposal = path * V + speed)."""
-    P, V = paths.shape[0], targets.shape[0]
+def idm_proposals(paths, path_s, valid, ego: dynamics.EgoState, targets, fc: Forecast, red):
+    """IDM proposals along each of P paths [P, W, 3] (arc lengths [P, W], valid [W]) at each of the
+    target speeds [V] (m/s), from the ego's rear axle projected on the path at its speed, behind
+    the forecasts and the red route lanes `red` (`pdm_leader.red_route_lanes`): rear-axle poses
+    [P * V, PLAN_STEPS + 1, 3], path-major (proposal = path * V + speed)."""
     rear = jnp.stack([ego.x, ego.y])
-    s0 = jax.vmap(lambda p, s: geometry.project_on_path(rear, p[:, :2], s, valid)[0])(paths, path_s)
-    projected = jax.vmap(lambda p, s: project_forecast(p, s, valid, fc))(paths, path_s)  # [P, F, K]
-    lat = jnp.repeat(jnp.arange(P), V)
-    lon = jnp.tile(jnp.arange(V), P)
-    progress = jax.vmap(
-        lambda li, vt: unroll_idm(
-            paths[li],
-            path_s[li],
-            valid,
-            path_light[li],
-            s0[li],
-            ego.velocity,
-            vt,
-            fc,
-            PLAN_STEPS,
-            projected=(projected[0][li], projected[1][li]),
-        )
-    )(lat, targets[lon])  # [P * V, 81]
-    return jax.vmap(lambda li, s: geometry.interpolate_path(paths[li], path_s[li], valid, s))(
-        lat, progress
-    )
+
+    def along(path, s):
+        s0 = geometry.project_on_path(rear, path[:, :2], s, valid)[0]
+        progress = unroll_path(path, s, valid, s0, ego.velocity, targets, fc, red, PLAN_STEPS)
+        return geometry.interpolate_path(path, s, valid, progress)  # [V, 81, 3]
+
+    poses = jax.vmap(along)(paths, path_s)
+    return poses.reshape(-1, *poses.shape[2:])
+
+
+def observed_red_lanes(scene: Scene, view: View) -> pdm_leader.RedLanes:
+    """The red route lanes of PDM's observation at this step (those the ego was within while red
+    left out: `View.red_within`)."""
+    return pdm_leader.red_route_lanes(scene, view.t, view.red_within, view.ego.centre()[:2])
 
 
 def brake_or(
@@ -544,20 +538,27 @@ def brake_or(
     return jnp.where(brake, emergency_brake(ego), poses[best]), best, brake
 
 
-def pdm_closed(scene: Scene, view: View) -> Trajectory:
-    """PDM-Closed: 15 IDM proposals along the centreline and its +-1 m offsets, simulated and
-    scored; the best one's 8 s path (its IDM continued to 8 s), or the emergency brake."""
+def pdm_proposals(scene: Scene, view: View):
+    """PDM-Closed's 15 IDM proposals along the centreline and its +-1 m offsets: rear-axle poses
+    [15, PLAN_STEPS + 1, 3], (the centreline, its arc lengths, valid) and the forecasts."""
     ego = view.ego
     paths, path_s, valid, lane = proposal_paths(scene, ego)
-    light = jnp.broadcast_to(red_lights(scene, view.t, lane, view.red_within), path_s.shape)
     fc = observation(scene, view)
     rear = jnp.stack([ego.x, ego.y])
     s_rear, _ = geometry.project_on_path(rear, paths[0, :, :2], path_s[0], valid)
     limit = lane_limit_at(scene, path_s[0], lane, s_rear)
     limit = jnp.where(jnp.isfinite(limit) & (limit > 0), limit, FALLBACK_SPEED)
     targets = limit * jnp.asarray(SPEED_FRACTIONS, paths.dtype)
-    poses = idm_proposals(paths, path_s, valid, light, ego, targets, fc)  # [15, 81, 3]
+    poses = idm_proposals(paths, path_s, valid, ego, targets, fc, observed_red_lanes(scene, view))
+    return poses, (paths[0], path_s[0], valid), fc
+
+
+def pdm_closed(scene: Scene, view: View) -> Trajectory:
+    """PDM-Closed: 15 IDM proposals (`pdm_proposals`), simulated and scored; the best one's 8 s
+    path (its IDM continued to 8 s), or the emergency brake."""
+    ego = view.ego
+    poses, centreline, fc = pdm_proposals(scene, view)
     states = simulate_proposals(ego, poses[:, : PROPOSAL_STEPS + 1])
-    scores = score_proposals(scene, states, fc, (paths[0], path_s[0], valid))
+    scores = score_proposals(scene, states, fc, centreline)
     plan, _, _ = brake_or(ego, scores, poses, BRAKE_MAX_SPEED)
     return Trajectory(plan, jnp.asarray(PLAN_STEPS + 1))

@@ -981,45 +981,111 @@ def pdm_paths(w: World, ego: Ego):
     return paths, lane
 
 
+PDM_CORRIDOR_SECONDS = 8.0  # the garage's trajectory horizon at the top target speed
+
+
+def pdm_red_lanes(w: World, t: int, ignored=frozenset()) -> list[int]:
+    """The route lanes whose light is red at t (`_get_traffic_light_geometries`), but `ignored`."""
+    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
+    return [
+        k for k in range(w.L) if row[k] == TrafficLight.RED and w.on_route[k] and k not in ignored
+    ]
+
+
+def pdm_corridor(path: HeadedPath, s0: float, length: float):
+    """`_get_driving_corridor`: the path's vertices with arc length in [s0, s0 + length] (clipped to
+    the path; the interpolated ends where fewer than two), buffered by half the ego's width with
+    square caps (None: no segment)."""
+    lo, hi = min(max(s0, 0.0), path.end), min(max(s0 + length, 0.0), path.end)
+    pts = [p for p, q in zip(path.xy, path.s, strict=True) if lo <= q <= hi]
+    pts = [p for i, p in enumerate(pts) if i == 0 or not np.array_equal(p, pts[i - 1])]
+    if len(pts) < 2:
+        pts = [np.array(path.pose(lo)[:2]), np.array(path.pose(hi)[:2])]
+    if all(np.array_equal(p, pts[0]) for p in pts):
+        return None
+    return shapely.LineString(pts).buffer(EGO_WIDTH / 2, cap_style="square")
+
+
+def pdm_ego_polygon(x: float, y: float, heading: float):
+    """`CarFootprint.build_from_rear_axle`: the ego's box from its rear-axle pose."""
+    cx, cy = (
+        x + REAR_AXLE_TO_CENTRE * math.cos(heading),
+        y + REAR_AXLE_TO_CENTRE * math.sin(heading),
+    )
+    return box(cx, cy, heading, EGO_LENGTH, EGO_WIDTH)
+
+
 def pdm_unroll(
-    path: HeadedPath, stops, s0: float, v0: float, v_target: float, fc: PdmForecast,
-    cache: dict | None = None,
-):  # fmt: skip
-    """IDM progress [81] along a path behind the forecasts (at step k the forecast of the even step
-    k - k % 2), a red light and the path's end, the leader searched at even steps and held at odd
-    ones, the first step's the garage's zeroed one (at arc length 0, still). No clamp of the speed
-    at 0 (BatchIDMPolicy). `cache`: the obstacles and their projections on this path per forecast
-    step (shared by the proposals of one path)."""
-    K = fc.xy.shape[1]
-    cache = {} if cache is None else cache
-    s, v = s0, v0
-    lead_end, v_lead = 0.0, 0.0
-    out = [s0]
+    w: World, path: HeadedPath, red: list[int], s0: float, v0: float, targets, fc: PdmForecast
+) -> list[list[float]]:
+    """The garage's PDMGenerator along one path: IDM progress [81] per target speed, unrolled
+    together; at even steps each proposal's leader among the forecast boxes and red route lanes
+    `red` meeting the path's corridor, ahead of it (centroid arc length past its own), nearest to
+    its box by polygon distance, written into one record per update in proposal order (a field a
+    proposal does not set keeps the previous one's) over the first 4 s, and per proposal after
+    (`generate_trajectory` continues the best alone). No clamp of the speed at 0."""
+    V, F, K = len(targets), fc.xy.shape[0], fc.xy.shape[1]
+    corridor = pdm_corridor(path, s0, PDM_CORRIDOR_SECONDS * max(abs(x) for x in targets))
+    red_polys = [w.polygons[k] for k in red]
+    red_meets = [corridor is not None and g.intersects(corridor) for g in red_polys]
+    red_s = (
+        path.project(np.array([[g.centroid.x, g.centroid.y] for g in red_polys]))[0] if red else []
+    )
+    s, v = [s0] * V, [v0] * V
+    lead = [(0.0, 0.0, 0.0)] * V  # (place, speed, rear length): the zeroed record of step 1
+    out = [[s0] for _ in range(V)]
+    p = PDM_IDM
     for k in range(1, PLAN_POSES):
-        f = min(k - k % 2, fc.xy.shape[0] - 1)
-        if f not in cache:
-            obstacles = [
-                Obstacle(fc.xy[f, i, 0], fc.xy[f, i, 1], fc.yaw[i], fc.speed[i], fc.length[i],
-                         fc.width[i])
-                for i in range(K)
-            ]  # fmt: skip
-            cache[f] = (obstacles, path.project(fc.xy[f]) if K else None)
-        obstacles, projected = cache[f]
         if k % 2 == 0:
-            gap, v_lead = leader(path, stops, s, EGO_LENGTH, EGO_WIDTH, obstacles, projected)
-            lead_end = s + gap
-        gap = lead_end - s
-        p = PDM_IDM
-        s_star = (
-            p["min_gap"]
-            + v * p["headway"]
-            + v * (v - v_lead) / (2.0 * math.sqrt(p["accel_max"] * p["decel_max"]))
-        )
-        s_alpha = max(gap, p["min_gap"])
-        acc = p["accel_max"] * (1.0 - (v / v_target) ** PDM_IDM_EXPONENT - (s_star / s_alpha) ** 2)
-        acc = min(max(acc, -p["decel_max"]), p["accel_max"])
-        s, v = s + DT * v, v + DT * acc  # JAX (and the garage): no clamp at 0
-        out.append(s)
+            f = min(k, F - 1)
+            boxes = [
+                box(fc.xy[f, i, 0], fc.xy[f, i, 1], fc.yaw[i], fc.length[i], fc.width[i])
+                for i in range(K)
+            ]
+            meets = [corridor is not None and b.intersects(corridor) for b in boxes]
+            box_s = path.project(fc.xy[f])[0] if K else []
+            record = [0.0, 0.0, 0.0]
+            new = []
+            for i in range(V):
+                if k > PDM_PROPOSAL_STEPS:
+                    record = [0.0, 0.0, 0.0]  # generate_trajectory: the best proposal alone
+                x, y, h = path.pose(s[i])
+                ego_poly = pdm_ego_polygon(x, y, h)
+                best = None  # (distance, speed or None for a red lane); boxes first, in slot order
+                for j in range(K):
+                    if meets[j] and box_s[j] > s[i]:
+                        d = ego_poly.distance(boxes[j])
+                        if best is None or d < best[0]:
+                            best = (d, fc.speed[j] * math.cos(fc.yaw[j] - h))
+                for j in range(len(red)):
+                    if red_meets[j] and red_s[j] > s[i]:
+                        d = ego_poly.distance(red_polys[j])
+                        if best is None or d < best[0]:
+                            best = (d, None)
+                if best is not None:
+                    record[0] = s[i] + best[0]
+                    if best[1] is not None:
+                        record[1] = best[1]
+                else:
+                    record[0] = path.end
+                    record[2] = EGO_LENGTH / 2
+                new.append(tuple(record))
+            lead = new
+        for i in range(V):
+            place, v_lead, rear = lead[i]
+            gap = place - s[i] - rear
+            s_star = (
+                p["min_gap"]
+                + v[i] * p["headway"]
+                + v[i] * (v[i] - v_lead) / (2.0 * math.sqrt(p["accel_max"] * p["decel_max"]))
+            )
+            s_alpha = max(gap, p["min_gap"])
+            acc = p["accel_max"] * (
+                1.0 - (v[i] / targets[i]) ** PDM_IDM_EXPONENT - (s_star / s_alpha) ** 2
+            )
+            acc = min(max(acc, -p["decel_max"]), p["accel_max"])
+            s[i], v[i] = s[i] + DT * v[i], v[i] + DT * acc  # JAX (and the garage): no clamp at 0
+            out[i].append(s[i])
     return out
 
 
@@ -1224,14 +1290,6 @@ def pdm_emergency_brake(ego: Ego) -> np.ndarray:
     return np.array(out)
 
 
-def red_lights(w: World, t: int, lane, ignored=frozenset()) -> list[int]:
-    """The lights at t of the lanes under a path's points, red only (the garage stops at red alone),
-    none for the lanes `ignored` (the red lights PDM's observation has dropped)."""
-    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
-    lights = [int(row[k]) if k >= 0 and k not in ignored else NO_LIGHT for k in lane]
-    return [x if x == TrafficLight.RED else NO_LIGHT for x in lights]
-
-
 def plan_pdm_closed(
     w: World, t: int, ego: Ego, boxes: Boxes, detail: dict | None = None, ignored=frozenset()
 ):
@@ -1240,7 +1298,7 @@ def plan_pdm_closed(
     continued to 8 s; ties: the lowest proposal), or the emergency brake when it collides at fault
     within 2 s at an ego speed of at most 5 m/s. `detail`, if given, receives the scores."""
     paths, lane = pdm_paths(w, ego)
-    lights = red_lights(w, t, lane, ignored)
+    red = pdm_red_lanes(w, t, ignored)
     cx, cy, _ = ego.centre()
     fc = pdm_forecast(boxes, w.types, cx, cy, PLAN_POSES - 1)
     rear = np.array([[ego.x, ego.y]])
@@ -1251,9 +1309,8 @@ def plan_pdm_closed(
     limit = limit if np.isfinite(limit) and limit > 0 else PDM_FALLBACK_SPEED
     poses = []
     for li, path in enumerate(paths):
-        stops, cache = stops_on(path, lights), {}
-        for frac in PDM_FRACTIONS:
-            prog = pdm_unroll(path, stops, s0[li], ego.velocity, limit * frac, fc, cache)
+        targets = [limit * frac for frac in PDM_FRACTIONS]
+        for prog in pdm_unroll(w, path, red, s0[li], ego.velocity, targets, fc):
             poses.append(np.array([path.pose(q) for q in prog]))
     proposals = [pdm_simulate(ego, p[: PDM_PROPOSAL_STEPS + 1]) for p in poses]
     scores = pdm_score(w, proposals, fc, paths[0])
@@ -1275,7 +1332,6 @@ STR2_RULES = {
     "clip_progress": False,
     "speed_limit": None,  # set per step: the current lane's limit (inf: none known)
 }
-NEAR_LANES_RADIUS = 80.0  # JAX: the lanes a model path's red lights are looked up in
 
 
 def str2_model_poses(ego: Ego, prediction: np.ndarray) -> np.ndarray:
@@ -1288,24 +1344,6 @@ def str2_model_poses(ego: Ego, prediction: np.ndarray) -> np.ndarray:
         y = cy + math.sin(ch) * px + math.cos(ch) * py
         out.append(rear_axle(x, y, ch + pyaw))
     return np.array(out)
-
-
-def _red_under(w: World, t: int, ego: Ego, xy: np.ndarray, ignored=frozenset()) -> list[int]:
-    """RED for each point [n, 2] inside a lane whose light is red at t, else NO_LIGHT (JAX: lanes
-    whose baseline passes within NEAR_LANES_RADIUS of the ego's rear axle)."""
-    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
-    rear = shapely.Point(ego.x, ego.y)
-    red = [
-        k
-        for k in range(w.L)
-        if row[k] == TrafficLight.RED
-        and k not in ignored
-        and w.baselines[k].distance(rear) < NEAR_LANES_RADIUS
-    ]
-    hit = np.zeros(len(xy), bool)
-    for k in red:
-        hit |= shapely.contains_xy(w.polygons[k], xy[:, 0], xy[:, 1])
-    return [TrafficLight.RED if h else NO_LIGHT for h in hit]
 
 
 def plan_str2(
@@ -1323,7 +1361,7 @@ def plan_str2(
         return model
     paths, lane = pdm_paths(w, ego)
     centre = paths[0]
-    c_lights = red_lights(w, t, lane, ignored)
+    red = pdm_red_lanes(w, t, ignored)
     cx, cy, _ = ego.centre()
     fc = pdm_forecast(boxes, w.types, cx, cy, PLAN_POSES - 1)
     rear = np.array([[ego.x, ego.y]])
@@ -1331,18 +1369,16 @@ def plan_str2(
     limit = w.lane_speed[max(int(lane[int(np.argmin(np.abs(centre.s - s_rear)))]), 0)]
     known = bool(np.isfinite(limit) and limit > 0)
     target = limit if known else PDM_FALLBACK_SPEED
-    groups = [(centre, c_lights)]
+    groups = [centre]
     for off in STR2_OFFSETS:
         xy = np.array([[p[0] - off * math.sin(p[2]), p[1] + off * math.cos(p[2])] for p in model])
         arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
-        path = HeadedPath(xy, arc, model[:, 2])
-        groups.append((path, _red_under(w, t, ego, xy, ignored)))
+        groups.append(HeadedPath(xy, arc, model[:, 2]))
     poses = []
-    for path, lights in groups:
+    targets = [target * frac for frac in PDM_FRACTIONS]
+    for path in groups:
         s0 = float(path.project(rear)[0][0])
-        stops, cache = stops_on(path, lights), {}
-        for frac in PDM_FRACTIONS:
-            prog = pdm_unroll(path, stops, s0, ego.velocity, target * frac, fc, cache)
+        for prog in pdm_unroll(w, path, red, s0, ego.velocity, targets, fc):
             poses.append(np.array([path.pose(q) for q in prog]))
     poses.append(model)
     proposals = [pdm_simulate(ego, p[: PDM_PROPOSAL_STEPS + 1]) for p in poses]

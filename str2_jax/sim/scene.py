@@ -115,6 +115,7 @@ class Scene(NamedTuple):
     lane_on_route: np.ndarray  # [L] bool, the lane's roadblock is on the route
     lane_is_connector: np.ndarray  # [L] bool
     lane_valid: np.ndarray  # [L] bool
+    lane_centroid: np.ndarray  # [L, 2] m, its polygon's centroid (PDM projects it on a path)
     lane_light: np.ndarray  # [T, L] int32 TrafficLight, NO_LIGHT where uncontrolled
     edge_a: np.ndarray  # [E, 2] m, lane-polygon edges
     edge_b: np.ndarray  # [E, 2] m
@@ -357,6 +358,10 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
     seg_a, seg_b = cat(seg_a, (0, 2)), cat(seg_b, (0, 2))
     seg_lane, seg_s = cat(seg_lane, (0,)).astype(np.int32), cat(seg_s, (0,))
     edge_a, edge_b, edge_lane = _polygon_edges(rings)
+    centroids = np.array(
+        [[p.centroid.x, p.centroid.y] if p is not None and not p.is_empty else r.mean(0)
+         for p, r in zip(polygons, rings, strict=True)], np.float64,
+    ).reshape(-1, 2)  # fmt: skip
     drive_a, drive_b, drive_ring = _polygon_edges(
         [m.element(int(e)) for e in m.of_type(MapType.DRIVABLE_AREA)]
     )
@@ -538,6 +543,7 @@ def scene_arrays(scenario: Scenario, bucket: Bucket | None = None) -> tuple[Scen
         lane_on_route=_pad(on_route, bucket.lanes, False),
         lane_is_connector=_pad(m.types[lanes] == MapType.LANE_CONNECTOR, bucket.lanes, False),
         lane_valid=_pad(np.ones(L, bool), bucket.lanes, False),
+        lane_centroid=_pad(centroids, bucket.lanes, 0.0),
         lane_light=_pad(_pad(lane_light.T, bucket.lanes, NO_LIGHT).T, Tc, NO_LIGHT),
         edge_a=edge_a,
         edge_b=edge_b,

@@ -32,10 +32,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from str2_jax.data.scenario import TrafficLight
 from str2_jax.sim import dynamics, geometry, pdm
-from str2_jax.sim.scene import NO_LIGHT, Scene
-from str2_jax.sim.world import PLAN_STEPS, Trajectory, View, lights_at
+from str2_jax.sim.scene import Scene
+from str2_jax.sim.world import PLAN_STEPS, Trajectory, View
 
 MODEL_OFFSETS = (0.0, -1.0, 1.0)  # m to the left of each model pose (str_lateral_offsets + 0)
 CENTRELINE_CANDIDATES = len(pdm.SPEED_FRACTIONS)  # 5
@@ -81,19 +80,6 @@ def model_paths(poses: jax.Array):
     return paths, s, jnp.ones(poses.shape[0], bool)
 
 
-def red_lights_under(
-    scene: Scene, t: jax.Array, points: jax.Array, ignored: jax.Array | None = None
-) -> jax.Array:
-    """TrafficLight.RED where a point [..., 2] lies in a lane whose light is red at step t (but for
-    the lanes `ignored` [L]), else NO_LIGHT [...] (the stops of a path that follows no lane)."""
-    lights = lights_at(scene, t, ignored)
-    L = scene.lane_valid.shape[0]
-    edge_a, edge_b, edge_lane = pdm.near_lane_edges(scene, points.reshape(-1, 2)[0])
-    holding = geometry.inside_polygons(points, edge_a, edge_b, edge_lane, L, strict=False)
-    red = (holding & (lights == TrafficLight.RED)).any(-1)
-    return jnp.where(red, TrafficLight.RED, NO_LIGHT).astype(lights.dtype)
-
-
 def candidates(scene: Scene, view: View, poses: jax.Array, fc: pdm.Forecast):
     """The 21 candidates' rear-axle poses [CANDIDATES, PLAN_STEPS + 1, 3] (module docstring) and
     (the centreline path, arc lengths, valid) that progress is measured along, and the current
@@ -108,11 +94,10 @@ def candidates(scene: Scene, view: View, poses: jax.Array, fc: pdm.Forecast):
     targets = jnp.where(known, limit, pdm.FALLBACK_SPEED) * jnp.asarray(
         pdm.SPEED_FRACTIONS, poses.dtype
     )
-    c_light = pdm.red_lights(scene, view.t, c_lane, view.red_within)[None]
-    on_centreline = pdm.idm_proposals(*centre, c_light, ego, targets, fc)  # [5, 81, 3]
+    red = pdm.observed_red_lanes(scene, view)
+    on_centreline = pdm.idm_proposals(*centre, ego, targets, fc, red)  # [5, 81, 3]
     m_paths, m_s, m_valid = model_paths(poses)
-    m_light = red_lights_under(scene, view.t, m_paths[..., :2], view.red_within)
-    on_model = pdm.idm_proposals(m_paths, m_s, m_valid, m_light, ego, targets, fc)  # [15, 81, 3]
+    on_model = pdm.idm_proposals(m_paths, m_s, m_valid, ego, targets, fc, red)  # [15, 81, 3]
     every = jnp.concatenate([on_centreline, on_model, poses[None]])
     return every, (c_paths[0], c_s[0], c_valid), jnp.where(known, limit, jnp.inf)
 
