@@ -17,11 +17,11 @@ from scipy.signal import savgol_filter
 from str2_jax.data.scenario import AgentType, TrafficLight
 from str2_jax.sim import (
     agents,
+    corridor,
     dynamics,
     geometry,
     metrics,
     pdm,
-    pdm_leader,
     planners,
     reference,
     world,
@@ -365,7 +365,7 @@ def test_pdm_idm_brakes_on_its_first_step_behind_the_generators_zeroed_leader():
             xy=jnp.zeros((PLAN_STEPS + 1, 1, 2)), yaw=none, speed=none, length=none + 4.0,
             width=none + 2.0, valid=jnp.zeros(1, bool), static=jnp.zeros(1, bool),
         )  # fmt: skip
-        no_red = pdm_leader.RedLanes(
+        no_red = corridor.RedLanes(
             a=jnp.zeros((1, 2)), b=jnp.zeros((1, 2)), owner=jnp.full(1, -1),
             centroid=jnp.zeros((1, 2)), valid=jnp.zeros(1, bool),
         )  # fmt: skip

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from str2_jax.data.scenario import DT, AgentType
-from str2_jax.sim import dynamics, geometry, idm, pdm_leader
+from str2_jax.sim import corridor, dynamics, geometry, idm, pdm_leader
 from str2_jax.sim.scene import Scene
 from str2_jax.sim.world import PLAN_STEPS, Boxes, Trajectory, View
 
@@ -158,7 +158,7 @@ def proposal_paths(scene: Scene, ego: dynamics.EgoState):
 
 
 def unroll_path(
-    path, path_s, valid, s0, v0, targets, fc: Forecast, red: pdm_leader.RedLanes, steps: int,
+    path, path_s, valid, s0, v0, targets, fc: Forecast, red: corridor.RedLanes, steps: int,
     p=PROPOSAL_IDM, projected=None,
 ):  # fmt: skip
     """IDM progress [V, steps + 1] of V proposals along one path [W, 3] (arc lengths [W], valid
@@ -174,10 +174,10 @@ def unroll_path(
         projected = project_forecast(path, path_s, valid, fc)
     o_s = projected[0]
     reach = pdm_leader.CORRIDOR_SECONDS * jnp.max(jnp.abs(targets))
-    lane = pdm_leader.corridor(path, path_s, valid, s0, reach, 0.5 * dynamics.EGO_WIDTH)
+    lane = corridor.corridor(path, path_s, valid, s0, reach, 0.5 * dynamics.EGO_WIDTH)
     candidates = pdm_leader.meeting_boxes(lane, s0, fc, projected)
     red_s, _ = geometry.project_on_path(red.centroid, path[:, :2], path_s, valid)
-    red_meets = pdm_leader.red_meeting(lane, red)
+    red_meets = corridor.red_meeting(lane, red)
     end = path_s[jnp.maximum(valid.sum(), 1) - 1]
     last = fc.xy.shape[0] - 1
 
@@ -508,7 +508,7 @@ def lane_limit_at(scene: Scene, path_s: jax.Array, lane: jax.Array, s: jax.Array
 def idm_proposals(paths, path_s, valid, ego: dynamics.EgoState, targets, fc: Forecast, red):
     """IDM proposals along each of P paths [P, W, 3] (arc lengths [P, W], valid [W]) at each of the
     target speeds [V] (m/s), from the ego's rear axle projected on the path at its speed, behind
-    the forecasts and the red route lanes `red` (`pdm_leader.red_route_lanes`): rear-axle poses
+    the forecasts and the red route lanes `red` (`corridor.red_route_lanes`): rear-axle poses
     [P * V, PLAN_STEPS + 1, 3], path-major (proposal = path * V + speed)."""
     rear = jnp.stack([ego.x, ego.y])
 
@@ -521,10 +521,10 @@ def idm_proposals(paths, path_s, valid, ego: dynamics.EgoState, targets, fc: For
     return poses.reshape(-1, *poses.shape[2:])
 
 
-def observed_red_lanes(scene: Scene, view: View) -> pdm_leader.RedLanes:
+def observed_red_lanes(scene: Scene, view: View) -> corridor.RedLanes:
     """The red route lanes of PDM's observation at this step (those the ego was within while red
     left out: `View.red_within`)."""
-    return pdm_leader.red_route_lanes(scene, view.t, view.red_within, view.ego.centre()[:2])
+    return corridor.red_route_lanes(scene, view.t, view.red_within, view.ego.centre()[:2])
 
 
 def brake_or(

@@ -9,20 +9,24 @@ PDM-Closed (proposals around the centreline, scored) builds on `idm.idm_step` an
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from str2_jax.data.scenario import DT
-from str2_jax.sim import dynamics, geometry, idm
-from str2_jax.sim.scene import NO_LIGHT, START, Scene
-from str2_jax.sim.world import PLAN_STEPS, Trajectory, View, _obstacles, lights_at
+from str2_jax.sim import corridor, dynamics, geometry, idm
+from str2_jax.sim.scene import START, Scene
+from str2_jax.sim.world import PLAN_STEPS, Trajectory, View
 
 #: the `idm` planner's version, in its reports (`simulate.planner_version`). 1: along the Scenario's
-#: route lanes joined end to end; 2: along nuPlan's breadth-first path (`idm_route`)
-IDM_VERSION = 2
+#: route lanes joined end to end; 2: along nuPlan's breadth-first path (`idm_route`); 3: behind the
+#: leader nuPlan's IDMPlanner finds in its occupancy map along its corridor (2026-12-25)
+IDM_VERSION = 3
 IDM_PLANNER = idm.IDMParams(decel_max=3.0)  # idm_planner.yaml
 IDM_PLANNER_STEP = 0.5  # s: the devkit's IDMPlanner plans 16 samples 0.5 s apart
-IDM_PLANNER_RADIUS = 40.0  # m: obstacles it considers
+IDM_PLANNER_RADIUS = 40.0  # m: the road users it observes (centre to centre)
+IDM_PLANNER_HORIZON = 8.0  # s: its 16 samples; the corridor reaches the target speed x this ahead
 
 
 def log_replay(scene: Scene, view: View) -> Trajectory:
@@ -50,39 +54,76 @@ def constant_velocity(scene: Scene, view: View) -> Trajectory:
     return Trajectory(poses, jnp.asarray(PLAN_STEPS + 1))
 
 
+class Lead(NamedTuple):
+    """The IDMPlanner's leader (`IDMLeadAgentState`): the gap its IDM sees (m, its rear length
+    taken off) and its speed along the ego's heading (m/s)."""
+
+    gap: jax.Array
+    speed: jax.Array
+
+
+def idm_planner_leader(c: corridor.Corridor, pose, boxes, meets, speed, yaw, red, s, end) -> Lead:
+    """nuPlan's `AbstractIDMPlanner._get_leading_object` for the ego's box centre pose [3] at arc
+    length s: of the boxes [A, 4, 2] (`meets`: observed [A]; speed [A] m/s, 0 for a static object;
+    yaw [A]) and red route lanes (`corridor.RedLanes`) that meet the corridor c or the ego's box
+    (the devkit's union of the two), the nearest to the ego's box by polygon distance; its gap is
+    that distance, its speed the road user's along the ego's heading (0 for a red lane). With none,
+    the path's end `end` with a rear length of half the ego's. Ties: boxes first, in slot order."""
+    ego = geometry.box_corners(
+        pose[:2], pose[2], jnp.asarray(dynamics.EGO_LENGTH), jnp.asarray(dynamics.EGO_WIDTH)
+    )
+    d_box = geometry.quad_quad_distance(ego[None], boxes)  # [A]
+    box_meets = meets & (jax.vmap(lambda q: corridor.box_meets(c, q))(boxes) | (d_box <= 0))
+    d_red = corridor.red_distances(ego[None], red)[0]  # [R]
+    red_meets = corridor.red_meeting(c, red) | (red.valid & (d_red <= 0))
+    d = jnp.concatenate(
+        [jnp.where(box_meets, d_box, jnp.inf), jnp.where(red_meets, d_red, jnp.inf)]
+    )
+    k = jnp.argmin(d)
+    A = boxes.shape[0]
+    kb = jnp.minimum(k, A - 1)
+    v_box = speed[kb] * jnp.cos(yaw[kb] - pose[2])
+    found = jnp.isfinite(d[k])
+    return Lead(
+        jnp.where(found, d[k], end - s - 0.5 * dynamics.EGO_LENGTH),
+        jnp.where(found & (k < A), v_box, 0.0),
+    )
+
+
 def idm_planner(scene: Scene, view: View) -> Trajectory:
-    """nuPlan's IDMPlanner: along its breadth-first path (`scene.centreline`, `idm_route`), IDM
-    speeds behind the nearest obstacle on it (objects within 40 m, not forecast; lights not green;
-    the path's end), 16 samples 0.5 s apart interpolated to DT. Target speed: the path's first lane's
-    limit (10 m/s unknown) or the ego's logged starting speed if higher, fixed for the scenario."""
+    """nuPlan's IDMPlanner: along its breadth-first path (`scene.centreline`, `idm_route`), 16
+    samples 0.5 s apart (interpolated to DT) of IDM behind the leader of `idm_planner_leader` at each
+    sample: the road users within 40 m of the ego's centre now (not forecast) and the red lanes of
+    the route's roadblocks, against the corridor from the ego's arc length over the target speed x
+    8 s (nuPlan's `trim_path`, buffered by half the ego's width with square caps) joined with the
+    ego's box: the real one at the first sample, then the box centred on the path at the planned arc
+    length. Target speed: the path's first lane's limit (10 m/s unknown) or the ego's logged
+    starting speed if higher, fixed for the scenario."""
     path, path_s, valid = scene.centreline, scene.centreline_s, scene.centreline_valid
-    lights = lights_at(scene, view.t)
-    owner = scene.centreline_lane
-    path_light = jnp.where(owner >= 0, lights[jnp.maximum(owner, 0)], NO_LIGHT)
+    end = path_s[jnp.maximum(valid.sum(), 1) - 1]
     centre = view.ego.centre()
     s0, _ = geometry.project_on_path(centre[:2], path[:, :2], path_s, valid)
     limit = scene.centreline_speed[0]
     start_speed = jnp.linalg.norm(scene.ego_vel[START])
     v_target = jnp.maximum(jnp.where(jnp.isfinite(limit) & (limit > 0), limit, 10.0), start_speed)
-    obstacles = _obstacles(view.agents)
-    near = jnp.linalg.norm(obstacles.xy - centre[:2], axis=-1) < IDM_PLANNER_RADIUS
-    obstacles = obstacles._replace(valid=obstacles.valid & near)
-    length = jnp.asarray(dynamics.EGO_LENGTH, centre.dtype)
-    width = jnp.asarray(dynamics.EGO_WIDTH, centre.dtype)
-    skip = jnp.zeros(obstacles.valid.shape, bool)
+    b = view.agents
+    observed = b.valid & (jnp.linalg.norm(b.xy - centre[:2], axis=-1) < IDM_PLANNER_RADIUS)
+    boxes = geometry.box_corners(b.xy, b.yaw, b.length, b.width)
+    speed = jnp.where(b.static, 0.0, jnp.linalg.norm(b.velocity, axis=-1))
+    no_memory = jnp.zeros(scene.lane_valid.shape, bool)  # the IDMPlanner keeps none
+    red = corridor.red_route_lanes(scene, view.t, no_memory, centre[:2])
+    reach = v_target * IDM_PLANNER_HORIZON
+    n_coarse = round(IDM_PLANNER_HORIZON / IDM_PLANNER_STEP)
 
     def tick(carry, _):
-        s, v = carry
-        gap, v_lead = idm.leader_on_path(
-            path, path_s, valid, path_light, s, length, width, obstacles, skip
-        )
-        s, v = idm.idm_step(s, v, v_target, gap, v_lead, IDM_PLANNER, IDM_PLANNER_STEP)
-        return (s, v), s
+        s, v, pose = carry
+        c = corridor.corridor(path, path_s, valid, s, reach, 0.5 * dynamics.EGO_WIDTH, "devkit")
+        lead = idm_planner_leader(c, pose, boxes, observed, speed, b.yaw, red, s, end)
+        s, v = idm.idm_step(s, v, v_target, lead.gap, lead.speed, IDM_PLANNER, IDM_PLANNER_STEP)
+        return (s, v, geometry.interpolate_path(path, path_s, valid, s)), s
 
-    n_coarse = round(PLAN_STEPS * DT / IDM_PLANNER_STEP)
-    _, s_coarse = jax.lax.scan(
-        tick, (s0, jnp.maximum(view.ego.velocity, 0.0)), None, length=n_coarse
-    )
+    # the devkit's ego speed: the centre's longitudinal velocity, not clamped (idm_step clamps after)
+    _, s_coarse = jax.lax.scan(tick, (s0, view.ego.velocity, centre), None, length=n_coarse)
     s_coarse = jnp.concatenate([s0[None], s_coarse])
     t_fine = jnp.arange(PLAN_STEPS + 1) * DT
     s_fine = jnp.interp(t_fine, jnp.arange(n_coarse + 1) * IDM_PLANNER_STEP, s_coarse)

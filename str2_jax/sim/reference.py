@@ -482,54 +482,6 @@ def idm_step(progress, v, v_target, gap, v_lead, p: dict, dt: float) -> tuple[fl
     return progress + dt * v, max(v + dt * acc, 0.0)
 
 
-class Obstacle(NamedTuple):
-    x: float
-    y: float
-    yaw: float
-    speed: float
-    length: float
-    width: float
-
-
-def stops_on(path: Path, lights: list[int]) -> np.ndarray:
-    """Arc lengths of the path points whose lane has a light that is not green."""
-    return np.array(
-        [
-            q
-            for q, x in zip(path.s, lights, strict=True)
-            if x != NO_LIGHT and x != TrafficLight.GREEN
-        ]
-    )
-
-
-def leader(path: Path, stops, s: float, length: float, width: float, obstacles, projected=None):
-    """(gap, leader speed) of a follower at arc length s on a path (the centreline planners'
-    rule): the nearest obstacle whose centre lies within half their widths of the path ahead of
-    the follower's centre, a stop at the first path point ahead of the follower's front whose
-    lane's light is not green, or the path's end; whichever is nearest (an obstacle wins ties). A
-    leading obstacle's speed counts along the path's heading at the follower. `projected`: the
-    obstacles' (arc lengths, distances) on the path, if known."""
-    end = path.end
-    best_gap, best = np.inf, None
-    if obstacles:
-        if projected is None:
-            projected = path.project(np.array([[o.x, o.y] for o in obstacles]))
-        for o, os_, od in zip(obstacles, *projected, strict=True):
-            if od <= 0.5 * (width + o.width) and s < os_ < end:
-                gap = os_ - s - 0.5 * length - 0.5 * o.length
-                if gap < best_gap:
-                    best_gap, best = gap, (o, os_)
-    ahead = [q for q in stops if q > s + 0.5 * length]
-    stop_gap = min(ahead) - s - 0.5 * length if ahead else np.inf
-    end_gap = end - s - 0.5 * length
-    if best is not None and best_gap <= min(stop_gap, end_gap):
-        o, _ = best
-        heading_here = path.pose(s)[2]  # the follower's own heading (as the devkit)
-        return best_gap, o.speed * math.cos(o.yaw - heading_here)
-    return min(stop_gap, end_gap), 0.0
-
-
-# ---------------------------------------------------------------------- nuPlan's IDM agents
 MIN_PATH_LENGTH = 20.0  # idm_agents: minimum_path_length
 END_ZONE, END_SEGMENTS = 1.5, 3  # JAX: `geometry.END_ZONE`, `geometry.END_SEGMENTS`
 #: set to a list to record each IDM turn: (step, slot, leader key or "free", gap, route lanes)
@@ -716,11 +668,6 @@ def agent_pose(ag: Agents, j: int) -> tuple[float, float, float]:
     return tuple(float(v) for v in ag.agents[j].pose())
 
 
-def _path_lights(w: World, lanes: np.ndarray, t: int) -> list[int]:
-    row = w.lane_light[min(t, w.lane_light.shape[0] - 1)]
-    return [int(row[lane]) if lane >= 0 else NO_LIGHT for lane in lanes]
-
-
 def _logged_valid(w: World, j: int, t: int) -> bool:
     return bool(t < w.T and w.valid[j, min(t, w.valid.shape[1] - 1)])
 
@@ -837,35 +784,60 @@ def plan_constant_velocity(ego: Ego) -> np.ndarray:
     return np.array(out)
 
 
+PLANNER_HORIZON = PLANNER_SAMPLES * PLANNER_INTERVAL  # s: the corridor's reach at the target speed
+
+
+def idm_trim_path(path: Path, s0: float, length: float) -> np.ndarray:
+    """nuPlan's `trim_path` from s0 over `length` m, both clipped to the path as
+    `_get_expanded_ego_path` clips them: points [n, 2]."""
+    lo, hi = min(max(s0, 0.0), path.end), min(max(s0 + length, 0.0), path.end)
+    front, tail = np.flatnonzero(path.s > lo), np.flatnonzero(path.s < hi)
+    if front.size == 0:
+        return path.xy[-2:]
+    if tail.size == 0:
+        return path.xy[:2]
+    inner = path.xy[front[0] : tail[-1] + 1]
+    return np.vstack([path.pose(lo)[:2], inner, path.pose(hi)[:2]])
+
+
 def plan_idm(w: World, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
-    """nuPlan's IDMPlanner along its breadth-first path (`scene.centreline`; the listed leader rule;
-    lights not green stop it; target speed fixed: the path's first lane's limit or 10 m/s, or the
-    logged start speed if higher); 16 steps of 0.5 s, linearly interpolated to DT."""
+    """nuPlan's IDMPlanner along its breadth-first path (`scene.centreline`; target speed fixed:
+    the path's first lane's limit or 10 m/s, or the logged start speed if higher); 16 steps of 0.5
+    s, linearly interpolated to DT. Each step's leader (`_get_leading_object`): of the boxes within
+    40 m of the ego's centre now and the polygons of the route lanes red now, those intersecting the
+    union of the ego's box (the real one, then centred on the path at the planned progress) and
+    `trim_path` buffered by half its width (square caps), the nearest to the ego's box."""
     path = w.centreline
-    stops = stops_on(path, _path_lights(w, w.centreline_lane, t))
-    cx, cy, _ = ego.centre()
+    cx, cy, ch = ego.centre()
     s0 = float(path.project(np.array([[cx, cy]]))[0][0])
     limit = w.centreline_speed[0]
     v_target = limit if np.isfinite(limit) and limit > 0 else PLANNER_IDM["target_velocity"]
     v_target = max(v_target, float(np.hypot(*w.ego_vel[START])))
-    obstacles = [
-        Obstacle(
-            boxes.xy[j, 0],
-            boxes.xy[j, 1],
-            boxes.yaw[j],
-            float(np.hypot(*boxes.velocity[j])),
-            boxes.length[j],
-            boxes.width[j],
+    objects = [  # (polygon, speed, yaw): the occupancy map, boxes first, then the red lanes
+        (
+            box(boxes.xy[j, 0], boxes.xy[j, 1], boxes.yaw[j], boxes.length[j], boxes.width[j]),
+            0.0 if boxes.static[j] else float(np.hypot(*boxes.velocity[j])),
+            float(boxes.yaw[j]),
         )
         for j in range(w.A)
         if boxes.valid[j] and math.hypot(boxes.xy[j, 0] - cx, boxes.xy[j, 1] - cy) < PLANNER_RADIUS
-    ]
-    projected = path.project(np.array([[o.x, o.y] for o in obstacles])) if obstacles else None
-    s, v = s0, max(ego.velocity, 0.0)
+    ] + [(w.polygons[k], None, 0.0) for k in pdm_red_lanes(w, t)]
+    s, v = s0, ego.velocity  # not clamped: `_propagate` clamps after each step
+    pose = (cx, cy, ch)
     coarse = [s0]
-    for _ in range(PLANNER_SAMPLES):  # the obstacles stand still (not forecast)
-        gap, v_lead = leader(path, stops, s, EGO_LENGTH, EGO_WIDTH, obstacles, projected)
+    for _ in range(PLANNER_SAMPLES):  # the occupancy map stands still (not forecast)
+        foot = box(*pose, EGO_LENGTH, EGO_WIDTH)
+        line = shapely.LineString(idm_trim_path(path, s, v_target * PLANNER_HORIZON))
+        expanded = shapely.union(line.buffer(EGO_WIDTH / 2, cap_style="square"), foot)
+        best = None  # (distance, speed along the ego's heading)
+        for poly, speed, yaw in objects:
+            if poly.intersects(expanded):
+                d = foot.distance(poly)
+                if best is None or d < best[0]:
+                    best = (d, 0.0 if speed is None else speed * math.cos(yaw - pose[2]))
+        gap, v_lead = best if best is not None else (path.end - s - EGO_LENGTH / 2, 0.0)
         s, v = idm_step(s, v, v_target, gap, v_lead, PLANNER_IDM, PLANNER_INTERVAL)
+        pose = path.pose(s)
         coarse.append(s)
     fine = np.interp(
         np.arange(PLAN_POSES) * DT, np.arange(PLANNER_SAMPLES + 1) * PLANNER_INTERVAL, coarse

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from str2_jax.data.scenario import DT, AgentType, TrafficLight
-from str2_jax.sim import agents, dynamics, geometry, idm
+from str2_jax.sim import agents, dynamics, geometry
 from str2_jax.sim.scene import NO_LIGHT, OPEN_LOOP, SIM_STEPS, START, Scene
 
 OPEN_LOOP_TYPES = OPEN_LOOP
@@ -186,11 +186,6 @@ def _ego_box(ego: dynamics.EgoState) -> jax.Array:
 
 def _box_corners(boxes: Boxes) -> jax.Array:
     return geometry.box_corners(boxes.xy, boxes.yaw, boxes.length, boxes.width)
-
-
-def _obstacles(boxes: Boxes) -> idm.Obstacles:
-    speed = jnp.linalg.norm(boxes.velocity, axis=-1)
-    return idm.Obstacles(boxes.xy, boxes.yaw, speed, boxes.length, boxes.width, boxes.valid)
 
 
 def step(

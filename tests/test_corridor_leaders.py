@@ -1,6 +1,8 @@
-"""PDM-Closed's leader rule (`sim.pdm_leader`): the corridor's geometry against shapely's
-square-capped buffer, and the proposals of a crafted road against the reference's literal port of
-the garage's PDMGenerator, with the fields its proposals share."""
+"""The IDM planners' leaders along their corridors (`sim.corridor`): the corridor's geometry
+against shapely's square-capped buffer of the garage's and nuPlan's cut of the path; PDM-Closed's
+proposals (`sim.pdm_leader`) on a crafted road against the reference's literal port of the garage's
+PDMGenerator, with the fields its proposals share; and nuPlan's IDMPlanner's plan
+(`planners.idm_planner`) against the reference's port of its occupancy-map leader."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import pytest
 import shapely
 
 from str2_jax.data.scenario import AgentType, TrafficLight
-from str2_jax.sim import geometry, pdm, pdm_leader, reference, world
+from str2_jax.sim import corridor, dynamics, geometry, pdm, planners, reference, world
 from str2_jax.sim.scene import START, scene_arrays
 from tests.helpers.sim_world import road, to_device
 
@@ -23,25 +25,30 @@ def _bent_path(rng, n: int, spacing: float) -> np.ndarray:
     return np.c_[xy, heading]
 
 
-def test_the_corridor_meets_what_shapelys_square_capped_buffer_intersects():
-    """Random bent paths (1 m apart, as the centreline; 0.3 m, as a slow model path), substrings
-    of them, and boxes and segments scattered around: `box_meets` and `segment_meets` against
-    `LineString(substring).buffer(w / 2, cap_style="square").intersects`, the boxes and segments
-    placed mostly within a metre of the corridor's edge, where the two could disagree."""
+@pytest.mark.parametrize("trim", ["garage", "devkit"])
+def test_the_corridor_meets_what_shapelys_square_capped_buffer_intersects(trim):
+    """Random bent paths (1 m apart, as the centreline; 0.3 m, as a slow model path), stretches
+    of them (the garage's substring, nuPlan's `trim_path`), and boxes and segments scattered
+    around: `box_meets` and `segment_meets` against `LineString(stretch).buffer(w / 2,
+    cap_style="square").intersects`, the boxes and segments placed mostly within a metre of the
+    corridor's edge, where the two could disagree."""
     rng = np.random.default_rng(0)
     r = 0.5 * 2.297
-    meets_box = jax.jit(jax.vmap(pdm_leader.box_meets, in_axes=(None, 0)))
-    meets_segment = jax.jit(jax.vmap(pdm_leader.segment_meets, in_axes=(None, 0, 0)))
-    make = jax.jit(pdm_leader.corridor)
+    meets_box = jax.jit(jax.vmap(corridor.box_meets, in_axes=(None, 0)))
+    meets_segment = jax.jit(jax.vmap(corridor.segment_meets, in_axes=(None, 0, 0)))
+    make = jax.jit(corridor.corridor, static_argnums=6)
     got, want = [], []
     with jax.enable_x64(True):
         for trial in range(8):
             path = _bent_path(rng, 64, (1.0, 0.3)[trial % 2])
             s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=-1))]
             s0, length = rng.uniform(0, s[-1] / 3), rng.uniform(2.0, s[-1])
-            c = make(jnp.asarray(path), jnp.asarray(s), jnp.ones(64, bool), s0, length, r)
-            inside = (s >= s0) & (s <= min(s0 + length, s[-1]))
-            buffer = shapely.LineString(path[inside, :2]).buffer(r, cap_style="square")
+            c = make(jnp.asarray(path), jnp.asarray(s), jnp.ones(64, bool), s0, length, r, trim)
+            if trim == "garage":
+                stretch = path[(s >= s0) & (s <= min(s0 + length, s[-1])), :2]
+            else:
+                stretch = reference.idm_trim_path(reference.Path(path[:, :2], s), s0, length)
+            buffer = shapely.LineString(stretch).buffer(r, cap_style="square")
             # points near the buffer's boundary, on either side
             edge = np.asarray(shapely.get_coordinates(buffer.exterior))
             anchor = edge[rng.integers(0, len(edge), 200)] + rng.normal(0, 0.6, (200, 2))
@@ -124,7 +131,7 @@ def test_the_red_lanes_observed_are_the_route_lanes_red_now_but_those_the_ego_wa
         scene = to_device(scene_arrays(road(ego_speed=8.0, length=200.0, lights=red))[0])
         L = scene.lane_valid.shape[0]
         ignored = jnp.zeros(L, bool).at[1].set(within)  # lane 1: the connector (x 0 .. 100)
-        lanes = pdm_leader.red_route_lanes(scene, jnp.asarray(START), ignored, jnp.zeros(2))
+        lanes = corridor.red_route_lanes(scene, jnp.asarray(START), ignored, jnp.zeros(2))
         valid = np.asarray(lanes.valid)
         assert valid.sum() == (0 if within else 1)
         if not within:
@@ -136,3 +143,41 @@ def test_the_red_lanes_observed_are_the_route_lanes_red_now_but_those_the_ego_wa
                 jnp.asarray([50.0, 0.0]), lanes.a, lanes.b, lanes.owner, valid.shape[0]
             )
             assert bool(inside[k])
+
+
+def _idm_plans(scenario):
+    """The IDMPlanner's plan at the first step: (JAX, reference) rear-axle poses [81, 3]."""
+    w = reference.World(scenario)
+    want = reference.plan_idm(
+        w,
+        START,
+        reference.initial_ego(w),
+        reference.observe(w, START, reference.init_agents(w), False),
+    )
+    with jax.enable_x64(True):
+        scene = to_device(scene_arrays(scenario)[0])
+        view = world.view(scene, world.initial_state(scene), False)
+        got = np.asarray(jax.jit(planners.idm_planner)(scene, view).poses)
+    return got, want
+
+
+@pytest.mark.parametrize("case", ["nosing in", "red connector"])
+def test_the_idm_planner_stops_for_what_meets_its_corridor(case):
+    """nuPlan's IDMPlanner follows the nearest of what meets its corridor, by polygon distance: a
+    stopped vehicle across the lane's edge whose box reaches 0.15 m into the corridor (its centre
+    3.5 m off the path, which a rule on centres within half the widths, 2.15 m, would miss), or the
+    polygon of the red connector from x 60. The plan equals the reference's port of
+    `_get_leading_object` (shapely's buffer, union, intersects and distance) and ends with the
+    ego's front short of the obstacle."""
+    if case == "nosing in":
+        across = dict(x=35.0, y=3.5, yaw=np.pi / 2, vx=0.0, length=5.0, width=2.0,
+                      type=AgentType.VEHICLE)  # fmt: skip
+        scenario, obstacle = road(ego_speed=8.0, others=[across], length=400.0), 34.0
+    else:
+        red = np.full(201, TrafficLight.RED)
+        scenario, obstacle = road(ego_speed=8.0, length=260.0, lights=red), 60.0
+    got, want = _idm_plans(scenario)
+    np.testing.assert_allclose(got[:, :2], want[:, :2], atol=1e-6)
+    np.testing.assert_allclose(reference.principal_value(got[:, 2] - want[:, 2]), 0, atol=1e-9)
+    front = got[-1, 0] + dynamics.EGO_LENGTH / 2 + dynamics.REAR_AXLE_TO_CENTRE
+    assert obstacle - 3.0 < front < obstacle  # it stops, about the IDM's 1 m minimum gap short
