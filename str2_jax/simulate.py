@@ -394,8 +394,9 @@ DEVIATIONS = [
     "PDM-Closed: its leader among the 16 road users nearest along each corridor and the 16 red "
     "route lanes nearest the ego (512 polygon edges), ties in slot order; the corridor from a "
     "centreline window of 256 points; its route correction on the roadblock graph the lanes imply",
-    "idm planner: its path keeps the last baseline state; its leader among the 16 red route lanes "
-    "nearest the ego (512 polygon edges), ties in slot order (the devkit: its STRtree's order)",
+    "idm planner: its path keeps the last baseline state; its leader among 16 road users nearest "
+    "along a path window of 256 points and the 16 red route lanes nearest the ego (512 polygon "
+    "edges), ties in slot order (the devkit: its STRtree's order)",
     "initial ego: logged speed along the heading, central-difference acceleration, steering angle 0",
 ]
 

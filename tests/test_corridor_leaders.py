@@ -28,22 +28,33 @@ def _bent_path(rng, n: int, spacing: float) -> np.ndarray:
 @pytest.mark.parametrize("trim", ["garage", "devkit"])
 def test_the_corridor_meets_what_shapelys_square_capped_buffer_intersects(trim):
     """Random bent paths (1 m apart, as the centreline; 0.3 m, as a slow model path), stretches
-    of them (the garage's substring, nuPlan's `trim_path`), and boxes and segments scattered
-    around: `box_meets` and `segment_meets` against `LineString(stretch).buffer(w / 2,
+    of them (the garage's substring, `corridor`'s `box_meets` and `segment_meets`; nuPlan's
+    `trim_path`, `trim_stretch`'s `stretch_meets_boxes` and `stretch_meets_segments`), and boxes
+    and segments scattered around: against `LineString(stretch).buffer(w / 2,
     cap_style="square").intersects`, the boxes and segments placed mostly within a metre of the
     corridor's edge, where the two could disagree."""
     rng = np.random.default_rng(0)
     r = 0.5 * 2.297
-    meets_box = jax.jit(jax.vmap(corridor.box_meets, in_axes=(None, 0)))
-    meets_segment = jax.jit(jax.vmap(corridor.segment_meets, in_axes=(None, 0, 0)))
-    make = jax.jit(corridor.corridor, static_argnums=6)
+
+    def garage(path, s, valid, s0, length, corners, p, q):
+        c = corridor.corridor(path, s, valid, s0, length, r)
+        boxes = jax.vmap(corridor.box_meets, in_axes=(None, 0))(c, corners)
+        return boxes, jax.vmap(corridor.segment_meets, in_axes=(None, 0, 0))(c, p, q)
+
+    def devkit(path, s, valid, s0, length, corners, p, q):
+        st = corridor.trim_stretch(path, s, valid, s0, length, r)
+        near_boxes = corridor.boxes_near_path(path, valid, corners, r)
+        near_segments = corridor.edges_near_path(path, valid, p, q, r)
+        boxes = corridor.stretch_meets_boxes(st, near_boxes, corners)
+        return boxes, corridor.stretch_meets_segments(st, near_segments, p, q)
+
+    meets = jax.jit(garage if trim == "garage" else devkit)
     got, want = [], []
     with jax.enable_x64(True):
         for trial in range(8):
             path = _bent_path(rng, 64, (1.0, 0.3)[trial % 2])
             s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=-1))]
             s0, length = rng.uniform(0, s[-1] / 3), rng.uniform(2.0, s[-1])
-            c = make(jnp.asarray(path), jnp.asarray(s), jnp.ones(64, bool), s0, length, r, trim)
             if trim == "garage":
                 stretch = path[(s >= s0) & (s <= min(s0 + length, s[-1])), :2]
             else:
@@ -60,10 +71,12 @@ def test_the_corridor_meets_what_shapelys_square_capped_buffer_intersects(trim):
                     for p, h, d in zip(anchor, yaw, size, strict=True)
                 ]
             )
-            got.append(np.asarray(meets_box(c, jnp.asarray(corners))))
-            want.append([buffer.intersects(shapely.Polygon(q)) for q in corners])
             q = anchor + rng.uniform(-1.0, 1.0, (200, 2))
-            got.append(np.asarray(meets_segment(c, jnp.asarray(anchor), jnp.asarray(q))))
+            boxes, segments = meets(
+                *map(jnp.asarray, (path, s, np.ones(64, bool), s0, length, corners, anchor, q))
+            )
+            got += [np.asarray(boxes), np.asarray(segments)]
+            want.append([buffer.intersects(shapely.Polygon(q)) for q in corners])
             want.append(
                 [
                     buffer.intersects(shapely.LineString([a, b]))

@@ -78,9 +78,11 @@ def _jax_run(planner: str, reactive: bool, scenarios=None):
         run = jax.jit(
             jax.vmap(lambda s: world.rollout(s, planners.PLANNERS[planner], reactive, **steps))
         ).lower(batch)
-        # the sequential IDM update runs long at the suite's XLA setting (LLVM optimisation off,
-        # conftest): its program is compiled with it on, which costs less than it saves
-        samples = run.compile(REACTIVE_COMPILER_OPTIONS if reactive or short else None)(batch)
+        # the sequential IDM update and the idm planner's corridor search run long at the suite's
+        # XLA setting (LLVM optimisation off, conftest): their programs are compiled with it on,
+        # which costs less than it saves
+        optimised = reactive or short or planner == "idm"
+        samples = run.compile(REACTIVE_COMPILER_OPTIONS if optimised else None)(batch)
         # the score compiled once for SIM_STEPS - 1 samples: a short scan's history padded with its
         # last sample (rows at or past horizon - 1 are never scored)
         pad = SIM_STEPS - 1 - samples.ego.x.shape[1]

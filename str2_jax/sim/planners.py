@@ -27,6 +27,10 @@ IDM_PLANNER = idm.IDMParams(decel_max=3.0)  # idm_planner.yaml
 IDM_PLANNER_STEP = 0.5  # s: the devkit's IDMPlanner plans 16 samples 0.5 s apart
 IDM_PLANNER_RADIUS = 40.0  # m: the road users it observes (centre to centre)
 IDM_PLANNER_HORIZON = 8.0  # s: its 16 samples; the corridor reaches the target speed x this ahead
+IDM_PLANNER_WINDOW = (
+    256  # path points (1 m apart) from just behind the ego its corridor is cut from
+)
+IDM_PLANNER_BOXES = 16  # road users tested against its corridor: those nearest along the path
 
 
 def log_replay(scene: Scene, view: View) -> Trajectory:
@@ -62,20 +66,24 @@ class Lead(NamedTuple):
     speed: jax.Array
 
 
-def idm_planner_leader(c: corridor.Corridor, pose, boxes, meets, speed, yaw, red, s, end) -> Lead:
+def idm_planner_leader(
+    st: corridor.Stretch, pose, boxes, observed, near, speed, yaw, red, red_near, s, end
+) -> Lead:
     """nuPlan's `AbstractIDMPlanner._get_leading_object` for the ego's box centre pose [3] at arc
-    length s: of the boxes [A, 4, 2] (`meets`: observed [A]; speed [A] m/s, 0 for a static object;
-    yaw [A]) and red route lanes (`corridor.RedLanes`) that meet the corridor c or the ego's box
-    (the devkit's union of the two), the nearest to the ego's box by polygon distance; its gap is
-    that distance, its speed the road user's along the ego's heading (0 for a red lane). With none,
-    the path's end `end` with a rear length of half the ego's. Ties: boxes first, in slot order."""
+    length s: of the boxes [A, 4, 2] observed [A] (`near`: `corridor.boxes_near_path` [A, W];
+    speed [A] m/s, 0 for a static object; yaw [A]) and red route lanes
+    (`corridor.RedLanes`, `red_near`: `corridor.edges_near_path` of their edges) that meet the
+    buffered stretch st or the ego's box (the devkit's union of the two), the nearest to the ego's
+    box by polygon distance; its gap is that distance, its speed the road user's along the ego's
+    heading (0 for a red lane). With none, the path's end `end` with a rear length of half the
+    ego's. Ties: boxes first, in slot order."""
     ego = geometry.box_corners(
         pose[:2], pose[2], jnp.asarray(dynamics.EGO_LENGTH), jnp.asarray(dynamics.EGO_WIDTH)
     )
     d_box = geometry.quad_quad_distance(ego[None], boxes)  # [A]
-    box_meets = meets & (jax.vmap(lambda q: corridor.box_meets(c, q))(boxes) | (d_box <= 0))
+    box_meets = observed & (corridor.stretch_meets_boxes(st, near, boxes) | (d_box <= 0))
     d_red = corridor.red_distances(ego[None], red)[0]  # [R]
-    red_meets = corridor.red_meeting(c, red) | (red.valid & (d_red <= 0))
+    red_meets = corridor.stretch_meets_red(st, red_near, red) | (red.valid & (d_red <= 0))
     d = jnp.concatenate(
         [jnp.where(box_meets, d_box, jnp.inf), jnp.where(red_meets, d_red, jnp.inf)]
     )
@@ -88,6 +96,24 @@ def idm_planner_leader(c: corridor.Corridor, pose, boxes, meets, speed, yaw, red
         jnp.where(found, d[k], end - s - 0.5 * dynamics.EGO_LENGTH),
         jnp.where(found & (k < A), v_box, 0.0),
     )
+
+
+def _boxes_along(path, path_s, valid, centre, boxes, b, observed, s0, half_width) -> jax.Array:
+    """The IDM_PLANNER_BOXES observed boxes that could lead along a path window: touching the ego's
+    box first, then those whose centre comes near enough the path to meet its corridor, nearest
+    along it ahead of s0 - 1 m, then those behind. Slot indices [M], in slot order."""
+    ego = geometry.box_corners(
+        centre[:2], centre[2], jnp.asarray(dynamics.EGO_LENGTH), jnp.asarray(dynamics.EGO_WIDTH)
+    )
+    touching = geometry.quad_quad_distance(ego[None], boxes) <= 0
+    o_s, o_d = geometry.project_on_path(b.xy, path[:, :2], path_s, valid)
+    reach = half_width * jnp.sqrt(2.0) + 0.5 * jnp.hypot(b.length, b.width)  # a cap's corner
+    along = jnp.where(o_s > s0 - 1.0, o_s, o_s + 1e6)
+    rank = jnp.where(touching, -1.0, jnp.where(o_d <= reach, along, jnp.inf))
+    rank = jnp.where(observed, rank, jnp.inf)
+    M = min(IDM_PLANNER_BOXES, boxes.shape[0])
+    _, pick = jax.lax.top_k(-rank, M)
+    return jnp.sort(pick)  # ties in slot order, as the reference's loop
 
 
 def idm_planner(scene: Scene, view: View) -> Trajectory:
@@ -107,18 +133,31 @@ def idm_planner(scene: Scene, view: View) -> Trajectory:
     start_speed = jnp.linalg.norm(scene.ego_vel[START])
     v_target = jnp.maximum(jnp.where(jnp.isfinite(limit) & (limit > 0), limit, 10.0), start_speed)
     b = view.agents
-    observed = b.valid & (jnp.linalg.norm(b.xy - centre[:2], axis=-1) < IDM_PLANNER_RADIUS)
     boxes = geometry.box_corners(b.xy, b.yaw, b.length, b.width)
     speed = jnp.where(b.static, 0.0, jnp.linalg.norm(b.velocity, axis=-1))
+    observed = b.valid & (jnp.linalg.norm(b.xy - centre[:2], axis=-1) < IDM_PLANNER_RADIUS)
     no_memory = jnp.zeros(scene.lane_valid.shape, bool)  # the IDMPlanner keeps none
     red = corridor.red_route_lanes(scene, view.t, no_memory, centre[:2])
     reach = v_target * IDM_PLANNER_HORIZON
     n_coarse = round(IDM_PLANNER_HORIZON / IDM_PLANNER_STEP)
+    half = 0.5 * dynamics.EGO_WIDTH
+    # the leader is searched along a window of the path and among the boxes nearest along it
+    P = min(IDM_PLANNER_WINDOW, path.shape[0])
+    first = jnp.clip(jnp.searchsorted(path_s, s0) - 8, 0, path.shape[0] - P)
+    win_path, win_s, win_valid = (
+        jax.lax.dynamic_slice_in_dim(x, first, P) for x in (path, path_s, valid)
+    )
+    pick = _boxes_along(win_path, win_s, win_valid, centre, boxes, b, observed, s0, half)
+    boxes, speed, yaw, observed = boxes[pick], speed[pick], b.yaw[pick], observed[pick]
+    near = corridor.boxes_near_path(win_path, win_valid, boxes, half)  # once: the boxes stand still
+    red_near = corridor.edges_near_path(win_path, win_valid, red.a, red.b, half)
 
     def tick(carry, _):
         s, v, pose = carry
-        c = corridor.corridor(path, path_s, valid, s, reach, 0.5 * dynamics.EGO_WIDTH, "devkit")
-        lead = idm_planner_leader(c, pose, boxes, observed, speed, b.yaw, red, s, end)
+        st = corridor.trim_stretch(win_path, win_s, win_valid, s, reach, half)
+        lead = idm_planner_leader(
+            st, pose, boxes, observed, near, speed, yaw, red, red_near, s, end
+        )
         s, v = idm.idm_step(s, v, v_target, lead.gap, lead.speed, IDM_PLANNER, IDM_PLANNER_STEP)
         return (s, v, geometry.interpolate_path(path, path_s, valid, s)), s
 

@@ -813,15 +813,21 @@ def plan_idm(w: World, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
     limit = w.centreline_speed[0]
     v_target = limit if np.isfinite(limit) and limit > 0 else PLANNER_IDM["target_velocity"]
     v_target = max(v_target, float(np.hypot(*w.ego_vel[START])))
-    objects = [  # (polygon, speed, yaw): the occupancy map, boxes first, then the red lanes
-        (
-            box(boxes.xy[j, 0], boxes.xy[j, 1], boxes.yaw[j], boxes.length[j], boxes.width[j]),
-            0.0 if boxes.static[j] else float(np.hypot(*boxes.velocity[j])),
-            float(boxes.yaw[j]),
-        )
+    seen = [
+        j
         for j in range(w.A)
         if boxes.valid[j] and math.hypot(boxes.xy[j, 0] - cx, boxes.xy[j, 1] - cy) < PLANNER_RADIUS
-    ] + [(w.polygons[k], None, 0.0) for k in pdm_red_lanes(w, t)]
+    ]
+    red = pdm_red_lanes(w, t)
+    # the occupancy map, boxes first, then the red lanes: polygons, speeds and yaws (0 for a red lane)
+    polygons = np.array(
+        [box(*boxes.xy[j], boxes.yaw[j], boxes.length[j], boxes.width[j]) for j in seen]
+        + [w.polygons[k] for k in red],
+        dtype=object,
+    )
+    speed = [0.0 if boxes.static[j] else float(np.hypot(*boxes.velocity[j])) for j in seen]
+    speed += [0.0] * len(red)
+    yaw = [float(boxes.yaw[j]) for j in seen] + [0.0] * len(red)
     s, v = s0, ego.velocity  # not clamped: `_propagate` clamps after each step
     pose = (cx, cy, ch)
     coarse = [s0]
@@ -829,13 +835,13 @@ def plan_idm(w: World, t: int, ego: Ego, boxes: Boxes) -> np.ndarray:
         foot = box(*pose, EGO_LENGTH, EGO_WIDTH)
         line = shapely.LineString(idm_trim_path(path, s, v_target * PLANNER_HORIZON))
         expanded = shapely.union(line.buffer(EGO_WIDTH / 2, cap_style="square"), foot)
-        best = None  # (distance, speed along the ego's heading)
-        for poly, speed, yaw in objects:
-            if poly.intersects(expanded):
-                d = foot.distance(poly)
-                if best is None or d < best[0]:
-                    best = (d, 0.0 if speed is None else speed * math.cos(yaw - pose[2]))
-        gap, v_lead = best if best is not None else (path.end - s - EGO_LENGTH / 2, 0.0)
+        hits = np.flatnonzero(shapely.intersects(expanded, polygons)) if len(polygons) else []
+        if len(hits):  # the nearest to the ego's box; ties to the first (boxes, in slot order)
+            d = shapely.distance(foot, polygons[hits])
+            k = hits[int(np.argmin(d))]
+            gap, v_lead = float(d.min()), speed[k] * math.cos(yaw[k] - pose[2])
+        else:
+            gap, v_lead = path.end - s - EGO_LENGTH / 2, 0.0
         s, v = idm_step(s, v, v_target, gap, v_lead, PLANNER_IDM, PLANNER_INTERVAL)
         pose = path.pose(s)
         coarse.append(s)
