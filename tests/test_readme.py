@@ -15,6 +15,7 @@ with these rewrites to keep them short; each keeps the command's modules, flags 
 - `tensorboard` (a server) is only checked to be named with the extra that installs it.
 """
 
+import json
 import re
 import shlex
 import subprocess
@@ -77,6 +78,7 @@ def rewrite(command: str, made: dict[str, str] | None = None) -> list[str] | Non
         extra += ["--config.data.synthetic_scenarios=200"]
     if module == "str2_jax.simulate" and "str2" in args:
         args[args.index("str2")] = "str2_raw"  # the same loop; the candidates are tested elsewhere
+        extra += ["--video", "str2-video", "--video-limit", "1"]  # checked by `_check_str2_run`
     if module == "str2_jax.proposals":
         args[args.index("--k") + 1] = "8"
     if module == "str2_jax.data.sources.synthetic":
@@ -97,15 +99,36 @@ def test_the_readme_commands_run_as_written(tmp_path):
     }
     nuplan_fixture.write_log(tmp_path / "nuplan-data/nuplan-v1.1/splits/val/log.db")
     env = faults.env(1)
-    ran = 0
+    ran, checked = 0, False
     for command in commands:
         args = rewrite(command, made)
         if args is None:
             continue
         r = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, f"{command}\n{r.stderr[-3000:]}"
+        if "str2_raw" in args:
+            _check_str2_run(tmp_path, args[args.index("--out") + 1], r.stdout)
+            checked = True
         ran += 1
-    assert ran >= 10
+    assert ran >= 10 and checked
+
+
+def _check_str2_run(cwd: Path, out: str, stdout: str) -> None:
+    """The simulate CLI around a checkpoint (the README's str2 command, run as str2_raw for 15
+    steps): its report names the model and its stage times, the branches it took, and a GIF."""
+    report = json.loads((cwd / out).read_text())
+    assert report["planner"] == "str2_raw" and report["model"]["step"] == 2000
+    assert report["per_scenario"][0]["num_samples"] == 15
+    stages = report["stage_seconds"]
+    assert stages["steps"] == 15 and all(stages[f"{k}_s"] > 0 for k in ("raster", "model", "world"))
+    assert report["branches"] == {
+        "model_output": 15,
+        "candidate": 0,
+        "emergency_brake": 0,
+        "steps": 15,
+    }
+    assert "seconds per stage" in stdout
+    assert len(list((cwd / "str2-video").glob("*.gif"))) == 1
 
 
 @pytest.mark.parametrize("command", ["python -m a.b --x \\\n   --y 1", "echo hi  # a comment"])

@@ -29,9 +29,11 @@ from str2_jax.sim.scene import SIM_STEPS, START, scene_arrays, stack
 # moving IDM agents, so the sequential update differs from the parallel one).
 SEEDS = {False: (7, 36), True: (7, 20)}
 PLANNERS = ("log_replay", "constant_velocity", "idm")
-# with IDM agents: the log's ego (R-CLS's ceiling) and a closed-loop one that they follow; constant
-# velocity adds no agent behaviour of its own (it is compared with log agents) for 40 s of the suite
-REACTIVE_PLANNERS = ("log_replay", "idm")
+# with IDM agents: the log's ego (R-CLS's ceiling); closed-loop egos that IDM agents follow are
+# PDM-Closed's (`test_pdm_closed_matches_reference`) and STR2's (`test_str2_closed_loop.py`), and the
+# idm planner's side is the same with log agents (constant velocity cost 40 s of the suite, the idm
+# planner 33 s, for no agent behaviour of their own)
+REACTIVE_PLANNERS = ("log_replay",)
 REACTIVE_SECONDS = 3.0
 PDM_SEEDS = (7,)  # pdm_closed: with the AV2 scenario, on their first PDM_SECONDS
 PDM_SECONDS = 1.5

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 from pathlib import Path
 
 import jax
@@ -249,9 +248,17 @@ def _loop_scenarios() -> tuple[Scenario, ...]:
     [("str2", (True,)), ("str2_raw", (False,))],
     ids=["str2-idm_agents", "str2_raw-log_agents"],
 )
-def test_the_loop_with_a_stub_model_equals_the_reference(planner, modes):
+def test_the_loop_with_a_stub_model_equals_the_reference(planner, modes, monkeypatch):
     # str2 with IDM agents only: the planner's side is the same with log agents, whose loop
     # str2_raw runs; a second str2 mode cost 60 s of the suite (mostly the reference's 21 candidates)
+    # the candidates run long at the suite's XLA setting (LLVM optimisation off, conftest): their
+    # program is compiled with it on, which costs less than it saves
+    plan = jax.jit(
+        str2_loop._plan.__wrapped__,
+        static_argnames=("use_candidates",),
+        compiler_options={"xla_backend_optimization_level": 1},
+    )
+    monkeypatch.setattr(str2_loop, "_plan", plan)
     for reactive in modes:
         _loop_equals_reference(planner, reactive)
 
@@ -300,9 +307,9 @@ MODEL = ["--config", str(ROOT / "configs/ladder.py") + ":ladder-2",
          "--checkpoint", str(ROOT / "results/ladder2_cks")]  # fmt: skip
 
 
-def test_simulate_cli_runs_a_checkpoint_with_its_stage_times(tmp_path, capsys):
-    """str2_raw: the loop of str2 but for the candidates (their compilation is the costly part, and
-    the tests above run them)."""
+def test_simulate_cli_refuses_a_bad_model_in_one_line(tmp_path, capsys):
+    """Bad model arguments: one line, exit 2, nothing written (a run around the checkpoint, its
+    stage times, branches and video: the README's str2 command in `tests/test_readme.py`)."""
     from str2_jax import simulate
 
     cache = synthetic_cache(tmp_path / "cache", 2)
@@ -319,19 +326,6 @@ def test_simulate_cli_runs_a_checkpoint_with_its_stage_times(tmp_path, capsys):
         "--out",
         str(out),
     ]
-    video = ["--video", str(tmp_path / "video"), "--video-limit", "1"]
-    assert simulate.main([*args, "--planner", "str2_raw", "--no-baselines", *MODEL, *video]) == 0
-    assert len(list((tmp_path / "video").glob("*.gif"))) == 1  # of the 15 steps run
-    report = json.loads(out.read_text())
-    assert report["planner"] == "str2_raw" and report["model"]["step"] == 2000
-    assert report["per_scenario"][0]["num_samples"] == 15
-    stages = report["stage_seconds"]
-    assert stages["steps"] == 15 and all(stages[f"{k}_s"] > 0 for k in ("raster", "model", "world"))
-    branches = report["branches"]
-    assert branches == {"model_output": 15, "candidate": 0, "emergency_brake": 0, "steps": 15}
-    assert "seconds per stage" in capsys.readouterr().out
-    # bad input: one line, exit 2, nothing written
-    out.unlink()
     bad = {
         "no checkpoint": [*args, "--planner", "str2", "--config", MODEL[1]],
         "a model for idm": [*args, "--planner", "idm", *MODEL],
