@@ -8,7 +8,8 @@ with these rewrites to keep them short; each keeps the command's modules, flags 
   committed checkpoint under `results/`);
 - evaluate: one batch; proposals: k 8; the sweep: `--backend print`; the fit: 20 bootstrap
   samples; the world report: 8 scenarios; simulate: 1 scenario, 15 steps, no baselines, and
-  `--planner str2` as `str2_raw` (its candidates compile for long; tests/test_str2_closed_loop.py runs them);
+  `--planner str2` as `str2_raw` (its candidates compile for long; tests/test_str2_closed_loop.py runs them)
+  with a video, its report, stage times, branches and video checked (`_check_str2_run`);
 - the placeholder inputs `path/to/argoverse2` and `path/to/scenarionet` -> the real fixtures;
   `$NUPLAN_DATA_ROOT` and `$NUPLAN_MAPS_ROOT` -> a log and a map the test makes
   (tests/helpers/nuplan_fixture.py; none of its frames is in Val14, so that cache holds none);
