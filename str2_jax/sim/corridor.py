@@ -308,6 +308,12 @@ def ego_box(pose: jax.Array) -> jax.Array:
     """The ego's box [..., 4, 2] at rear-axle poses [..., 3] (`CarFootprint.build_from_rear_axle`)."""
     h = pose[..., 2]
     centre = pose[..., :2] + dynamics.REAR_AXLE_TO_CENTRE * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
+    return ego_box_at_centre(jnp.concatenate([centre, h[..., None]], -1))
+
+
+def ego_box_at_centre(pose: jax.Array) -> jax.Array:
+    """The ego's box [..., 4, 2] at box-centre poses [..., 3] (`EgoState.build_from_center`)."""
+    h = pose[..., 2]
     length = jnp.full(h.shape, dynamics.EGO_LENGTH, pose.dtype)
     width = jnp.full(h.shape, dynamics.EGO_WIDTH, pose.dtype)
-    return geometry.box_corners(centre, h, length, width)
+    return geometry.box_corners(pose[..., :2], h, length, width)

@@ -136,6 +136,15 @@ def interpolate_path(path: jax.Array, path_s: jax.Array, valid: jax.Array, s: ja
     return jnp.concatenate([xy, path[k, 2:3]], axis=-1)
 
 
+WINDOW_BEHIND = 8  # path points a planner's window keeps behind the ego
+
+
+def window_start(path_s: jax.Array, s: jax.Array, size: int) -> jax.Array:
+    """The first index of a window of `size` points of a path (arc lengths [P]) that starts
+    WINDOW_BEHIND points behind arc length s, within the path."""
+    return jnp.clip(jnp.searchsorted(path_s, s) - WINDOW_BEHIND, 0, path_s.shape[0] - size)
+
+
 def whole_rings(owner: jax.Array, keep: jax.Array, cap: int) -> tuple[jax.Array, jax.Array]:
     """The first `cap` edges (indices, owners; -1 = none) of the rings with keep [n]; a ring the cap
     would cut is left out whole (a ring with missing edges has no inside)."""

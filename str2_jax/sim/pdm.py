@@ -145,7 +145,7 @@ def proposal_paths(scene: Scene, ego: dynamics.EgoState):
     s_ego, _ = geometry.project_on_path(jnp.stack([ego.x, ego.y]), c[:, :2], cs, cv)
     C = c.shape[0]
     W = min(WINDOW, C)
-    start = jnp.clip(jnp.searchsorted(cs, s_ego) - 8, 0, C - W)
+    start = geometry.window_start(cs, s_ego, W)
     win = lambda a: jax.lax.dynamic_slice_in_dim(a, start, W)  # noqa: E731
     centre, valid, lane = win(c), win(cv), win(scene.pdm_centreline_lane)
     offsets = jnp.asarray(LATERAL_OFFSETS, c.dtype)

@@ -27,9 +27,7 @@ IDM_PLANNER = idm.IDMParams(decel_max=3.0)  # idm_planner.yaml
 IDM_PLANNER_STEP = 0.5  # s: the devkit's IDMPlanner plans 16 samples 0.5 s apart
 IDM_PLANNER_RADIUS = 40.0  # m: the road users it observes (centre to centre)
 IDM_PLANNER_HORIZON = 8.0  # s: its 16 samples; the corridor reaches the target speed x this ahead
-IDM_PLANNER_WINDOW = (
-    256  # path points (1 m apart) from just behind the ego its corridor is cut from
-)
+IDM_PLANNER_WINDOW = 256  # path points (1 m apart) from behind the ego its corridor is cut from
 IDM_PLANNER_BOXES = 16  # road users tested against its corridor: those nearest along the path
 
 
@@ -77,9 +75,7 @@ def idm_planner_leader(
     box by polygon distance; its gap is that distance, its speed the road user's along the ego's
     heading (0 for a red lane). With none, the path's end `end` with a rear length of half the
     ego's. Ties: boxes first, in slot order."""
-    ego = geometry.box_corners(
-        pose[:2], pose[2], jnp.asarray(dynamics.EGO_LENGTH), jnp.asarray(dynamics.EGO_WIDTH)
-    )
+    ego = corridor.ego_box_at_centre(pose)
     d_box = geometry.quad_quad_distance(ego[None], boxes)  # [A]
     box_meets = observed & (corridor.stretch_meets_boxes(st, near, boxes) | (d_box <= 0))
     d_red = corridor.red_distances(ego[None], red)[0]  # [R]
@@ -102,9 +98,7 @@ def _boxes_along(path, path_s, valid, centre, boxes, b, observed, s0, half_width
     """The IDM_PLANNER_BOXES observed boxes that could lead along a path window: touching the ego's
     box first, then those whose centre comes near enough the path to meet its corridor, nearest
     along it ahead of s0 - 1 m, then those behind. Slot indices [M], in slot order."""
-    ego = geometry.box_corners(
-        centre[:2], centre[2], jnp.asarray(dynamics.EGO_LENGTH), jnp.asarray(dynamics.EGO_WIDTH)
-    )
+    ego = corridor.ego_box_at_centre(centre)
     touching = geometry.quad_quad_distance(ego[None], boxes) <= 0
     o_s, o_d = geometry.project_on_path(b.xy, path[:, :2], path_s, valid)
     reach = half_width * jnp.sqrt(2.0) + 0.5 * jnp.hypot(b.length, b.width)  # a cap's corner
@@ -143,7 +137,7 @@ def idm_planner(scene: Scene, view: View) -> Trajectory:
     half = 0.5 * dynamics.EGO_WIDTH
     # the leader is searched along a window of the path and among the boxes nearest along it
     P = min(IDM_PLANNER_WINDOW, path.shape[0])
-    first = jnp.clip(jnp.searchsorted(path_s, s0) - 8, 0, path.shape[0] - P)
+    first = geometry.window_start(path_s, s0, P)
     win_path, win_s, win_valid = (
         jax.lax.dynamic_slice_in_dim(x, first, P) for x in (path, path_s, valid)
     )
