@@ -8,8 +8,7 @@ mode x batch size, compilation timed apart, on synthetic scenarios made in the r
 
 `str2` and `str2_raw` (STR2's planner around a model, and the model alone) run the host loop of
 `sim.str2_loop` with the checkpoint's `generate`, and add the seconds per stage (raster on the host;
-model, candidates and world on the device). Their model predicts each scene alone, as the CLI does by
-default; `--batched-model` predicts a step's scenes in one call (`simulate --batched-model`).
+model, candidates and world on the device).
 
 On one GPU (a prepared command that fits in 5 minutes):
 
@@ -99,7 +98,6 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=149)
     p.add_argument("--config", default="configs/ladder.py:ladder-2", help="str2: the run config")
     p.add_argument("--checkpoint", default="results/ladder2_cks", help="str2: the checkpoint")
-    p.add_argument("--batched-model", action="store_true", help="str2: one model call per step")
     p.add_argument("--out")
     a = p.parse_args()
     if a.steps < metrics.MIN_SAMPLES:
@@ -110,9 +108,7 @@ def main() -> None:
     if set(a.planners) & set(simulate.LEARNED):
         from str2_jax.sim import str2_loop
 
-        predict, _ = str2_loop.checkpoint_predictor(
-            cli.run_config(a.config, []), a.checkpoint, a.batched_model
-        )
+        predict, _ = str2_loop.checkpoint_predictor(cli.run_config(a.config, []), a.checkpoint)
     rows = []
     print(f"{'planner':>18s} {'agents':>10s} {'batch':>5s} {'compile s':>9s} {'scen-steps/s':>12s}"
           f" {'x devkit':>8s}  stages (s)")  # fmt: skip

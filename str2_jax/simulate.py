@@ -12,8 +12,7 @@ scenario-steps per second (compilation apart). `--agents log_replay` gives nuPla
 
 `--planner str2` is STR2's closed-loop planner around a trained model (`sim.str2_planner`: 21
 candidates scored, one chosen), `--planner str2_raw` the model's trajectory alone. Their loop runs on
-the host, the model once per scene and step (`--batched-model`: once per step; `sim.str2_loop`), and
-the report adds the seconds per stage.
+the host, one model batch per step (`sim.str2_loop`), and the report adds the seconds per stage.
 """
 
 from __future__ import annotations
@@ -250,13 +249,6 @@ def main(argv: list[str] | None = None) -> int:
         "--steps", type=int, help="simulate only the first N steps (scored over them: a smoke run)"
     )
     p.add_argument(
-        "--batched-model",
-        action="store_true",
-        help="str2 / str2_raw: predict a step's scenes in one model call (default: one call per "
-        "scene, as nuPlan runs each scenario's planner; batched, the model's rounding and so the "
-        "scores depend on --batch)",
-    )
-    p.add_argument(
         "--raster-threads", type=int, default=0, help="str2: host raster threads (0: one per core)"
     )
     p.add_argument(
@@ -277,11 +269,10 @@ def main(argv: list[str] | None = None) -> int:
         return cli.bad_input("--steps must be at least 15 (the comfort filters' window)", a.verbose)
     learned = a.planner in LEARNED
     if learned != (a.config is not None and a.checkpoint is not None) or (
-        not learned and (a.config or a.checkpoint or overrides or a.batched_model)
+        not learned and (a.config or a.checkpoint or overrides)
     ):
         return cli.bad_input(
-            f"--config, --checkpoint and --batched-model go with --planner {' or '.join(LEARNED)}, "
-            "and only with them",
+            f"--config and --checkpoint go with --planner {' or '.join(LEARNED)}, and only with them",
             a.verbose,
         )
     compilation_cache()  # a rerun reads its programs back: "compile" is then that read
@@ -301,9 +292,7 @@ def main(argv: list[str] | None = None) -> int:
 
         cli.quiet_logs()
         try:
-            predict, extra["model"] = str2_loop.checkpoint_predictor(
-                config, a.checkpoint, a.batched_model
-            )
+            predict, extra["model"] = str2_loop.checkpoint_predictor(config, a.checkpoint)
         except SystemExit as e:
             return cli.bad_input(e, a.verbose)
         table, times, branches, kept = simulate_learned(

@@ -130,9 +130,6 @@ def _check_str2_run(cwd: Path, out: str, stdout: str) -> None:
     steps): its report names the model and its stage times, the branches it took, and a GIF."""
     report = json.loads((cwd / out).read_text())
     assert report["planner"] == "str2_raw" and report["model"]["step"] == 2000
-    assert (
-        report["model"]["calls"] == "per_scene"
-    )  # each scene's sample alone: `--batch` changes no plan
     assert report["per_scenario"][0]["num_samples"] == 15
     stages = report["stage_seconds"]
     assert stages["steps"] == 15 and all(stages[f"{k}_s"] > 0 for k in ("raster", "model", "world"))

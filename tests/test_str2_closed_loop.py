@@ -307,27 +307,6 @@ MODEL = ["--config", str(ROOT / "configs/ladder.py") + ":ladder-2",
          "--checkpoint", str(ROOT / "results/ladder2_cks")]  # fmt: skip
 
 
-def test_the_model_predicts_each_scene_alone():
-    """checkpoint_predictor's default: a batch of samples becomes one model call per sample, of batch
-    1, the predictions in the batch's order (a scene's plan cannot depend on its neighbours)."""
-    calls = []
-
-    def model(batch):
-        calls.append({k: v.copy() for k, v in batch.items()})
-        return ctrv(batch) + len(calls)  # a row's output says which call made it
-
-    rng = np.random.default_rng(0)
-    batch = {"ego_past": rng.normal(size=(3, 11, 7)), "map": rng.normal(size=(3, 2, 2))}
-    out = str2_loop.one_scene_at_a_time(model)(batch)
-    assert [len(c["ego_past"]) for c in calls] == [1, 1, 1]
-    for r, call in enumerate(calls):
-        for k, v in batch.items():
-            np.testing.assert_array_equal(call[k][0], v[r])
-        np.testing.assert_array_equal(
-            out[r], ctrv({"ego_past": batch["ego_past"][r : r + 1]})[0] + (r + 1)
-        )
-
-
 def test_simulate_cli_refuses_a_bad_model_in_one_line(tmp_path, capsys):
     """Bad model arguments: one line, exit 2, nothing written (a run around the checkpoint, its
     stage times, branches and video: the README's str2 command in `tests/test_readme.py`)."""
@@ -350,7 +329,6 @@ def test_simulate_cli_refuses_a_bad_model_in_one_line(tmp_path, capsys):
     bad = {
         "no checkpoint": [*args, "--planner", "str2", "--config", MODEL[1]],
         "a model for idm": [*args, "--planner", "idm", *MODEL],
-        "--batched-model for idm": [*args, "--planner", "idm", "--batched-model"],
         "an unknown key": [*args, "--planner", "str2_raw", *MODEL, "--config.model.nope=1"],
     }
     for what, argv in bad.items():

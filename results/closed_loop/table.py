@@ -1,8 +1,7 @@
 """The README's closed-loop table from the reports in this folder (missing runs print as -; a score
 from an older version of the metrics, `sim/metrics.py`'s VERSION, with a dagger; one planned with an
 older version of the planner's code, `simulate.planner_version`: the `idm` planner's, PDM-Closed's and
-STR2's, with a double dagger; a learned planner's whose model saw several scenes in one call, with a
-section sign: its scores depend on `--batch`, `simulate --batched-model`).
+STR2's, with a double dagger).
 
 .venv/bin/python results/closed_loop/table.py
 """
@@ -13,7 +12,7 @@ import json
 from pathlib import Path
 
 from str2_jax.sim.metrics import VERSION
-from str2_jax.simulate import LEARNED, planner_version
+from str2_jax.simulate import planner_version
 
 HERE = Path(__file__).parent
 ROWS = [
@@ -42,24 +41,11 @@ def cls(name: str, agents: str, planner: str) -> tuple[float, str] | None:
         marks = "" if report.get("metrics_version", 1) == VERSION else "†"
         if today is not None and run.get("planner_version", 1) < today:
             marks += "‡"
-        if own and planner in LEARNED and batched_model(report):
-            marks += "§"
         found.append((len(marks), 0 if own else 1, run["cls"], marks))
     if not found:
         return None
     _, _, value, marks = min(found)
     return value, marks
-
-
-def batched_model(report: dict) -> bool:
-    """Whether a learned planner's model predicted several scenes in one call: `--batched-model`,
-    or a report from before the per-scene default (no `calls`) with a batch that held more than one
-    scene of a shape bucket."""
-    calls = report.get("model", {}).get("calls")
-    if calls is not None:
-        return calls == "batched"
-    buckets = [row["bucket"] for row in report["per_scenario"]]
-    return report["batch"] > 1 and len(set(buckets)) < len(buckets)
 
 
 def main() -> None:

@@ -4,8 +4,7 @@ Per step, over a batch of B scenes that advance together (all at the same log st
 1. world (jitted, vmapped): the observations of every scene (`world.observe`);
 2. raster (host, a thread pool): each scene's `History` records the step, and `make_sample` draws the
    model's sample of it (`sim.history`);
-3. model: one `predict` call on the B samples (for a checkpoint, `generate` on the device once
-   per scene, or once over the B with `batched`: `checkpoint_predictor`);
+3. model: one `predict` call on the B samples (`generate` on the device, for a checkpoint);
 4. candidates (jitted, vmapped): STR2's 21 candidates, scored, one chosen (`sim.str2_planner`);
 5. world (jitted, vmapped): the ego tracks the plan, the IDM agents react (`world.step`).
 
@@ -161,19 +160,11 @@ def rollout(
     return jax.tree.map(stack, *records), jax.tree.map(stack, *choices), times
 
 
-def checkpoint_predictor(config, checkpoint: str, batched: bool = False) -> tuple[Predict, dict]:
+def checkpoint_predictor(config, checkpoint: str) -> tuple[Predict, dict]:
     """`predict` of a run config's model restored from a checkpoint (`evaluate.load_checkpoint`):
     jitted `generate` (dropless, as evaluate runs it) on the config's mesh, a batch padded to a
     multiple of the mesh's data-parallel devices; and what was loaded (for the report). Bad input
-    raises SystemExit("error: ...").
-
-    By default every scene's sample is predicted on its own (one call of batch 1 per scene), as
-    nuPlan runs each scenario's planner: a scene's plan then does not depend on the scenes it
-    runs beside, and the CLS not on `--batch`. `batched=True` predicts the step's scenes in one
-    call (fewer calls, for an accelerator): the model's float rounding then depends on the batch
-    (up to 6e-5 m on ladder-2 on CPU), and a closed loop can amplify that into another outcome
-    (synthetic-0-104: NR-CLS 0.6875 alone, 0.0 in a batch of 8; results/closed_loop/
-    str2_batch_cause.py)."""
+    raises SystemExit("error: ...")."""
     from str2_jax import config as cfg
     from str2_jax import evaluate, parallel
     from str2_jax.data import pipeline
@@ -193,7 +184,7 @@ def checkpoint_predictor(config, checkpoint: str, batched: bool = False) -> tupl
         mesh,
     )
 
-    def one_call(batch: dict[str, np.ndarray]) -> np.ndarray:
+    def predict(batch: dict[str, np.ndarray]) -> np.ndarray:
         rows = len(batch["ego_past"])
         idx = np.minimum(np.arange(-(-rows // shards) * shards), rows - 1)
         x = pipeline.model_inputs({k: v[idx] for k, v in batch.items()}, sharding)
@@ -206,17 +197,5 @@ def checkpoint_predictor(config, checkpoint: str, batched: bool = False) -> tupl
         "sequence": model.sequence,
         "generate_moe_strategy": inference.moe_strategy,
         "data_of_training": cfg.cache_dir(config),
-        "calls": "batched" if batched else "per_scene",
     }
-    return (one_call if batched else one_scene_at_a_time(one_call)), info
-
-
-def one_scene_at_a_time(predict: Predict) -> Predict:
-    """`predict` called on each scene's sample alone (batch 1), the predictions in the batch's
-    order: what a scene is planned from then does not depend on the scenes beside it."""
-
-    def per_scene(batch: dict[str, np.ndarray]) -> np.ndarray:
-        rows = range(len(batch["ego_past"]))
-        return np.concatenate([predict({k: v[r : r + 1] for k, v in batch.items()}) for r in rows])
-
-    return per_scene
+    return predict, info
