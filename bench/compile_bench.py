@@ -29,16 +29,13 @@ import jax  # noqa: E402
 from machine import describe  # noqa: E402
 from train_bench import train_step_setup  # noqa: E402
 
-from str2_jax import parallel  # noqa: E402
 from str2_jax.model import sizes, str2  # noqa: E402
 
 
 def measure(model: str2.ModelConfig, batch_size: int) -> tuple[float, float, float, float]:
     """(trace + lower, compile, first run, a later step) seconds of the train step of `model`."""
     state, step, batch = train_step_setup(model, batch_size)
-    mesh = parallel.make_mesh(
-        parallel.MeshConfig(), devices=jax.devices()[:1]
-    )  # train_step_setup's
+    mesh = jax.tree.leaves(state)[0].sharding.mesh  # the one-device mesh the state was placed on
     with jax.set_mesh(mesh):
         start = time.perf_counter()
         lowered = step.__wrapped__.lower(state, batch, None)  # the jitted step inside `on_mesh`

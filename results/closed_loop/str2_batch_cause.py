@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from str2_jax import cli
-from str2_jax.sim import dynamics, geometry, metrics, pdm, str2_loop
+from str2_jax.sim import corridor, geometry, metrics, pdm, str2_loop
 from str2_jax.sim.scene import stack
 from str2_jax.sim.str2_planner import CENTRELINE_CANDIDATES, MODEL_CANDIDATE
 from str2_jax.simulate import _scenes
@@ -38,29 +38,32 @@ AROUND = 3  # planning steps shown either side of the parting step
 
 ids, scenes, buckets, scenarios, plans = _scenes(f"{ROOT}/cache/synthetic-w2-n200-s0", "val", None)
 me = ids.index(SCENE)
-chunk = [i for i, b in enumerate(buckets) if b.name == buckets[me].name][
-    :BATCH
-]  # as simulate_learned
+# the batch simulate_learned ran the scene in: the first BATCH scenes of its bucket
+chunk = [i for i, b in enumerate(buckets) if b.name == buckets[me].name][:BATCH]
 assert me in chunk and len(chunk) == BATCH
 row = chunk.index(me)
 config = cli.run_config("configs/ladder.py:ladder-2", [])
 cli.quiet_logs()
 predict, _ = str2_loop.checkpoint_predictor(config, f"{ROOT}/results/ladder2_cks")
-batch_effect: list[
-    float
-] = []  # per step: max |batched - alone| of the scene's prediction (m / rad)
+# per step: max |batched - alone| of the scene's prediction (m / rad)
+batch_effect: list[float] = []
+
+
+def sample_of(batch: dict[str, np.ndarray], r: int) -> dict[str, np.ndarray]:
+    """Row r of a batch of samples, as a batch of one."""
+    return {k: v[r : r + 1] for k, v in batch.items()}
 
 
 def predict_and_compare(batch: dict[str, np.ndarray]) -> np.ndarray:
     out = predict(batch)
-    alone = predict({k: v[row : row + 1] for k, v in batch.items()})
+    alone = predict(sample_of(batch, row))
     batch_effect.append(float(np.abs(out[row] - alone[0]).max()))
     return out
 
 
 def one_scene_at_a_time(batch: dict[str, np.ndarray]) -> np.ndarray:
     rows = range(len(batch["ego_past"]))
-    return np.concatenate([predict({k: v[r : r + 1] for k, v in batch.items()}) for r in rows])
+    return np.concatenate([predict(sample_of(batch, r)) for r in rows])
 
 
 def closed_loop(members: list[int], predictor, at: int):
@@ -148,9 +151,7 @@ for name in ("batched", "model per scene"):
 def contacts(samples, n_steps: int) -> list[str]:
     """Every road user's first contact with the ego box, with the terms of the at-fault rule."""
     ego, boxes = samples.ego, samples.agents
-    c = np.asarray(ego.centre())
-    size = np.full(len(c), dynamics.EGO_LENGTH), np.full(len(c), dynamics.EGO_WIDTH)
-    corners = np.asarray(geometry.box_corners(c[:, :2], c[:, 2], *size))
+    corners = np.asarray(corridor.ego_box_at_centre(jnp.asarray(ego.centre())))
     boxes_c = np.asarray(geometry.box_corners(boxes.xy, boxes.yaw, boxes.length, boxes.width))
     overlap = np.asarray(geometry.boxes_overlap(corners[:, None], boxes_c)) & boxes.valid
     overlap[n_steps:] = False
