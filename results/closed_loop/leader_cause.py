@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from str2_jax.sim import dynamics, geometry, metrics, pdm, world
-from str2_jax.sim.scene import SIM_STEPS
+from str2_jax.sim.scene import SIM_STEPS, START
 from str2_jax.simulate import _scenes
 
 STEPS = (10, 12, 15, 30, 45, 60, 90, 120)
@@ -37,7 +37,7 @@ def decision(ego, boxes, t):
     """At one recorded step (memories empty): (ego box corners in PDM's map [4], proposals with
     score > 0, best, brake, the first proposal's 4 s advance in m)."""
     none = jnp.zeros(boxes.valid.shape, bool)
-    view = world.View(t, ego, boxes, none, jnp.zeros(scene.lane_speed.shape, bool))
+    view = world.View(START + t, ego, boxes, none, jnp.zeros(scene.lane_speed.shape, bool))
     poses, centreline, fc = pdm.pdm_proposals(scene, view)
     states = pdm.simulate_proposals(ego, poses[:, : pdm.PROPOSAL_STEPS + 1])
     scores = pdm.score_proposals(scene, states, fc, centreline)
