@@ -242,7 +242,17 @@ def main(argv: list[str] | None = None) -> int:
         "one after another, each seeing those moved before it)",
     )
     p.add_argument(
-        "--batch", type=int, default=64, help="scenarios run together (scores do not depend on it)"
+        "--batch",
+        type=int,
+        default=64,
+        help="scenarios run together (in float32 a scene's score can depend on the scenes beside "
+        "it: --float64, or --batch 1)",
+    )
+    p.add_argument(
+        "--float64",
+        action="store_true",
+        help="simulate and score in float64 (jax_enable_x64), a learned planner's model called "
+        "once per scene: a scene's scores then do not depend on --batch",
     )
     p.add_argument("--limit", type=int, help="only the first N scenarios of the split")
     p.add_argument(
@@ -276,11 +286,25 @@ def main(argv: list[str] | None = None) -> int:
             a.verbose,
         )
     compilation_cache()  # a rerun reads its programs back: "compile" is then that read
+    if a.float64:
+        import jax
+
+        with jax.enable_x64(True):
+            return _run(a, overrides, learned)
+    return _run(a, overrides, learned)
+
+
+def _run(a: argparse.Namespace, overrides: list[str], learned: bool) -> int:
+    """The simulation, the report and its printout of `main`'s checked arguments."""
     try:
         ids, scenes, buckets, scenarios, plans = _scenes(a.cache, a.split, a.limit)
         config = cli.run_config(a.config, overrides) if learned else None
     except (ValueError, OSError) as e:  # CacheError, ScenarioError, SceneError, config errors
         return cli.bad_input(e, a.verbose)
+    if a.float64:
+        from str2_jax.sim.scene import in_float64
+
+        scenes = [in_float64(s) for s in scenes]
 
     reactive = a.agents == "idm"
     mode = "R-CLS" if reactive else "NR-CLS"
@@ -295,6 +319,9 @@ def main(argv: list[str] | None = None) -> int:
             predict, extra["model"] = str2_loop.checkpoint_predictor(config, a.checkpoint)
         except SystemExit as e:
             return cli.bad_input(e, a.verbose)
+        if a.float64:  # the model's rounding depends on its batch too
+            predict = str2_loop.one_scene_at_a_time(predict)
+            extra["model"]["calls"] = "per_scene"
         table, times, branches, kept = simulate_learned(
             scenes, buckets, scenarios, plans, predict, a.planner == "str2", reactive, a.batch,
             sequential, a.steps, a.raster_threads, videos,
@@ -320,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         "metrics": _summary(table),
         "scenarios": len(ids),
         "batch": a.batch,
+        "float64": a.float64,
         "compile_s": compile_s,
         "run_s": run_s,
         "scenario_steps_per_s": steps / max(run_s, 1e-9),

@@ -843,6 +843,44 @@ def test_simulate_cli_reports_scores_per_scenario_and_a_video(tmp_path, capsys):
     assert "NR-CLS" in capsys.readouterr().out
 
 
+def test_simulate_cli_in_float64_scores_a_scene_alone_as_in_a_batch(tmp_path):
+    """`--float64`: the scenes' float arrays in float64 under jax_enable_x64 (which the CLI leaves
+    off behind it), so a scene's scores at --batch 1 and beside another at --batch 2 agree (in
+    float32 the first scene's progress differs by 1.2e-6 between the two here)."""
+    import json
+
+    from str2_jax import simulate
+
+    cache = synthetic_cache(tmp_path / "cache", 2)
+    reports = []
+    for batch in ("1", "2"):
+        out = tmp_path / f"cls{batch}.json"
+        argv = ["--cache", str(cache), "--split", "all", "--planner", "constant_velocity",
+                "--agents", "idm", "--steps", "15", "--batch", batch, "--no-baselines", "--float64",
+                "--out", str(out)]  # fmt: skip
+        assert simulate.main(argv) == 0
+        reports.append(json.loads(out.read_text()))
+    assert not jax.config.jax_enable_x64
+    assert reports[0]["float64"] and reports[0]["batch"] == 1 and reports[1]["batch"] == 2
+    for alone, beside in zip(reports[0]["per_scenario"], reports[1]["per_scenario"], strict=True):
+        for k, v in alone.items():
+            if isinstance(v, float):
+                assert beside[k] == pytest.approx(v, rel=0, abs=1e-12), k
+
+
+def test_in_float64_casts_the_float_arrays_and_keeps_the_rest():
+    from str2_jax.data.sources import synthetic
+    from str2_jax.sim.scene import in_float64
+
+    scene, _ = scene_arrays(synthetic.generate(3))
+    wide = in_float64(scene)
+    for name, a, b in zip(scene._fields, scene, wide, strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        floating = np.issubdtype(a.dtype, np.floating)
+        assert b.dtype == (np.float64 if floating else a.dtype), name
+        np.testing.assert_array_equal(a, b, err_msg=name)
+
+
 def test_the_closed_loop_table_marks_scores_planned_with_older_code(tmp_path, monkeypatch):
     """results/closed_loop/table.py: an idm score that is only a baseline made before IDM_VERSION 2
     gets a double dagger; the idm planner's own report of today replaces it, unmarked; a report of

@@ -301,6 +301,22 @@ def _loop_equals_reference(planner: str, reactive: bool) -> None:
             assert model[:8].all() and not model[8:].all(), model
 
 
+def test_one_scene_at_a_time_predicts_each_row_alone_in_order():
+    calls = []
+
+    def predict(batch):
+        calls.append(len(batch["ego_past"]))
+        return np.asarray(batch["ego_past"])[:, :1, :3] * 2.0
+
+    batch = {
+        "ego_past": np.arange(3 * 4 * 7, dtype=np.float32).reshape(3, 4, 7),
+        "other": np.ones((3, 2)),
+    }
+    got = str2_loop.one_scene_at_a_time(predict)(batch)
+    np.testing.assert_array_equal(got, batch["ego_past"][:, :1, :3] * 2.0)
+    assert calls == [1, 1, 1]
+
+
 # ---------------------------------------------------------------------- the CLI
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ["--config", str(ROOT / "configs/ladder.py") + ":ladder-2",

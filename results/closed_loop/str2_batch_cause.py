@@ -61,11 +61,6 @@ def predict_and_compare(batch: dict[str, np.ndarray]) -> np.ndarray:
     return out
 
 
-def one_scene_at_a_time(batch: dict[str, np.ndarray]) -> np.ndarray:
-    rows = range(len(batch["ego_past"]))
-    return np.concatenate([predict(sample_of(batch, r)) for r in rows])
-
-
 def closed_loop(members: list[int], predictor, at: int):
     arrays = jax.tree.map(jnp.asarray, stack([scenes[i] for i in members]))
     samples, choice, _ = str2_loop.rollout(
@@ -80,7 +75,7 @@ def closed_loop(members: list[int], predictor, at: int):
 runs = {
     "alone": closed_loop([me], predict, 0),
     "batched": closed_loop(chunk, predict_and_compare, row),
-    "model per scene": closed_loop(chunk, one_scene_at_a_time, row),
+    "model per scene": closed_loop(chunk, str2_loop.one_scene_at_a_time(predict), row),
 }
 print(f"{SCENE}, log-replay agents, STR2 on ladder-2, pdm.VERSION {pdm.VERSION}")
 for name, (_, _, score) in runs.items():

@@ -620,6 +620,18 @@ def _metric_speed_limits(scenario: Scenario, lanes: np.ndarray, lane_of: dict) -
     return out
 
 
+def in_float64(scene: Scene) -> Scene:
+    """The scene with its float arrays in float64: under `jax_enable_x64` the world, the planners
+    and the metrics then compute in float64 (`simulate --float64`; README, "`--batch` and the
+    scores")."""
+    return Scene(
+        *(
+            a.astype(np.float64) if np.issubdtype(np.asarray(a).dtype, np.floating) else a
+            for a in scene
+        )
+    )
+
+
 def stack(scenes: list[Scene]) -> Scene:
     """Scenes of one bucket as one batched Scene [B, ...]."""
     return Scene(*(np.stack(xs) for xs in zip(*scenes, strict=True)))

@@ -160,6 +160,17 @@ def rollout(
     return jax.tree.map(stack, *records), jax.tree.map(stack, *choices), times
 
 
+def one_scene_at_a_time(predict: Predict) -> Predict:
+    """`predict` called on each scene's sample alone (batch 1), the predictions in the batch's
+    order: a scene's plan then does not depend on the scenes beside it (`simulate --float64`)."""
+
+    def per_scene(batch: dict[str, np.ndarray]) -> np.ndarray:
+        rows = range(len(batch["ego_past"]))
+        return np.concatenate([predict({k: v[r : r + 1] for k, v in batch.items()}) for r in rows])
+
+    return per_scene
+
+
 def checkpoint_predictor(config, checkpoint: str) -> tuple[Predict, dict]:
     """`predict` of a run config's model restored from a checkpoint (`evaluate.load_checkpoint`):
     jitted `generate` (dropless, as evaluate runs it) on the config's mesh, a batch padded to a
