@@ -856,7 +856,7 @@ def test_simulate_cli_in_float64_scores_a_scene_alone_as_in_a_batch(tmp_path):
     for batch in ("1", "2"):
         out = tmp_path / f"cls{batch}.json"
         argv = ["--cache", str(cache), "--split", "all", "--planner", "constant_velocity",
-                "--agents", "idm", "--steps", "15", "--batch", batch, "--no-baselines", "--float64",
+                "--agents", "log_replay", "--steps", "15", "--batch", batch, "--no-baselines", "--float64",
                 "--out", str(out)]  # fmt: skip
         assert simulate.main(argv) == 0
         reports.append(json.loads(out.read_text()))
