@@ -111,6 +111,16 @@ def branch_and_best(c, t: int) -> str:
     )
 
 
+def branch_counts(c) -> dict[str, int]:
+    """Steps planned on each branch: the model's trajectory, a candidate, the emergency brake."""
+    model, brake = c["model_output"], c["braking"]
+    return {
+        "model": int(model.sum()),
+        "candidate": int((~model & ~brake).sum()),
+        "brake": int(brake.sum()),
+    }
+
+
 def comfort_report(ego: dynamics.EgoState, n: int) -> list[str]:
     """Each comfort signal outside its strict bounds over the scored samples: where and how far."""
     signals = metrics.comfort_signals(jax.tree.map(jnp.asarray, ego), jnp.asarray(n))
@@ -206,21 +216,7 @@ def compare(path: str) -> None:
                     f"    step {s:3d}: older {branch_and_best(o_choice, s)} | today"
                     f" {branch_and_best(n_choice, s)}"
                 )
-        plans = {
-            name: {
-                b: int(n)
-                for b, n in zip(
-                    ("model", "candidate", "brake"),
-                    (
-                        c["model_output"].sum(),
-                        (~c["model_output"] & ~c["braking"]).sum(),
-                        c["braking"].sum(),
-                    ),
-                    strict=True,
-                )
-            }
-            for name, c in (("older", o_choice), ("today", n_choice))
-        }
+        plans = {name: branch_counts(c) for name, c in (("older", o_choice), ("today", n_choice))}
         print(f"  plans (steps): {plans}")
         for name, c in (("older", o_choice), ("today", n_choice)):
             print(f"  emergency brake {name} at steps {np.flatnonzero(c['braking']).tolist()}")
