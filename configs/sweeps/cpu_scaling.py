@@ -18,6 +18,8 @@ The smallest size has 3 seeds: the seed noise the fits' parametric bootstrap use
 L_D_long: the two smallest L(D) subsets (30 and 60 scenarios) at twice the budget, with branches at
 1/8, 1/4 and 1/2 (the same 6k, 12k and 24k samples as L_D's, and 48k): whether these points reach
 their early-stopping minimum at all on this machine (none of L_D's does by 24k samples).
+L_D_larger: the smallest L(D) subset (30 scenarios) with ladder-2 (0.87M non-embedding parameters,
+13x ladder-0's), L_D's budget and branches: whether a larger model overfits where ladder-0 does not.
 bridge: the three smallest L(N) sizes again on the full input (16 px patches, 873 tokens), same
 budget, lr rule and branches: the issue's check that the 32 px family ranks the sizes as the full
 input does, with overlapping exponent intervals.
@@ -57,7 +59,7 @@ def lr_rule() -> tuple[float, float]:
 
 
 def get_config(arg: str = "L_N"):
-    """arg: "L_N", "L_D", "L_D_long" or "bridge" (a folder each: their points differ in D's unit,
+    """arg: "L_N", "L_D", "L_D_long", "L_D_larger" or "bridge" (a folder each: their points differ in D's unit,
     budget or input)."""
     c = family(base())
     c.lr_rule = lr_rule()
@@ -83,6 +85,12 @@ def get_config(arg: str = "L_N"):
         c.points = tuple((L_D_SIZE, d) for d in L_D_SCENARIOS[:2])
         c.branches = (0.125, 0.25, 0.5)
         c.eval_points = 8
+    elif arg == "L_D_larger":
+        c.directory = "sweeps/cpu_scaling_d_larger"
+        c.d_unit = "scenarios"
+        c.points = (("ladder-2", L_D_SCENARIOS[0]),)
+        c.branches = (0.25, 0.5)
+        c.eval_points = 8
     elif arg == "bridge":
         c.directory = "sweeps/cpu_scaling_bridge"
         c.overrides.model__patch = 16  # the full input: 4 x (196 + 1) + 5 + 80 = 873 tokens
@@ -90,5 +98,7 @@ def get_config(arg: str = "L_N"):
         c.branches = (0.25, 0.5)
         c.eval_points = 1
     else:
-        raise SystemExit(f"error: cpu_scaling: 'L_N', 'L_D', 'L_D_long' or 'bridge', not {arg!r}")
+        raise SystemExit(
+            f"error: cpu_scaling: 'L_N', 'L_D', 'L_D_long', 'L_D_larger' or 'bridge', not {arg!r}"
+        )
     return c
