@@ -3,18 +3,25 @@ them.
 
     .venv/bin/python results/cpu_scaling/table.py [results_L_N.jsonl]
     .venv/bin/python results/cpu_scaling/table.py results_L_D.jsonl L_D
+    .venv/bin/python results/cpu_scaling/table.py results_bridge.jsonl bridge
 
 L(N): one row per finished run (a cooldown branch under its parent); the flag columns are those of
 the full-budget runs (`convergence.sweep_flags`: the per-point flags recomputed, the paired spike
 test, the doubling test with gamma from the S/4, S/2, S triplets, the crossing test). L(D): one
 row per data size, its annealed losses at the budgets of its branches and its own, and the loss
-Kaplan's early stopping takes (`convergence.annealed_early_stop`, the one the fit uses).
+Kaplan's early stopping takes (`convergence.annealed_early_stop`, the one the fit uses). bridge:
+the full input's runs beside the 32 px family's of the same run_id (results_L_N.jsonl) at each
+budget, the order of the sizes in each, and the slope of ln L over ln N across the bridge's sizes
+at each budget with its SE (weighted least squares on the points' own SEs, which treats them as
+independent: the points share the validation windows, so the SE is conservative).
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from str2_jax.scaling import convergence
 from str2_jax.scaling.results import read_results
@@ -31,6 +38,11 @@ def main(path: str = str(HERE / "results_L_N.jsonl"), law: str = "L_N") -> None:
     flags = convergence.sweep_flags(runs)
     if law == "L_D":
         return data_table(runs, flags)
+    if law == "bridge":
+        family = [
+            r for r in read_results(HERE / "results_L_N.jsonl").values() if r["status"] == "ok"
+        ]
+        return bridge_table(runs, family)
     gamma = convergence.gamma_from_branches(runs)
     print(f"gamma (median over the S/4, S/2, S triplets): {gamma:.2f}\n" if gamma else "")
     cols = "past drop | sane | excess / L(S) | eligible"
@@ -53,7 +65,7 @@ def main(path: str = str(HERE / "results_L_N.jsonl"), law: str = "L_N") -> None:
                 yes(convergence.eligible(f, "L_N")),
             ]
         print(
-            f"| {r['run_id']}{branch} | {r['n_params_nonembed']:,.0f} | {r['steps'] * r['config']['batch_size']:,} | "
+            f"| {r['run_id']}{branch} | {r['n_params_nonembed']:,.0f} | {budget(r):,} | "
             f"{r['val_loss']:.2f} +- {r['val_loss_se']:.2f} | {r['val_trajectory_xy']:.2f} | "
             f"{r['val_ade']:.2f} | " + " | ".join(cells) + " |"
         )
@@ -73,7 +85,6 @@ def data_table(runs: list[dict], flags: dict[str, dict]) -> None:
             (r for r in runs if full["run_id"] in (r["run_id"], r.get("parent"))),
             key=lambda r: r["steps"],
         )
-        budget = lambda r: r["steps"] * r["config"]["batch_size"]  # noqa: E731
         losses = ", ".join(f"{budget(r) / 1000:g}k: {r['val_loss']:.1f}" for r in group)
         best = min(group, key=lambda r: (r["val_loss"], r["steps"]))
         print(
@@ -83,6 +94,52 @@ def data_table(runs: list[dict], flags: dict[str, dict]) -> None:
             f"{yes(f['sane'])} | {yes(f.get('early_stopped'))} | "
             f"{yes(convergence.eligible(f, 'L_D'))} | {excess(f, full)} |"
         )
+
+
+def budget(r: dict) -> int:
+    return r["steps"] * r["config"]["batch_size"]
+
+
+def bridge_table(full_input: list[dict], family: list[dict]) -> None:
+    by_id = {r["run_id"]: r for r in family}
+    pairs = sorted(
+        ((by_id[r["run_id"]], r) for r in full_input if r["run_id"] in by_id),
+        key=lambda p: (budget(p[1]), p[1]["n_params_nonembed"]),
+    )
+    print(
+        "| run | non-emb. N (32 px) | non-emb. N (16 px) | samples | loss 32 px (m²) +- SE "
+        "| loss 16 px (m²) +- SE | 16 px / 32 px | ADE 8 s 32 px / 16 px (m) |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    for small, full in pairs:
+        print(
+            f"| {full['run_id']} | {small['n_params_nonembed']:,.0f} | {full['n_params_nonembed']:,.0f} | "
+            f"{budget(full):,} | {small['val_loss']:.2f} +- {small['val_loss_se']:.2f} | "
+            f"{full['val_loss']:.2f} +- {full['val_loss_se']:.2f} | "
+            f"{full['val_loss'] / small['val_loss']:.2f} | {small['val_ade']:.2f} / {full['val_ade']:.2f} |"
+        )
+    print()
+    for b in sorted({budget(f) for _, f in pairs}):
+        at = [p for p in pairs if budget(p[1]) == b]
+        line = [f"{b:,} samples:"]
+        for name, k in (("32 px", 0), ("16 px", 1)):
+            runs = sorted((p[k] for p in at), key=lambda r: r["val_loss"])
+            order = " < ".join(r["size"] for r in runs)
+            slope, se = loglog_slope(runs)
+            line.append(f"{name} {order}, slope {slope:+.3f} +- {se:.3f}")
+        print(" ".join(line[:1]) + " " + "; ".join(line[1:]))
+
+
+def loglog_slope(runs: list[dict]) -> tuple[float, float]:
+    """d ln L / d ln N (non-embedding N) by weighted least squares, weights 1 / SE(ln L)^2 with
+    SE(ln L) = SE(L) / L; returns (slope, its SE)."""
+    x = np.log([r["n_params_nonembed"] for r in runs])
+    y = np.log([r["val_loss"] for r in runs])
+    w = np.array([(r["val_loss"] / r["val_loss_se"]) ** 2 for r in runs])
+    design = np.stack([np.ones_like(x), x], axis=1)
+    cov = np.linalg.inv(design.T @ (design * w[:, None]))
+    coef = cov @ design.T @ (w * y)
+    return float(coef[1]), float(np.sqrt(cov[1, 1]))
 
 
 def excess(f: dict, full: dict) -> str:
