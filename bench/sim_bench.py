@@ -126,9 +126,10 @@ def main() -> None:
                 print(f"{planner:>18s} {agents:>10s} {batch:>5d} {r['compile_s']:>9.1f} "
                       f"{r['scenario_steps_per_s']:>12.1f} {r['x_nuplan_devkit']:>8.2f}  {split}",
                       flush=True)  # fmt: skip
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps({"device": str(dev), "rows": rows}, indent=1) + "\n")
+                if a.out:  # after every row: a run stopped at its time limit keeps its rows
+                    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+                    report = {"device": str(dev), "rows": rows}
+                    Path(a.out).write_text(json.dumps(report, indent=1) + "\n")
 
 
 if __name__ == "__main__":

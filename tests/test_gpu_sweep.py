@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from str2_jax import cli
 from str2_jax import config as cfg
 from str2_jax.model import sizes, str2
 from str2_jax.scaling import gpu_sweep
@@ -54,11 +55,14 @@ def test_wsd_fraction_is_optim_wsd():
     np.testing.assert_allclose(got, [float(ref(c)) for c in range(41)], atol=1e-6)
 
 
-def test_the_dry_run_writes_every_output(tmp_path, monkeypatch):
+def test_the_dry_run_writes_every_output(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)
     out = tmp_path / "g"
-    code = gpu_sweep.main(["--config", "configs/sweeps/gpu15.py", "--out", str(out), "--dry-run"])
+    args = ["--config", "configs/sweeps/gpu15.py", "--out", str(out), "--dry-run"]
+    # the device session's flags: the cache outside the results, the budget given
+    code = gpu_sweep.main([*args, "--cache", str(tmp_path / "c"), "--budget-s", "60"])
     assert code == 0
+    assert (tmp_path / "c" / "manifest.json").exists() and not (out / "cache").exists()
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
     # ladder-00 as a vmap of 2 lrs, ladder-01 alone; 3 budgets each (8 steps, branches at 2, 4)
     assert len(rows) == 9 and sorted({r["steps"] for r in rows}) == [2, 4, 8]
@@ -74,3 +78,7 @@ def test_the_dry_run_writes_every_output(tmp_path, monkeypatch):
     assert set(timing["sizes"]) == {"ladder-00", "ladder-01"} and timing["compute_flops"] > 0
     assert json.loads((out / "fit_L_N.json").read_text())["n_points"] == 3
     assert len(json.loads((out / "isoflop.json").read_text())["profiles"]) >= 1
+    # the full sweep given the dry run's cache refuses it before anything runs
+    full = ["--config", "configs/sweeps/gpu15.py", "--out", str(tmp_path / "full")]
+    assert gpu_sweep.main([*full, "--cache", str(tmp_path / "c")]) == cli.EXIT_BAD_INPUT
+    assert "a cache of other settings" in capsys.readouterr().err

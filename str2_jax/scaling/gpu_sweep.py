@@ -128,10 +128,26 @@ def evaluate(eval_fn, params, val_batches) -> list[dict[str, Any]]:
     return [split_loss({k: v[i] for k, v in stacked.items()}, scenario, 200) for i in range(m)]
 
 
-def build_data(config: ml_collections.ConfigDict, out: Path) -> str:
-    """The synthetic cache, built by the cache CLI's worker processes on the host's cores (up to
-    16; in this process when `config.data_workers` is 0, as the dry run does)."""
-    directory = out / "cache"
+def check_cache(config: ml_collections.ConfigDict, directory: Path) -> None:
+    """Raises ValueError if `directory` holds a cache of other settings than the sweep's (it would
+    be reused: `build_data` keeps a finished cache)."""
+    manifest = directory / "manifest.json"
+    if not manifest.exists():
+        return
+    settings = json.loads(manifest.read_text()).get("settings", {})
+    wanted = {"num_scenarios": config.scenarios, "val_fraction": config.val_fraction}
+    found = {k: settings.get(k) for k in wanted}
+    if found != wanted:
+        raise ValueError(
+            f"{directory}: a cache of other settings is there ({found}; this sweep wants "
+            f"{wanted}): remove it or give another --cache"
+        )
+
+
+def build_data(config: ml_collections.ConfigDict, directory: Path) -> str:
+    """The synthetic cache in `directory`, built by the cache CLI's worker processes on the host's
+    cores (up to 16; in this process when `config.data_workers` is 0, as the dry run does); one
+    already there is reused."""
     if (directory / "manifest.json").exists():
         return str(directory)
     if not config.data_workers:
@@ -152,9 +168,12 @@ def build_data(config: ml_collections.ConfigDict, out: Path) -> str:
     return str(directory)
 
 
-def sweep(config: ml_collections.ConfigDict, out: Path, started: float) -> dict[str, Any]:
+def sweep(
+    config: ml_collections.ConfigDict, out: Path, started: float, cache_dir: Path | None = None
+) -> dict[str, Any]:
+    """cache_dir: where the synthetic cache is built (default out / "cache")."""
     out.mkdir(parents=True, exist_ok=True)
-    cache = build_data(config, out)
+    cache = build_data(config, cache_dir or out / "cache")
     opt = cfg.base().optimizer
     opt.cooldown_fraction, opt.end_lr_ratio, opt.warmup_steps = config.cooldown_fraction, 0.0, 0
     batch = config.batch_size
@@ -291,6 +310,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", default=os.environ.get("OUT"), help="output folder (default: $OUT)")
     p.add_argument("--dry-run", action="store_true", help="tiny sizes, data and budget (CPU)")
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        help="seconds for the whole run, start-up included (default: the config's budget_s)",
+    )
+    p.add_argument(
+        "--cache",
+        help="where to build (or find) the synthetic cache (default: OUT/cache; elsewhere keeps "
+        "it out of the results)",
+    )
     p.add_argument("--verbose", action="store_true", help=cli.VERBOSE_HELP)
     a = p.parse_args(argv)
     started = time.perf_counter()
@@ -300,8 +329,19 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config(a.config, a.dry_run)
     except (OSError, ValueError) as e:
         return cli.bad_input(e, a.verbose)
+    if a.budget_s is not None:
+        if not a.budget_s > config.eval_reserve_s:
+            p.error(
+                f"--budget-s {a.budget_s:g}: must exceed the config's eval_reserve_s ({config.eval_reserve_s:g})"
+            )
+        config.budget_s = a.budget_s
     out = Path(a.out)
-    result = sweep(config, out, started)
+    cache_dir = Path(a.cache) if a.cache else out / "cache"
+    try:
+        check_cache(config, cache_dir)
+    except (OSError, ValueError) as e:
+        return cli.bad_input(e, a.verbose)
+    result = sweep(config, out, started, cache_dir)
     with (out / "results.jsonl").open("w") as f:
         for r in result["rows"]:
             f.write(json.dumps(r) + "\n")
