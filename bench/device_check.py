@@ -165,6 +165,13 @@ def main() -> None:
             report[name] = fn()
         report[name + "_elapsed_s"] = round(time.perf_counter() - t0, 1)
         print(f"{name}: {json.dumps(report[name])}", flush=True)
+        write()  # after every section: a run stopped at its time limit keeps what it measured
+
+    out = Path(a.out)
+
+    def write() -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "device_check.json").write_text(json.dumps(report, indent=1) + "\n")
 
     section(
         "train_step",
@@ -214,9 +221,7 @@ def main() -> None:
         },
     )
     report["total_s"] = round(time.perf_counter() - t0, 1)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "device_check.json").write_text(json.dumps(report, indent=1) + "\n")
+    write()
     print(f"-> {out / 'device_check.json'} ({report['total_s']} s)")
 
 
