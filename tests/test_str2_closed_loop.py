@@ -27,9 +27,12 @@ from str2_jax.sim import dynamics, geometry, metrics, pdm, reference, str2_loop,
 from str2_jax.sim.history import History
 from str2_jax.sim.scene import START, scene_arrays, stack
 from str2_jax.sim.str2_planner import (
+    CANDIDATES,
     MODEL_CANDIDATE,
     STR2_RULES,
+    Str2Choice,
     candidates,
+    describe_choice,
     model_poses,
     str2_plan,
 )
@@ -210,6 +213,23 @@ def test_the_emergency_brake_fires_at_any_speed_before_the_first_steps_rule():
     np.testing.assert_allclose(plan.poses, pdm.emergency_brake(view.ego), atol=1e-6)
     # PDM-Closed's rule (at most 5 m/s) would not brake at 8 m/s
     assert float(view.ego.velocity) > pdm.BRAKE_MAX_SPEED
+
+
+def test_a_recorded_choice_is_described_with_its_branch_best_and_runner_up():
+    scores = np.zeros((3, CANDIDATES), np.float32)
+    scores[0, [3, 7]] = 0.5  # a tie: the runner-up is the first of the others
+    scores[1, [MODEL_CANDIDATE, 12]] = 0.9, 0.25
+    choice = Str2Choice(  # step 2: every score 0, the brake planned, candidate 0 its best
+        np.array([7, MODEL_CANDIDATE, 0]), np.array([False, False, True]),
+        np.array([False, True, False]), scores,
+    )  # fmt: skip
+    assert describe_choice(choice, 0, 4) == (
+        "candidate best  7 (path) 0.5000, next  3 (centre) 0.5000"
+    )
+    assert describe_choice(choice, 1) == (
+        "model     best 20 (model) 0.900000, next 12 (path) 0.250000"
+    )
+    assert describe_choice(choice, 2, 1) == "brake     best  0 (centre) 0.0, next  1 (centre) 0.0"
 
 
 def test_the_model_output_for_the_first_8_steps_then_the_best_candidate():

@@ -27,7 +27,7 @@ import numpy as np
 from str2_jax import cli
 from str2_jax.sim import corridor, geometry, metrics, pdm, str2_loop
 from str2_jax.sim.scene import stack
-from str2_jax.sim.str2_planner import CENTRELINE_CANDIDATES, MODEL_CANDIDATE
+from str2_jax.sim.str2_planner import describe_choice
 from str2_jax.simulate import _scenes
 
 ROOT = sys.argv[1] if len(sys.argv) > 1 else "."
@@ -88,22 +88,6 @@ print(
 )
 
 
-def describe(c, t: int) -> str:
-    branch = "brake" if c.braking[t] else "model" if c.model_output[t] else "candidate"
-    order = np.argsort(-c.scores[t], kind="stable")
-    best, second = int(c.best[t]), int(order[1] if order[0] == c.best[t] else order[0])
-
-    def kind(k: int) -> str:
-        return (
-            "model" if k == MODEL_CANDIDATE else "centre" if k < CENTRELINE_CANDIDATES else "path"
-        )
-
-    return (
-        f"{branch:9s} best {best:2d} ({kind(best)}) {c.scores[t, best]:.6f},"
-        f" next {second:2d} ({kind(second)}) {c.scores[t, second]:.6f}"
-    )
-
-
 a, ca, _ = runs["alone"]
 for name in ("batched", "model per scene"):
     b, cb, _ = runs[name]
@@ -134,12 +118,12 @@ for name in ("batched", "model per scene"):
         print(
             f"first step whose branch or best candidate differs: {t1}, the ego {apart[t1]:.1e} m apart then"
         )
-        print(f"  alone {describe(ca, t1)}\n  {name} {describe(cb, t1)}")
+        print(f"  alone {describe_choice(ca, t1)}\n  {name} {describe_choice(cb, t1)}")
     for t in range(max(0, t0 - AROUND), min(len(apart), t0 + AROUND + 1)):
         model = f"the batched model's diff {batch_effect[t]:.1e}, " if name == "batched" else ""
         print(
             f"step {t:3d}: {model}ego {apart[t]:.1e} m apart | alone: "
-            f"{describe(ca, t)} | {name}: {describe(cb, t)}"
+            f"{describe_choice(ca, t)} | {name}: {describe_choice(cb, t)}"
         )
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from str2_jax import cli
 from str2_jax.sim import dynamics, metrics, pdm, str2_loop, str2_planner, world
 from str2_jax.sim.scene import START, stack
-from str2_jax.sim.str2_planner import CENTRELINE_CANDIDATES, MODEL_CANDIDATE
+from str2_jax.sim.str2_planner import Str2Choice, describe_choice
 from str2_jax.simulate import _scenes
 
 CASES = (  # (cache, scene, reactive agents)
@@ -93,27 +93,9 @@ def dump(path: str) -> None:
     np.savez(path, **out)
 
 
-def branch_and_best(c, t: int) -> str:
-    """The branch planned at step t, the best candidate and the runner-up with their scores."""
-    branch = "brake" if c["braking"][t] else "model" if c["model_output"][t] else "candidate"
-    order = np.argsort(-c["scores"][t], kind="stable")
-    best = int(c["best"][t])
-    second = int(order[1] if order[0] == best else order[0])
-
-    def kind(k: int) -> str:
-        if k == MODEL_CANDIDATE:
-            return "model"
-        return "centre" if k < CENTRELINE_CANDIDATES else "path"
-
-    return (
-        f"{branch:9s} best {best:2d} ({kind(best)}) {c['scores'][t, best]:.4f},"
-        f" next {second:2d} ({kind(second)}) {c['scores'][t, second]:.4f}"
-    )
-
-
-def branch_counts(c) -> dict[str, int]:
+def branch_counts(c: Str2Choice) -> dict[str, int]:
     """Steps planned on each branch: the model's trajectory, a candidate, the emergency brake."""
-    model, brake = c["model_output"], c["braking"]
+    model, brake = c.model_output, c.braking
     return {
         "model": int(model.sum()),
         "candidate": int((~model & ~brake).sum()),
@@ -192,8 +174,8 @@ def compare(path: str) -> None:
         o_score = {m: float(old[f"{k}/score/{m}"]) for m in metrics.Scores._fields}
         print(f"  older: {o_score}\n  today: {flat(score)}")
         o_ego = dynamics.EgoState(*(old[f"{k}/ego/{f}"] for f in dynamics.EgoState._fields))
-        o_choice = {f: old[f"{k}/choice/{f}"] for f in CHOICE}
-        n_choice = {f: np.asarray(getattr(choice, f)) for f in CHOICE}
+        o_choice = Str2Choice(*(old[f"{k}/choice/{f}"] for f in CHOICE))
+        n_choice = Str2Choice(*(np.asarray(getattr(choice, f)) for f in CHOICE))
         apart = np.hypot(o_ego.x - samples.ego.x, o_ego.y - samples.ego.y)
         parted = np.flatnonzero(apart > PART)
         if len(parted):
@@ -204,22 +186,24 @@ def compare(path: str) -> None:
             t = int(differ[0])
             print(
                 f"  the first plan that differs: step {t}, by up to {plan_diff[t]:.2f} (m / rad),"
-                f" the ego {apart[t]:.1e} m apart\n    older {branch_and_best(o_choice, t)}"
-                f"\n    today {branch_and_best(n_choice, t)}"
+                f" the ego {apart[t]:.1e} m apart\n    older {describe_choice(o_choice, t, 4)}"
+                f"\n    today {describe_choice(n_choice, t, 4)}"
             )
-        flips = np.flatnonzero(np.any([o_choice[f] != n_choice[f] for f in CHOICE[:3]], axis=0))
+        flips = np.flatnonzero(
+            np.any([getattr(o_choice, f) != getattr(n_choice, f) for f in CHOICE[:3]], axis=0)
+        )
         if len(flips):
             t = int(flips[0])
             print(f"  first step whose branch or best differs: {t} (ego {apart[t]:.1e} m apart)")
             for s in range(t, min(t + 4, len(apart))):
                 print(
-                    f"    step {s:3d}: older {branch_and_best(o_choice, s)} | today"
-                    f" {branch_and_best(n_choice, s)}"
+                    f"    step {s:3d}: older {describe_choice(o_choice, s, 4)} | today"
+                    f" {describe_choice(n_choice, s, 4)}"
                 )
         plans = {name: branch_counts(c) for name, c in (("older", o_choice), ("today", n_choice))}
         print(f"  plans (steps): {plans}")
         for name, c in (("older", o_choice), ("today", n_choice)):
-            print(f"  emergency brake {name} at steps {np.flatnonzero(c['braking']).tolist()}")
+            print(f"  emergency brake {name} at steps {np.flatnonzero(c.braking).tolist()}")
         at = list(range(0, 31, 5))
         print(
             f"  ego speed (m/s) at steps {at}: older {[round(float(v), 2) for v in o_ego.velocity[at]]},"
@@ -241,7 +225,7 @@ def compare(path: str) -> None:
         if last is not None:
             print(
                 f"  drivable area today: first failing sample {last}; planned there:"
-                f" {branch_and_best(n_choice, last)}"
+                f" {describe_choice(n_choice, last, 4)}"
             )
 
 

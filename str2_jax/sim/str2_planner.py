@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from str2_jax.sim import dynamics, geometry, pdm
 from str2_jax.sim.scene import Scene
@@ -54,6 +55,29 @@ class Str2Choice(NamedTuple):
     braking: jax.Array  # [] bool, the emergency brake was planned
     model_output: jax.Array  # [] bool, the plan is the model's trajectory
     scores: jax.Array  # [CANDIDATES] the candidates' scores
+
+
+def candidate_kind(k: int) -> str:
+    """ "centre" (candidates 0-4: the centreline), "path" (5-19: the model's paths) or "model"
+    (20: the model's trajectory itself)."""
+    if k == MODEL_CANDIDATE:
+        return "model"
+    return "centre" if k < CENTRELINE_CANDIDATES else "path"
+
+
+def describe_choice(choice: Str2Choice, t: int, decimals: int = 6) -> str:
+    """One line for step t of a recorded choice history (each field with a leading step axis, as
+    jax or numpy arrays): the branch planned (brake, model or candidate), the best candidate and
+    the runner-up (the best of the others, the first on ties), each with its kind and score."""
+    branch = "brake" if choice.braking[t] else "model" if choice.model_output[t] else "candidate"
+    scores = np.asarray(choice.scores[t])
+    best = int(choice.best[t])
+    order = np.argsort(-scores, kind="stable")
+    second = int(order[1] if order[0] == best else order[0])
+    return (
+        f"{branch:9s} best {best:2d} ({candidate_kind(best)}) {scores[best]:.{decimals}f},"
+        f" next {second:2d} ({candidate_kind(second)}) {scores[second]:.{decimals}f}"
+    )
 
 
 def model_poses(ego: dynamics.EgoState, prediction: jax.Array) -> jax.Array:
