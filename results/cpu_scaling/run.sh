@@ -12,13 +12,14 @@ OUT=results/cpu_scaling
 $PY -m str2_jax.scaling.sweep --config configs/sweeps/cpu_scaling_lr.py
 cp sweeps/cpu_scaling_lr/results.jsonl $OUT/lr_calibration.jsonl
 $PY -m str2_jax.scaling.lr_rule --results $OUT/lr_calibration.jsonl --out $OUT/lr_rule.json
-# 2. L(N) on fresh data with cooldown branches, L(D) on nested scenario subsets (and its two smallest
-# at twice the budget), then the bridge (the three smallest sizes on the full input)
-for law in L_N L_D L_D_long bridge; do
+# 2. L(N) on fresh data with cooldown branches, L(D) on nested scenario subsets (its two smallest at
+# twice the budget, its smallest with ladder-2), then the bridge (the three smallest sizes on the full input)
+for law in L_N L_D L_D_long L_D_larger bridge; do
   case $law in
     L_N) dir=sweeps/cpu_scaling_n ;;
     L_D) dir=sweeps/cpu_scaling_d_annealed ;;
     L_D_long) dir=sweeps/cpu_scaling_d_long ;;  # the two smallest subsets at twice the budget
+    L_D_larger) dir=sweeps/cpu_scaling_d_larger ;;  # the smallest subset with ladder-2
     *) dir=sweeps/cpu_scaling_bridge ;;
   esac
   # a fresh checkout has no sweep folder: seed it with the committed lines, so that the finished
