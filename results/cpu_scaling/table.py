@@ -11,7 +11,7 @@ test, the doubling test with gamma from the S/4, S/2, S triplets, the crossing t
 row per data size, its annealed losses at the budgets of its branches and its own, and the loss
 Kaplan's early stopping takes (`convergence.annealed_early_stop`, the one the fit uses). bridge:
 the full input's runs beside the 32 px family's of the same run_id (results_L_N.jsonl) at each
-budget, the order of the sizes in each, and the slope of ln L over ln N across the bridge's sizes
+budget, the order of the sizes in each (seed 0), and the slope of ln L over ln N across the bridge's sizes
 at each budget with its SE (weighted least squares on the points' own SEs, which treats them as
 independent: the points share the validation windows, so the SE is conservative).
 """
@@ -119,8 +119,8 @@ def bridge_table(full_input: list[dict], family: list[dict]) -> None:
             f"{full['val_loss'] / small['val_loss']:.2f} | {small['val_ade']:.2f} / {full['val_ade']:.2f} |"
         )
     print()
-    for b in sorted({budget(f) for _, f in pairs}):
-        at = [p for p in pairs if budget(p[1]) == b]
+    for b in sorted({budget(f) for _, f in pairs}):  # seed 0: one run per size
+        at = [p for p in pairs if budget(p[1]) == b and p[1]["seed"] == 0]
         line = [f"{b:,} samples:"]
         for name, k in (("32 px", 0), ("16 px", 1)):
             runs = sorted((p[k] for p in at), key=lambda r: r["val_loss"])
