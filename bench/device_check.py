@@ -158,6 +158,12 @@ def main() -> None:
         "dtype": dtype,
     }
 
+    out = Path(a.out)
+
+    def write() -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "device_check.json").write_text(json.dumps(report, indent=1) + "\n")
+
     def section(name: str, fn) -> None:
         if time.perf_counter() > deadline:
             report[name] = {"skipped": f"the {a.budget_s:.0f} s budget was spent"}
@@ -166,12 +172,6 @@ def main() -> None:
         report[name + "_elapsed_s"] = round(time.perf_counter() - t0, 1)
         print(f"{name}: {json.dumps(report[name])}", flush=True)
         write()  # after every section: a run stopped at its time limit keeps what it measured
-
-    out = Path(a.out)
-
-    def write() -> None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "device_check.json").write_text(json.dumps(report, indent=1) + "\n")
 
     section(
         "train_step",

@@ -3,7 +3,7 @@
 # through .git/info/exclude), for its Python 3.12 on x86-64. The machine's image has jax, flax, optax,
 # orbax-checkpoint, OpenCV, numpy, scipy, pyarrow, matplotlib, scikit-learn and the rest of our
 # dependencies (the device tool's KINDS.md); these are what it does not have, with their own needs
-# that it lacks too (portpicker for grain, importlib_resources for etils' epath). 17 MB in all, under
+# that it lacks too (portpicker for grain, importlib_resources for etils' epath). 16 MB in all, under
 # the 64 MiB a call carries. Then run bench/device_session.sh there with carry [".whl"].
 #   bash bench/device_wheels.sh
 set -euo pipefail

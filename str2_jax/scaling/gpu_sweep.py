@@ -169,11 +169,11 @@ def build_data(config: ml_collections.ConfigDict, directory: Path) -> str:
 
 
 def sweep(
-    config: ml_collections.ConfigDict, out: Path, started: float, cache_dir: Path | None = None
+    config: ml_collections.ConfigDict, out: Path, started: float, cache_dir: Path
 ) -> dict[str, Any]:
-    """cache_dir: where the synthetic cache is built (default out / "cache")."""
+    """cache_dir: where the synthetic cache is built (or found)."""
     out.mkdir(parents=True, exist_ok=True)
-    cache = build_data(config, cache_dir or out / "cache")
+    cache = build_data(config, cache_dir)
     opt = cfg.base().optimizer
     opt.cooldown_fraction, opt.end_lr_ratio, opt.warmup_steps = config.cooldown_fraction, 0.0, 0
     batch = config.batch_size
